@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test
+
+from tests.toy_envs import LineWorld
+from wrappers import MPE_ENVS, AgentPositions, make_mpe_env, make_mpe_parallel_env
+
+
+@pytest.mark.parametrize("name", sorted(MPE_ENVS))
+def test_every_mpe_env_passes_the_parallel_api_test_with_positions(name):
+    env = make_mpe_parallel_env(name)
+    parallel_api_test(env, num_cycles=30)
+    _, infos = env.reset(seed=0)
+    world = env.unwrapped.world
+    for i, agent in enumerate(env.possible_agents):
+        np.testing.assert_array_equal(infos[agent]["position"], world.agents[i].state.p_pos)
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_padded_env_passes_the_parallel_api_test(continuous):
+    env = make_mpe_parallel_env("simple_adversary_v3", pad=True, continuous_actions=continuous)
+    parallel_api_test(env, num_cycles=30)
+    widths = {env.observation_space(a).shape for a in env.possible_agents}
+    assert widths == {(10,)}
+
+
+def test_positions_are_copies_not_views():
+    env = make_mpe_parallel_env("simple_spread_v3")
+    _, infos = env.reset(seed=0)
+    first = infos["agent_0"]["position"].copy()
+    for _ in range(3):
+        env.step({a: 4 for a in env.agents})
+    np.testing.assert_array_equal(infos["agent_0"]["position"], first)
+
+
+def test_user_position_fn():
+    env = AgentPositions(
+        LineWorld(report_positions=False), position_fn=lambda e: {a: np.array([7.0]) for a in e.possible_agents}
+    )
+    _, infos = env.reset(seed=0)
+    assert infos["agent_0"]["position"].tolist() == [7.0]
+    parallel_api_test(env, num_cycles=10)
+
+
+def test_agent_positions_needs_a_position_fn_outside_mpe():
+    with pytest.raises(TypeError, match="position_fn"):
+        AgentPositions(LineWorld())
+
+
+def test_bounded_observations_are_fixed_size():
+    small = make_mpe_env("simple_spread_v3", N=4, num_agent_neighbors=2, num_landmark_neighbors=2)
+    large = make_mpe_env("simple_spread_v3", N=9, num_agent_neighbors=2, num_landmark_neighbors=2)
+    assert small.reset().shape[-1] == large.reset().shape[-1]
+
+
+def test_unknown_env_lists_valid_names():
+    with pytest.raises(ValueError, match=r"Unknown MPE environment 'simple_sprad_v3'.*simple_spread_v3"):
+        make_mpe_env("simple_sprad_v3")
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_good": 2}, r"simple_spread_v3 takes no argument 'num_good'; valid arguments are \[.*'N'"),
+        ({"N": 0}, "N must be an integer >= 1, got 0"),
+        ({"N": "3"}, "N must be an integer >= 1, got '3'"),
+        ({"continuous_actions": 1}, "continuous_actions must be True or False"),
+        ({"local_ratio": 2.0}, "rejected"),
+    ],
+)
+def test_bad_env_kwargs_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make_mpe_env("simple_spread_v3", **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"vec": "threads"}, "Unknown vec 'threads'"),
+        ({"n_envs": 0}, "n_envs must be a positive integer"),
+        ({"seed": 1.5}, "seed"),
+    ],
+)
+def test_bad_factory_arguments_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make_mpe_env("simple_spread_v3", **kwargs)
