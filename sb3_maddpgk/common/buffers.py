@@ -1,0 +1,305 @@
+"""A replay buffer for all agents at once that also keeps each transition's neighbour index sets.
+
+Stacked arrays keep the agent axis of the multi-agent vec env, after the buffer's own axes
+``[row, env]``. The neighbour sets ``I(x)`` and ``I(x')`` are computed once at collection time and
+stored beside the transition, so that training only gathers rows by index and never measures a
+distance again.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NamedTuple
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.utils import get_device
+
+from sb3_maddpgk.common.agent_groups import AgentGroups
+from sb3_maddpgk.common.neighbors import index_dtype
+
+
+class NeighborReplayBufferSamples(NamedTuple):
+    """A batch of transitions, agent axis second.
+
+    ``observations``/``next_observations`` ``[B, n, obs_max]``, ``actions`` ``[B, n, action_max]``,
+    ``dones``/``rewards`` ``[B, n]`` (float32); ``neighbors``/``next_neighbors`` ``[B, n, K]``
+    int64, or ``None`` when the buffer stores no neighbour sets.
+    """
+
+    observations: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor
+    dones: th.Tensor
+    rewards: th.Tensor
+    neighbors: th.Tensor | None
+    next_neighbors: th.Tensor | None
+
+
+def available_memory() -> int:
+    """Bytes of RAM available now: ``psutil`` if installed, else Linux's ``MemAvailable``, else free pages.
+
+    Free pages alone leave out the page cache the kernel would give back, so they are the last resort.
+    """
+    try:
+        import psutil
+    except ImportError:
+        pass
+    else:
+        return int(psutil.virtual_memory().available)
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+
+
+def _format_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if abs(n) < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    raise AssertionError("unreachable")
+
+
+class NeighborReplayBuffer:
+    """Circular replay buffer of multi-agent transitions and their neighbour index sets.
+
+    Storage is one preallocated array per field (``self.storage``), ``[rows, n_envs, ...]``:
+    ``observations``, ``next_observations`` ``[.., n, obs_max]`` float32, ``actions``
+    ``[.., n, action_max]`` float32 (as the critic consumes them: one-hot for ``Discrete``),
+    ``rewards``, ``dones`` ``[.., n]`` float32, and, when ``neighbor_width`` is set,
+    ``neighbors``, ``next_neighbors`` ``[.., n, K]`` in :func:`~sb3_maddpgk.common.neighbors.index_dtype`.
+    Like SB3's ``ReplayBuffer``, ``buffer_size`` counts transitions and ``rows = max(buffer_size //
+    n_envs, 1)``; sampling draws rows and envs with ``np.random`` so SB3's ``set_random_seed``
+    makes it reproducible. It pickles, so SB3's ``save_to_pkl``/``load_from_pkl`` save and load it.
+
+    :param buffer_size: maximum number of transitions kept
+    :param agent_groups: the agents, their groups and stacked widths
+    :param device: where sampled tensors go (``"auto"``: CUDA if available)
+    :param n_envs: number of parallel environments added at once
+    :param handle_timeout_termination: if True, ``dones`` is ``terminated`` only, so truncated
+        episodes bootstrap; if False, ``terminated | truncated``
+    :param neighbor_width: ``K``, the columns of the stored index sets; ``None`` stores none
+        (MADDPG's fixed agent order)
+    :raises MemoryError: if the arrays would not fit the available RAM
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        agent_groups: AgentGroups,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        handle_timeout_termination: bool = True,
+        neighbor_width: int | None = None,
+    ):
+        if not isinstance(agent_groups, AgentGroups):
+            raise TypeError(f"agent_groups must be an AgentGroups, got {type(agent_groups).__name__}")
+        for name, value in (("buffer_size", buffer_size), ("n_envs", n_envs)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if neighbor_width is not None and (
+            isinstance(neighbor_width, bool) or not isinstance(neighbor_width, (int, np.integer)) or neighbor_width < 1
+        ):
+            raise ValueError(f"neighbor_width must be a positive int or None, got {neighbor_width!r}")
+        self.agent_groups = agent_groups
+        self.n_envs = int(n_envs)
+        self.buffer_size = max(int(buffer_size) // self.n_envs, 1)
+        self.device = get_device(device)
+        self.handle_timeout_termination = handle_timeout_termination
+        self.neighbor_width = None if neighbor_width is None else int(neighbor_width)
+        n = agent_groups.n_agents
+        self.index_dtype = index_dtype(n)
+
+        needed = self.buffer_size * self.n_envs * self.bytes_per_transition(agent_groups, self.neighbor_width)
+        available = available_memory()
+        if needed > available:
+            raise MemoryError(
+                f"A NeighborReplayBuffer of buffer_size={buffer_size} ({self.buffer_size} rows x {self.n_envs} envs) "
+                f"needs {needed} bytes ({_format_bytes(needed)}), but only {available} bytes "
+                f"({_format_bytes(available)}) are available"
+            )
+        shape = (self.buffer_size, self.n_envs, n)
+        obs_shape = shape + (agent_groups.obs_max,)
+        # np.zeros maps pages lazily: memory is only taken as rows are written.
+        self.storage: dict[str, np.ndarray] = {
+            "observations": np.zeros(obs_shape, dtype=np.float32),
+            "next_observations": np.zeros(obs_shape, dtype=np.float32),
+            "actions": np.zeros(shape + (agent_groups.action_max,), dtype=np.float32),
+            "rewards": np.zeros(shape, dtype=np.float32),
+            "dones": np.zeros(shape, dtype=np.float32),
+        }
+        if self.neighbor_width is not None:
+            self.storage["neighbors"] = np.zeros(shape + (self.neighbor_width,), dtype=self.index_dtype)
+            self.storage["next_neighbors"] = np.zeros(shape + (self.neighbor_width,), dtype=self.index_dtype)
+        self.pos = 0
+        self.full = False
+
+    @staticmethod
+    def bytes_per_transition(agent_groups: AgentGroups, neighbor_width: int | None) -> int:
+        """Bytes one transition (one env, one step, all ``n`` agents) takes.
+
+        ``4 * (2 * n * obs_max + n * action_max + 2 * n) + 2 * n * K * itemsize(index_dtype(n))``:
+        observations and next observations, actions, rewards and dones in float32, and the two
+        index sets (``K = 0`` without neighbour storage).
+
+        :param agent_groups: the agents
+        :param neighbor_width: ``K``, or ``None`` for no index sets
+        """
+        n = agent_groups.n_agents
+        k = neighbor_width or 0
+        floats = 2 * n * agent_groups.obs_max + n * agent_groups.action_max + 2 * n
+        return 4 * floats + 2 * n * k * index_dtype(n).itemsize
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the storage arrays take once written (reserved at construction)."""
+        return sum(array.nbytes for array in self.storage.values())
+
+    def memory_report(self) -> str:
+        """One line per field and a total, for logs."""
+        per = self.bytes_per_transition(self.agent_groups, self.neighbor_width)
+        lines = [
+            f"NeighborReplayBuffer: {self.buffer_size} rows x {self.n_envs} envs = "
+            f"{self.buffer_size * self.n_envs} transitions, {self.agent_groups.n_agents} agents, "
+            f"K={self.neighbor_width} ({self.index_dtype.name}); {per} B per transition, "
+            f"{_format_bytes(self.nbytes)} in all"
+        ]
+        for name, array in self.storage.items():
+            lines.append(f"  {name}: {array.dtype.name} {list(array.shape)}, {_format_bytes(array.nbytes)}")
+        return "\n".join(lines)
+
+    def size(self) -> int:
+        """Number of rows filled (each holding ``n_envs`` transitions)."""
+        return self.buffer_size if self.full else self.pos
+
+    def reset(self) -> None:
+        """Forget every transition (the arrays keep their memory)."""
+        self.pos = 0
+        self.full = False
+
+    def _check(self, name: str, array, shape: tuple[int, ...]) -> np.ndarray:
+        array = np.asarray(array)
+        if array.shape != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+        return array
+
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        neighbors: np.ndarray | None = None,
+        next_neighbors: np.ndarray | None = None,
+    ) -> None:
+        """Store one step of every env.
+
+        :param obs: ``[n_envs, n, obs_max]`` observations
+        :param next_obs: ``[n_envs, n, obs_max]`` next observations (the true final observation
+            where an episode ended, not the reset one)
+        :param actions: ``[n_envs, n, action_max]`` as the critic consumes them (one-hot for
+            ``Discrete``), or ``[n_envs, n]`` integers when every group is ``Discrete``
+        :param rewards: ``[n_envs, n]``
+        :param terminated: ``[n_envs, n]`` (or ``[n_envs]``, for every agent)
+        :param truncated: ``[n_envs, n]`` (or ``[n_envs]``)
+        :param neighbors: ``[n_envs, n, K]`` index sets at ``obs``; required iff ``neighbor_width``
+        :param next_neighbors: ``[n_envs, n, K]`` index sets at ``next_obs``
+        """
+        groups = self.agent_groups
+        e, n = self.n_envs, groups.n_agents
+        # Everything is checked before anything is written: a full buffer must not lose the
+        # transition at `pos` to half of a rejected one.
+        obs_shape = (e, n, groups.obs_max)
+        fields = {
+            "observations": self._check("obs", obs, obs_shape),
+            "next_observations": self._check("next_obs", next_obs, obs_shape),
+            "actions": self._check("actions", self._critic_actions(actions), (e, n, groups.action_max)),
+            "rewards": self._check("rewards", rewards, (e, n)),
+        }
+        terminated = np.broadcast_to(self._flags("terminated", terminated), (e, n))
+        truncated = np.broadcast_to(self._flags("truncated", truncated), (e, n))
+        fields["dones"] = terminated if self.handle_timeout_termination else terminated | truncated
+        if self.neighbor_width is None:
+            if neighbors is not None or next_neighbors is not None:
+                raise ValueError("This buffer stores no neighbour sets (neighbor_width=None), but some were given")
+        else:
+            index_shape = (e, n, self.neighbor_width)
+            for name, value in (("neighbors", neighbors), ("next_neighbors", next_neighbors)):
+                if value is None:
+                    raise ValueError(f"{name} [n_envs, n, {self.neighbor_width}] is required (neighbor_width is set)")
+                value = self._check(name, value, index_shape)
+                if value.dtype.kind not in "iu" or (value.size and (value.min() < 0 or value.max() >= n)):
+                    raise ValueError(f"{name} must be agent indices in [0, {n}), got dtype {value.dtype}")
+                fields[name] = value
+        for name, value in fields.items():
+            self.storage[name][self.pos] = value
+        self.pos += 1
+        if self.pos == self.buffer_size:
+            self.full = True
+            self.pos = 0
+
+    def _critic_actions(self, actions) -> np.ndarray:
+        """Integer ``[n_envs, n]`` actions of an all-``Discrete`` env as one-hots; others as given."""
+        actions = np.asarray(actions)
+        groups = self.agent_groups
+        if actions.shape != (self.n_envs, groups.n_agents) or not groups.all_discrete:
+            return actions
+        if actions.dtype.kind not in "iu" or (
+            actions.size and (actions.min() < 0 or actions.max() >= groups.action_max)
+        ):
+            raise ValueError(
+                f"[n_envs, n] actions must be integers in [0, {groups.action_max}) (Discrete), got {actions.dtype}"
+            )
+        one_hot = np.zeros((self.n_envs, groups.n_agents, groups.action_max), dtype=np.float32)
+        np.put_along_axis(one_hot, actions[..., None].astype(np.int64), 1.0, axis=-1)
+        return one_hot
+
+    def _flags(self, name: str, flags) -> np.ndarray:
+        flags = np.asarray(flags, dtype=bool)
+        if flags.shape == (self.n_envs,):
+            return flags[:, None]
+        if flags.shape != (self.n_envs, self.agent_groups.n_agents):
+            raise ValueError(
+                f"{name} must have shape ({self.n_envs}, {self.agent_groups.n_agents}) or ({self.n_envs},), "
+                f"got {flags.shape}"
+            )
+        return flags
+
+    def sample(self, batch_size: int) -> NeighborReplayBufferSamples:
+        """Draw ``batch_size`` transitions uniformly (row, then env), as SB3's ``ReplayBuffer`` does.
+
+        :param batch_size: number of transitions
+        """
+        upper_bound = self.buffer_size if self.full else self.pos
+        if upper_bound == 0:
+            raise ValueError("Cannot sample from an empty NeighborReplayBuffer")
+        batch_inds = np.random.randint(0, upper_bound, size=batch_size)
+        env_inds = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        return self._get_samples(batch_inds, env_inds)
+
+    def _get_samples(self, batch_inds: np.ndarray, env_inds: np.ndarray) -> NeighborReplayBufferSamples:
+        take = {name: array[batch_inds, env_inds] for name, array in self.storage.items()}
+        neighbors = next_neighbors = None
+        if self.neighbor_width is not None:
+            neighbors = self.to_torch(take["neighbors"].astype(np.int64))
+            next_neighbors = self.to_torch(take["next_neighbors"].astype(np.int64))
+        return NeighborReplayBufferSamples(
+            observations=self.to_torch(take["observations"]),
+            actions=self.to_torch(take["actions"]),
+            next_observations=self.to_torch(take["next_observations"]),
+            dones=self.to_torch(take["dones"]),
+            rewards=self.to_torch(take["rewards"]),
+            neighbors=neighbors,
+            next_neighbors=next_neighbors,
+        )
+
+    def to_torch(self, array: np.ndarray) -> th.Tensor:
+        """A fresh numpy array (fancy indexing copies) as a tensor on the buffer's device."""
+        return th.as_tensor(array, device=self.device)
