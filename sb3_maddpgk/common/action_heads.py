@@ -117,6 +117,10 @@ class GumbelSoftmaxHead(ActionHead):
         return int(self.action_space.n)
 
     def critic_action(self, raw: th.Tensor, explore: bool = True) -> th.Tensor:
+        if explore and self.hard and not (th.is_grad_enabled() and raw.requires_grad):
+            # Without a gradient the straight-through sample is just the one-hot of a Gumbel-max draw
+            # (the same distribution as F.gumbel_softmax's forward value), at a fraction of the cost.
+            return F.one_hot((raw + _gumbel_noise_like(raw)).argmax(dim=-1), self.action_dim).to(raw.dtype)
         if explore:
             return F.gumbel_softmax(raw, tau=self.temperature, hard=self.hard, dim=-1)
         soft = F.softmax(raw / self.temperature, dim=-1)

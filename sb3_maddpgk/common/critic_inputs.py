@@ -149,15 +149,24 @@ def gather_critic_input(
     obs_max, action_max = groups.obs_max, groups.action_max
     features = th.cat([observations, actions.to(observations.dtype)], dim=-1).reshape(batch * n, -1)
     # Row r of sample b is features[b * n + r]: one flat take instead of two index tensors.
-    slots = features[rows + (th.arange(batch, device=device) * n)[None, :, None]]
+    flat = (rows + (th.arange(batch, device=device) * n)[None, :, None]).reshape(-1)
+    # index_select on a contiguous table is several times faster than advanced indexing on CPU.
+    slots = features.index_select(0, flat).reshape(*rows.shape, features.shape[-1])
     if own_actions is not None:
-        # The own action goes in wherever the slot's agent is the agent itself; only the first
-        # action_dim action columns change (the rest are the zero padding of a narrower group).
-        mine = th.nn.functional.pad(own_actions.to(slots.dtype), (obs_max, action_max - group.action_dim))
-        columns = th.zeros(slots.shape[-1], dtype=th.bool, device=device)
-        columns[obs_max : obs_max + group.action_dim] = True
-        is_self = (rows == th.tensor(group.indices, device=device)[:, None, None]).unsqueeze(-1)
-        slots = th.where(is_self & columns, mine.unsqueeze(2), slots)
+        own = th.as_tensor(group.indices, device=device)[:, None]
+        own_cols = slice(obs_max, obs_max + group.action_dim)
+        if bool((rows[:, :, 0] == own).all()):
+            # Neighbour search puts the agent itself in slot 0: write its action there (autograd
+            # records the copy, so gradients reach own_actions).
+            slots[:, :, 0, own_cols] = own_actions.to(slots.dtype)
+        else:
+            # The own action goes in wherever the slot's agent is the agent itself; only the first
+            # action_dim action columns change (the rest are the zero padding of a narrower group).
+            mine = th.nn.functional.pad(own_actions.to(slots.dtype), (obs_max, action_max - group.action_dim))
+            columns = th.zeros(slots.shape[-1], dtype=th.bool, device=device)
+            columns[own_cols] = True
+            is_self = (rows == own[:, :, None]).unsqueeze(-1)
+            slots = th.where(is_self & columns, mine.unsqueeze(2), slots)
     group_index = th.tensor(groups.group_index, device=device)
     parts = []
     start = 0

@@ -561,3 +561,4 @@ class MADDPGKPolicy(BasePolicy):
                     )
                 result[agent] = action
         return result
+MlpPolicy = MADDPGKPolicy

@@ -1,0 +1,3 @@
+from sb3_maddpgk.iddpg.iddpg import IDDPG
+
+__all__ = ["IDDPG"]

@@ -1,0 +1,3 @@
+from sb3_maddpgk.maddpg.maddpg import MADDPG
+
+__all__ = ["MADDPG"]

@@ -1,0 +1,601 @@
+"""MADDPG-K: MADDPG whose critics see only each agent's k nearest agents."""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from collections.abc import Mapping
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
+from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
+
+from sb3_maddpgk import __version__
+from sb3_maddpgk.common.agent_groups import AgentGroups
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer
+from sb3_maddpgk.common.critic_inputs import critic_input_dim, critic_layout, gather_critic_input
+from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
+from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
+from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv
+from sb3_maddpgk.maddpgk.policies import MADDPGKPolicy
+
+SelfMADDPGK = TypeVar("SelfMADDPGK", bound="MADDPGK")
+
+
+def _check_positive_int(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def _check_fraction(name: str, value: Any, low_open: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 <= value <= 1):
+        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
+    if low_open and value == 0:
+        raise ValueError(f"{name} must be in (0, 1], got {value!r}")
+
+
+def as_multi_agent_vec_env(env: Any) -> MultiAgentVecEnv:
+    """The multi-agent vec env for ``env``: itself, or a PettingZoo ``ParallelEnv`` wrapped in-process.
+
+    :raises TypeError: for anything else (a Gymnasium env, an env id string, an SB3 ``VecEnv``)
+    """
+    if isinstance(env, MultiAgentVecEnv):
+        return env
+    if isinstance(env, str):
+        raise TypeError(f"env={env!r}: pass an environment, not its name; for MPE use wrappers.make_mpe_env({env!r})")
+    if hasattr(env, "possible_agents") and callable(getattr(env, "observation_space", None)):
+        if not callable(getattr(env, "step", None)) or hasattr(env, "agent_selection"):
+            raise TypeError(f"{type(env).__name__} looks like a PettingZoo AEC env: pass its parallel_env() instead")
+        return PettingZooVecEnv([lambda: env])
+    raise TypeError(f"env must be a sb3_maddpgk MultiAgentVecEnv or a PettingZoo ParallelEnv, got {type(env).__name__}")
+
+
+class MADDPGK(BaseAlgorithm):
+    """MADDPG-K: each agent's centralised critic sees only the agent and its ``k`` nearest agents.
+
+    Paper: "Scalable Neighborhood-Based Multi-Agent Actor-Critic" (Jensen & Goppelsroeder), built on
+    MADDPG (Lowe et al., 2017, https://arxiv.org/abs/1706.02275). Each agent i has its own actor
+    mu_i(o_i) and critic Q_i. The critic input of agent i is ``[o_i, a_i, o_j1, a_j1, ...]`` for the
+    agent itself and then its neighbours by increasing distance (ties by lower index). The neighbour
+    index sets of the current and of the next state are computed once per environment step and stored
+    in the replay buffer; training gathers rows by index and never measures a distance.
+
+    Conventions for ``k``:
+
+    - ``k: int``: neighbours **excluding** the agent itself (the paper's convention; the paper's code
+      counted the agent, so its K=3 is ``k=2``); ``k >= n - 1`` means every agent, sorted by distance.
+    - ``k: dict[group, int]``: the ``k_g`` nearest agents of each group g, as blocks: the agent's own
+      group first (the agent at its head), then the other groups in the environment's order.
+    - ``k=None``: MADDPG, every agent in a fixed order (see :class:`MADDPG`).
+    - ``k=0``: independent DDPG, the critic sees the agent alone (see :class:`IDDPG`).
+
+    A timestep is one step of one environment copy (every agent acting once), as in SB3.
+
+    :param policy: the policy model to use (``"MlpPolicy"`` or :class:`MADDPGKPolicy`)
+    :param env: a multi-agent vec env (``wrappers.make_mpe_env``) or a PettingZoo ``ParallelEnv``
+        (wrapped in-process); positions are needed unless ``k`` is ``None`` or ``0``
+    :param learning_rate: learning rate of every Adam, constant or a schedule of the remaining progress
+    :param buffer_size: replay buffer size, in transitions
+    :param learning_starts: timesteps of uniformly random actions before learning (the paper's
+        "maximum entropy" warm-up; its code used 1024 episodes = 25,600 steps)
+    :param batch_size: minibatch size of each gradient step
+    :param tau: soft update coefficient of the target networks
+    :param gamma: discount factor
+    :param train_freq: update every ``train_freq`` steps of the vec env (an update every 100 env steps
+        in the paper)
+    :param gradient_steps: gradient steps per update (each one updates every agent once)
+    :param action_noise: exploration noise added to the actions of ``tanh`` groups, in ``[-1, 1]`` units,
+        shape ``(n_agents, action_max)``; ``None`` gives ``NormalActionNoise(0, 0.1)`` where ``tanh``
+        groups exist. Discrete and ``softmax`` groups explore through their Gumbel sampling.
+    :param replay_buffer_class: replay buffer class (default :class:`NeighborReplayBuffer`)
+    :param replay_buffer_kwargs: keyword arguments of the replay buffer
+    :param tensorboard_log: log folder for TensorBoard (``None``: no logging)
+    :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``activation_fn``,
+        ``share_parameters``, ``agent_id``, ``action_mode``, ``gumbel_hard``, ``gumbel_temperature``, ...)
+    :param verbose: 0 none, 1 training information, 2 debug
+    :param seed: seed of the random generators (python, numpy, torch, env)
+    :param device: device of the networks (``"auto"``, ``"cpu"``, ``"cuda"``)
+    :param k: neighbours in each critic's input (see above)
+    :param neighbor_search: neighbour search strategy: ``"auto"``, ``"brute"``, ``"kdtree"`` or ``"grid"``
+    :param metric: ``"euclidean"`` on positions, a distance callable, or a
+        :class:`~sb3_maddpgk.common.neighbors.Embedding`
+    :param max_grad_norm: each agent's gradient norm is clipped to this (``None``: no clipping)
+    :param actor_regularization: weight of the mean squared actor output (logits), as in MADDPG's code
+    :param stats_window_size: window of the rollout logging averages, in episodes
+    :param _init_setup_model: whether or not to build the networks at the creation of the instance
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MADDPGKPolicy}
+    policy: MADDPGKPolicy
+    replay_buffer: NeighborReplayBuffer
+    env: MultiAgentVecEnv
+
+    def __init__(
+        self,
+        policy: str | type[MADDPGKPolicy],
+        env: Any,
+        learning_rate: float | Schedule = 1e-2,
+        buffer_size: int = 100_000,
+        learning_starts: int = 1024,
+        batch_size: int = 1024,
+        tau: float = 0.01,
+        gamma: float = 0.95,
+        train_freq: int = 100,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[NeighborReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        k: int | Mapping[str, int] | None = 2,
+        neighbor_search: str = "auto",
+        metric: Any = "euclidean",
+        max_grad_norm: float | None = 0.5,
+        actor_regularization: float = 1e-3,
+        stats_window_size: int = 100,
+        _init_setup_model: bool = True,
+    ):
+        if env is not None:
+            env = as_multi_agent_vec_env(env)
+        for name, value in (
+            ("buffer_size", buffer_size),
+            ("batch_size", batch_size),
+            ("train_freq", train_freq),
+            ("gradient_steps", gradient_steps),
+        ):
+            _check_positive_int(name, value)
+        if (
+            isinstance(learning_starts, bool)
+            or not isinstance(learning_starts, (int, np.integer))
+            or learning_starts < 0
+        ):
+            raise ValueError(f"learning_starts must be a non-negative integer, got {learning_starts!r}")
+        _check_fraction("tau", tau, low_open=True)
+        _check_fraction("gamma", gamma)
+        if max_grad_norm is not None and (not isinstance(max_grad_norm, (int, float)) or max_grad_norm <= 0):
+            raise ValueError(f"max_grad_norm must be a positive number or None, got {max_grad_norm!r}")
+        if not isinstance(actor_regularization, (int, float)) or actor_regularization < 0:
+            raise ValueError(f"actor_regularization must be a non-negative number, got {actor_regularization!r}")
+        if action_noise is not None and not isinstance(action_noise, ActionNoise):
+            raise TypeError(f"action_noise must be an SB3 ActionNoise or None, got {type(action_noise).__name__}")
+        if replay_buffer_class is not None and not (
+            isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, NeighborReplayBuffer)
+        ):
+            raise TypeError(
+                f"replay_buffer_class must be NeighborReplayBuffer or a subclass, got {replay_buffer_class!r}"
+            )
+
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=True,
+            monitor_wrapper=False,
+            seed=seed,
+            supported_action_spaces=(spaces.MultiDiscrete, spaces.Box),
+        )
+        self.buffer_size = int(buffer_size)
+        self.learning_starts = int(learning_starts)
+        self.batch_size = int(batch_size)
+        self.tau = float(tau)
+        self.gamma = float(gamma)
+        self.train_freq = int(train_freq)
+        self.gradient_steps = int(gradient_steps)
+        self.action_noise = action_noise
+        self.replay_buffer_class = replay_buffer_class or NeighborReplayBuffer
+        self.replay_buffer_kwargs = replay_buffer_kwargs or {}
+        self.k = k
+        self.neighbor_search = neighbor_search
+        self.metric = metric
+        self.max_grad_norm = max_grad_norm
+        self.actor_regularization = float(actor_regularization)
+        self.sb3_maddpgk_version = __version__
+        self.agent_groups: AgentGroups | None = env.agent_groups if env is not None else None
+        self.replay_buffer: NeighborReplayBuffer | None = None  # type: ignore[assignment]
+        self._last_neighbors: np.ndarray | None = None
+        if self.agent_groups is not None:
+            self._check_k()
+        if _init_setup_model:
+            self._setup_model()
+
+    # set-up ------------------------------------------------------------------------------------------
+
+    def _check_k(self) -> None:
+        """Validate ``k`` against the groups and make sure positions exist where the metric needs them."""
+        self.k = validate_k(self.k, self.agent_groups)
+        if self.env is not None and self._needs_positions() and not self._env_has_positions(self.env):
+            raise ValueError(
+                f"k={self.k!r} needs agent positions, but the env reports none. Wrap the PettingZoo env with "
+                "wrappers.AgentPositions (or make it with wrappers.make_mpe_env), or use k=None (MADDPG) or k=0."
+            )
+
+    def _needs_positions(self) -> bool:
+        if self.k is None:
+            return False
+        counts = self.k.values() if isinstance(self.k, dict) else [self.k]
+        return any(c > 0 for c in counts)
+
+    @staticmethod
+    def _env_has_positions(env: MultiAgentVecEnv) -> bool:
+        if not env.has_positions:
+            env.reset()
+        return env.has_positions
+
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        groups = self.agent_groups
+        if groups is None:
+            raise ValueError("MADDPGK needs an env to set up its model (or load it with MADDPGK.load(path, env))")
+        self.k = validate_k(self.k, groups)
+        self.search = NeighborSearch(self.k, groups, strategy=self.neighbor_search, metric=self.metric)
+        self.critic_layouts = critic_layout(groups, self.k)
+        self.group_neighbor_widths = {g.name: sum(b.count for b in self.critic_layouts[g.name]) for g in groups}
+        dynamic = self._needs_positions()
+        # k=None gathers in fixed order and k=0 sees only the agent: neither needs stored index sets.
+        if self.k is None:
+            self._static_neighbors: th.Tensor | None = None
+        else:
+            self._static_neighbors = th.arange(groups.n_agents, device=self.device)[None, :, None]
+        self._dynamic_neighbors = dynamic
+        self.replay_buffer = self.replay_buffer_class(
+            self.buffer_size,
+            groups,
+            device=self.device,
+            n_envs=self.n_envs,
+            neighbor_width=self.search.width if dynamic else None,
+            **self.replay_buffer_kwargs,
+        )
+        policy_kwargs = dict(self.policy_kwargs)
+        policy_kwargs.setdefault("agent_groups", groups)
+        policy_kwargs.setdefault(
+            "critic_input_dims",
+            {name: critic_input_dim(groups, layout) for name, layout in self.critic_layouts.items()},
+        )
+        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
+        self.policy = self.policy.to(self.device)
+        self._tanh_mask = np.zeros((groups.n_agents, groups.action_max), dtype=np.float32)
+        for group in groups:
+            if self.policy.action_modes[group.name] == "tanh":
+                self._tanh_mask[group.indices, : group.action_dim] = 1.0
+        if self.action_noise is None and self._tanh_mask.any():
+            self.action_noise = NormalActionNoise(np.zeros(self._tanh_mask.shape), 0.1 * np.ones(self._tanh_mask.shape))
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "replay_buffer", "search", "_static_neighbors", "_last_neighbors"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", *(f"policy.{name}" for name in self.policy.optimizer_attributes())], []
+
+    # collection --------------------------------------------------------------------------------------
+
+    def _neighbors(self, positions: np.ndarray) -> np.ndarray | None:
+        return self.search(positions) if self._dynamic_neighbors else None
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        reset = reset_num_timesteps or self._last_obs is None
+        total_timesteps, callback = super()._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        if reset or self._last_neighbors is None:
+            self._last_neighbors = self._neighbors(self.env.positions()) if self._dynamic_neighbors else None
+        return total_timesteps, callback
+
+    def _sample_actions(self) -> tuple[np.ndarray, np.ndarray]:
+        """Env actions and the same actions as critics consume them (the buffer stores the latter)."""
+        if self.num_timesteps < self.learning_starts:
+            env_actions = np.stack([self.action_space.sample() for _ in range(self.n_envs)])
+            with th.no_grad():
+                critic_actions = self.policy.to_critic_form(th.as_tensor(env_actions, device=self.device))
+            return env_actions, critic_actions.cpu().numpy()
+        with th.no_grad():
+            obs = th.as_tensor(self._last_obs, device=self.device)
+            critic_actions = self.policy.critic_actions(obs, target=False, explore=True)
+            if self.action_noise is not None and self._tanh_mask.any():
+                noise = np.stack([self.action_noise() for _ in range(self.n_envs)]) * self._tanh_mask
+                critic_actions = (critic_actions + th.as_tensor(noise, dtype=th.float32, device=self.device)).clamp(
+                    -1.0, 1.0
+                )
+            env_actions = self.policy.to_env_form(critic_actions)
+        return env_actions.cpu().numpy(), critic_actions.cpu().numpy()
+
+    def collect_rollouts(self, callback: BaseCallback, n_steps: int, log_interval: int | None) -> bool:
+        """Step every env copy ``n_steps`` times and store the transitions with their neighbour sets.
+
+        :return: whether training should go on (a callback may stop it)
+        """
+        self.policy.set_training_mode(False)
+        callback.on_rollout_start()
+        n_agents = self.agent_groups.n_agents
+        for _ in range(n_steps):
+            env_actions, critic_actions = self._sample_actions()
+            new_obs, rewards, dones, infos = self.env.step(env_actions)
+            self.num_timesteps += self.n_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+
+            next_obs = new_obs
+            terminated = np.zeros((self.n_envs, n_agents), dtype=bool)
+            truncated = np.zeros((self.n_envs, n_agents), dtype=bool)
+            positions = self.env.positions() if self._dynamic_neighbors else None
+            next_positions = positions
+            done_envs = np.flatnonzero(dones)
+            if len(done_envs):
+                # The next state of a finished episode is its true last state, not the reset one.
+                next_obs = new_obs.copy()
+                if positions is not None:
+                    next_positions = positions.copy()
+                for e in done_envs:
+                    next_obs[e] = infos[e]["final_observation"]
+                    if positions is not None:
+                        next_positions[e] = infos[e]["final_positions"]
+                    terminated[e] = infos[e]["terminated"]
+                    truncated[e] = infos[e]["truncated"]
+            next_neighbors = self._neighbors(next_positions) if self._dynamic_neighbors else None
+            self.replay_buffer.add(
+                self._last_obs,
+                next_obs,
+                critic_actions,
+                rewards,
+                terminated,
+                truncated,
+                self._last_neighbors,
+                next_neighbors,
+            )
+            self._last_obs = new_obs
+            if self._dynamic_neighbors:
+                self._last_neighbors = next_neighbors if not len(done_envs) else self._neighbors(positions)
+            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+            for _ in done_envs:
+                self._episode_num += 1
+                if self.action_noise is not None:
+                    self.action_noise.reset()
+                if log_interval is not None and self._episode_num % log_interval == 0:
+                    self._dump_logs()
+        callback.on_rollout_end()
+        return True
+
+    # training ----------------------------------------------------------------------------------------
+
+    def _group_neighbors(self, neighbors: th.Tensor | None, group, batch: int) -> th.Tensor | None:
+        if self.k is None:
+            return None
+        width = self.group_neighbor_widths[group.name]
+        rows = self.policy.group_indices(group.name)
+        source = neighbors if neighbors is not None else self._static_neighbors.expand(batch, -1, -1)
+        return source.index_select(1, rows)[:, :, :width]
+
+    def _clipped_step(self, module: th.nn.Module, loss: th.Tensor) -> None:
+        module.optimizer.zero_grad()
+        loss.backward(inputs=list(module.parameters()))
+        if self.max_grad_norm is not None:
+            clip_grad_norm_per_member(module, self.max_grad_norm)
+        module.optimizer.step()
+
+    def train(self, gradient_steps: int, batch_size: int) -> None:
+        """Sample, compute targets through the next neighbour sets, update critics then actors, soft-update targets."""
+        policy = self.policy
+        policy.set_training_mode(True)
+        self._update_learning_rate(policy.optimizers)
+        actor_losses: dict[str, list[float]] = {name: [] for name in self.agent_groups.names}
+        critic_losses: dict[str, list[float]] = {name: [] for name in self.agent_groups.names}
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            data = self.replay_buffer.sample(batch_size)
+            with th.no_grad():
+                next_actions = policy.critic_actions(data.next_observations, target=True, explore=True)
+            for group in self.agent_groups:
+                name, layout, rows = group.name, self.critic_layouts[group.name], policy.group_indices(group.name)
+                neighbors = self._group_neighbors(data.neighbors, group, batch_size)
+                next_neighbors = self._group_neighbors(data.next_neighbors, group, batch_size)
+
+                with th.no_grad():
+                    next_input = gather_critic_input(
+                        data.next_observations, next_actions, next_neighbors, group, self.agent_groups, layout
+                    )
+                    next_q = policy.critic_targets[name](next_input)  # [m, B]
+                    rewards = data.rewards.index_select(1, rows).T
+                    dones = data.dones.index_select(1, rows).T
+                    target_q = rewards + self.gamma * (1.0 - dones) * next_q
+
+                # Each agent's loss is its own mean; summing keeps per-agent gradients (and their clipping) separate.
+                q = policy.critics[name](
+                    gather_critic_input(data.observations, data.actions, neighbors, group, self.agent_groups, layout)
+                )
+                critic_loss = F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum()
+                self._clipped_step(policy.critics[name], critic_loss)
+
+                # Only the agent's own action is replaced by its actor's; the neighbours' come from the buffer.
+                own_obs = policy.group_observations(data.observations, name)
+                raw = policy.actors[name](own_obs)
+                own_actions = policy.actors[name].action_head.critic_action(raw, explore=True)
+                q_pi = policy.critics[name](
+                    gather_critic_input(
+                        data.observations, data.actions, neighbors, group, self.agent_groups, layout, own_actions
+                    )
+                )
+                regularizer = policy.actors[name].action_head.regularizer(raw)
+                actor_loss = (-q_pi.mean(dim=1) + self.actor_regularization * regularizer).sum()
+                self._clipped_step(policy.actors[name], actor_loss)
+
+                critic_losses[name].append(critic_loss.item() / group.size)
+                actor_losses[name].append(actor_loss.item() / group.size)
+
+            polyak_update(policy.critics.parameters(), policy.critic_targets.parameters(), self.tau)
+            polyak_update(policy.actors.parameters(), policy.actor_targets.parameters(), self.tau)
+
+        self.logger.record("train/n_updates", self._n_updates)
+        sizes = {g.name: g.size for g in self.agent_groups}
+        n = self.agent_groups.n_agents
+        self.logger.record("train/actor_loss", sum(np.mean(v) * sizes[g] for g, v in actor_losses.items()) / n)
+        self.logger.record("train/critic_loss", sum(np.mean(v) * sizes[g] for g, v in critic_losses.items()) / n)
+        if len(self.agent_groups) > 1:
+            for name in self.agent_groups.names:
+                self.logger.record(f"train/actor_loss_{name}", np.mean(actor_losses[name]))
+                self.logger.record(f"train/critic_loss_{name}", np.mean(critic_losses[name]))
+
+    def learn(
+        self: SelfMADDPGK,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "MADDPGK",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfMADDPGK:
+        """Collect and train for ``total_timesteps`` timesteps.
+
+        :param total_timesteps: timesteps to train for (env steps of all copies together)
+        :param callback: SB3 callback(s) called at every step
+        :param log_interval: log every ``log_interval`` episodes
+        :param tb_log_name: name of the TensorBoard run
+        :param reset_num_timesteps: start counting from zero (``False`` continues a previous ``learn``)
+        :param progress_bar: show a progress bar (tqdm and rich)
+        """
+        _check_positive_int("total_timesteps", total_timesteps)
+        if self.env is None:
+            raise ValueError("No env to learn from: pass env to MADDPGK(...) or to MADDPGK.load(path, env=env)")
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
+        while self.num_timesteps < total_timesteps:
+            if not self.collect_rollouts(callback, self.train_freq, log_interval):
+                break
+            if self.num_timesteps >= self.learning_starts and self.replay_buffer.size() > 0:
+                self.train(self.gradient_steps, self.batch_size)
+        callback.on_training_end()
+        return self
+
+    # logging -----------------------------------------------------------------------------------------
+
+    def _dump_logs(self) -> None:
+        """Rollout and time statistics, under SB3's keys, plus per-group returns."""
+        time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
+        fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
+        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
+        if len(self.ep_info_buffer) > 0:
+            episodes = list(self.ep_info_buffer)
+            self.logger.record("rollout/ep_rew_mean", safe_mean([ep["r"] for ep in episodes]))
+            self.logger.record("rollout/ep_len_mean", safe_mean([ep["l"] for ep in episodes]))
+            for name in self.agent_groups.names:
+                values = [ep["group_returns"][name] for ep in episodes if "group_returns" in ep]
+                if values:
+                    self.logger.record(f"rollout/ep_rew_mean_{name}", safe_mean(values))
+        self.logger.record("time/fps", fps)
+        self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(step=self.num_timesteps)
+
+    # persistence -------------------------------------------------------------------------------------
+
+    def set_env(self, env: Any, force_reset: bool = True) -> None:
+        """Use another env with the same agents and spaces.
+
+        :raises ValueError: if its agents, groups or spaces differ from the model's
+        """
+        env = as_multi_agent_vec_env(env)
+        if self.agent_groups is not None and not self.agent_groups.same_layout(env.agent_groups):
+            theirs, ours = env.agent_groups, self.agent_groups
+            raise ValueError(
+                f"The env's agents {list(theirs.agents)} (groups {list(theirs.names)}) or their spaces "
+                f"differ from the model's {list(ours.agents)} (groups {list(ours.names)})"
+            )
+        check_for_correct_spaces(env, self.observation_space, self.action_space)
+        if env.num_envs != self.n_envs:
+            raise ValueError(
+                f"The env has {env.num_envs} copies, the model's buffer was made for {self.n_envs}: "
+                "make the model anew or load it with this env"
+            )
+        self.env = env
+        self._check_k()
+        if force_reset:
+            self._last_obs = None
+            self._last_neighbors = None
+
+    @classmethod
+    def load(
+        cls: type[SelfMADDPGK],
+        path,
+        env: Any = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs,
+    ) -> SelfMADDPGK:
+        """Load a model saved with :meth:`save` (SB3's zip format).
+
+        :param path: the zip file
+        :param env: env to continue training on (same agents and spaces), or ``None`` to only predict
+        :raises ValueError: if the file is not a model saved by sb3-maddpgk, or the env does not match
+        """
+        if env is not None:
+            env = as_multi_agent_vec_env(env)
+        try:
+            model = super().load(
+                path,
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        except (ValueError, KeyError, EOFError, RuntimeError) as error:
+            raise ValueError(f"Could not load an sb3-maddpgk model from {path!r}: {error}") from error
+        if env is not None and not model.agent_groups.same_layout(env.agent_groups):
+            raise ValueError(
+                f"The env's agents or spaces differ from those of the model saved in {path!r}: "
+                f"{list(env.agent_groups.agents)} vs {list(model.agent_groups.agents)}"
+            )
+        saved = getattr(model, "sb3_maddpgk_version", None)
+        if saved != __version__:
+            warnings.warn(f"{path!r} was saved by sb3-maddpgk {saved}, this is {__version__}", stacklevel=2)
+        return model
+
+    def save_replay_buffer(self, path) -> None:
+        """Save the replay buffer (pickle, as SB3 does)."""
+        if self.replay_buffer is None:
+            raise ValueError("There is no replay buffer to save")
+        save_to_pkl(path, self.replay_buffer, self.verbose)
+
+    def load_replay_buffer(self, path, truncate_last_traj: bool = False) -> None:
+        """Load a replay buffer saved with :meth:`save_replay_buffer`.
+
+        :raises ValueError: if it is not a :class:`NeighborReplayBuffer` of the model's agents
+        """
+        buffer = load_from_pkl(path, self.verbose)
+        if not isinstance(buffer, NeighborReplayBuffer):
+            raise ValueError(f"{path!r} holds a {type(buffer).__name__}, not a NeighborReplayBuffer")
+        if not buffer.agent_groups.same_layout(self.agent_groups):
+            raise ValueError(f"The replay buffer in {path!r} was made for other agents or spaces")
+        buffer.device = self.device
+        self.replay_buffer = buffer
