@@ -1,0 +1,260 @@
+import pytest
+import torch as th
+
+from zoo.config import (
+    ALGO_KEYS,
+    ALGOS,
+    ZOO_KEYS,
+    check_hyperparams_file,
+    format_kv,
+    load_hyperparams,
+    merge_hyperparams,
+    parse_kv,
+    split_hyperparams,
+)
+from zoo.utils import load_run_config, load_yaml, save_run_config
+
+TOY = """
+default:
+  n_timesteps: 1000
+  learning_rate: 0.1
+  policy_kwargs: {net_arch: [64, 64], activation_fn: ReLU}
+simple_spread_v3:
+  learning_rate: 0.2
+  env_kwargs: {N: 3}
+  policy_kwargs: {activation_fn: Tanh}
+simple_spread_v3_N5:
+  learning_rate: 0.3
+  env_kwargs: {N: 5}
+simple_spread_v3_N5_max_cycles50:
+  learning_rate: 0.5
+  env_kwargs: {N: 5, max_cycles: 50}
+"""
+
+
+@pytest.fixture
+def toy_file(tmp_path):
+    path = tmp_path / "toy.yml"
+    path.write_text(TOY)
+    return path
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_every_shipped_entry_loads_and_validates(algo):
+    checked = check_hyperparams_file(algo)
+    assert {"default", "simple_spread_v3", "simple_adversary_v3", "simple_tag_v3"} <= set(checked)
+    for name, hyperparams in checked.items():
+        assert set(hyperparams) <= set(ZOO_KEYS) | set(ALGO_KEYS[algo]), name
+        assert hyperparams["policy_kwargs"]["activation_fn"] is th.nn.ReLU
+    assert checked["simple_spread_v3_N5"]["env_kwargs"]["N"] == 5
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_shipped_defaults_are_the_papers(algo):
+    hyperparams = load_hyperparams(algo, "simple_spread_v3")
+    expected = {
+        "learning_rate": 0.01,
+        "tau": 0.01,
+        "gamma": 0.95,
+        "buffer_size": 100_000,
+        "train_freq": 100,
+        "batch_size": 1024,
+        "learning_starts": 25_600,
+        "max_grad_norm": 0.5,
+        "actor_regularization": 1e-3,
+    }
+    assert {key: hyperparams[key] for key in expected} == expected
+    assert hyperparams["policy_kwargs"]["net_arch"] == [64, 64]
+    assert ("k" in hyperparams) == (algo == "maddpgk")
+
+
+def test_simple_tag_takes_k_per_group():
+    hyperparams = load_hyperparams("maddpgk", "simple_tag_v3")
+    assert hyperparams["k"] == {"adversary": 2, "agent": 1}
+    assert hyperparams["env_kwargs"]["num_adversaries"] == 3
+
+
+def test_environment_without_entry_uses_default():
+    assert load_hyperparams("maddpgk", "simple_push_v3")["learning_rate"] == 0.01
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "iddpg"])
+def test_k_is_unknown_where_it_is_fixed(algo):
+    with pytest.raises(ValueError, match=r"Unknown hyperparameter 'k' for " + algo):
+        load_hyperparams(algo, "simple_spread_v3", overrides=["k:2"])
+
+
+def test_unknown_key_is_named_with_the_valid_ones():
+    with pytest.raises(ValueError, match=r"'learnin_rate'.*valid keys are \[.*'learning_rate'"):
+        load_hyperparams("maddpgk", "simple_spread_v3", overrides=["learnin_rate:0.1"])
+    with pytest.raises(ValueError, match=r"policy_kwargs.'net_arc'.*'net_arch'"):
+        load_hyperparams("maddpgk", "simple_spread_v3", overrides=["policy_kwargs:{net_arc: [8]}"])
+
+
+def test_unknown_key_in_a_file_names_the_entry(tmp_path):
+    path = tmp_path / "bad.yml"
+    path.write_text("default: {n_timesteps: 10}\nsimple_spread_v3: {lr: 0.1}\n")
+    with pytest.raises(ValueError, match=r"'lr'.*bad.yml\[simple_spread_v3\]"):
+        load_hyperparams("maddpgk", "simple_spread_v3", path=path)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("learning_rate:abc", r"learning_rate: expected a number > 0, got 'abc'"),
+        ("learning_rate:0", r"learning_rate: expected a number > 0, got 0"),
+        ("n_envs:0", r"n_envs: expected an integer >= 1, got 0"),
+        ("batch_size:true", r"batch_size: expected an integer >= 1, got True"),
+        ("tau:1.5", r"tau: expected a number in \[0, 1\], got 1.5"),
+        ("policy_kwargs:{activation_fn: Foo}", r"policy_kwargs.activation_fn: expected one of \['ReLU'.*got 'Foo'"),
+        ("policy_kwargs:{net_arch: [64, -1]}", r"policy_kwargs.net_arch: expected a list of positive"),
+        ("policy_kwargs:{action_mode: linear}", r"policy_kwargs.action_mode: expected one of \['gumbel'"),
+        ("train_freq:[1, month]", r"train_freq: expected an integer >= 1 or \[n, step \| episode\]"),
+        ("k:-1", r"k: expected an integer >= 0"),
+        ("k:{adversary: 2.5}", r"k\['adversary'\]: expected an integer >= 0, got 2.5"),
+        ("action_noise:{type: normal}", r"action_noise: normal noise needs sigma"),
+        ("action_noise:{type: pink, sigma: 0.1}", r"action_noise.type: expected one of"),
+        ("action_noise:{type: normal, sigma: 0.1, theta: 0.2}", r"normal noise takes no 'theta'"),
+        ("neighbor_search:octree", r"neighbor_search: expected one of \['auto', 'brute', 'kdtree', 'grid'\]"),
+        ("replay_buffer_class:NoSuch", r"replay_buffer_class: expected a dotted import path"),
+        ("env_kwargs:{N: 0}", r"N must be an integer >= 1, got 0"),
+        ("env_kwargs:{num_good: 2}", r"simple_spread_v3 takes no argument 'num_good'"),
+    ],
+)
+def test_bad_value_names_key_value_and_expectation(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v3", overrides=[override])
+
+
+def test_values_are_converted_for_the_algorithm():
+    hyperparams = load_hyperparams(
+        "maddpgk",
+        "simple_spread_v3",
+        overrides={
+            "n_timesteps": 2.5e5,
+            "train_freq": [1, "episode"],
+            "policy_kwargs": {"activation_fn": "tanh", "optimizer_class": "AdamW"},
+            "replay_buffer_class": "sb3_maddpgk.common.buffers.NeighborReplayBuffer",
+            "action_noise": {"type": "ornstein-uhlenbeck", "sigma": 0.2, "theta": 0.15},
+        },
+    )
+    assert hyperparams["n_timesteps"] == 250_000 and isinstance(hyperparams["n_timesteps"], int)
+    assert hyperparams["train_freq"] == (1, "episode")
+    assert hyperparams["policy_kwargs"]["activation_fn"] is th.nn.Tanh
+    assert hyperparams["policy_kwargs"]["optimizer_class"] is th.optim.AdamW
+    assert hyperparams["policy_kwargs"]["net_arch"] == [64, 64]
+    assert hyperparams["replay_buffer_class"].__name__ == "NeighborReplayBuffer"
+    assert hyperparams["action_noise"] == {"type": "ornstein-uhlenbeck", "sigma": 0.2, "theta": 0.15}
+    zoo, algo_kwargs = split_hyperparams(hyperparams)
+    assert set(zoo) == {"n_timesteps", "n_envs", "env_kwargs", "policy"}
+    assert "learning_rate" in algo_kwargs and not set(algo_kwargs) & set(zoo)
+
+
+def test_precedence_default_env_variant_overrides(toy_file):
+    def lr(**kwargs):
+        return load_hyperparams("maddpgk", "simple_spread_v3", path=toy_file, **kwargs)["learning_rate"]
+
+    assert lr() == 0.2
+    assert lr(env_kwargs={"N": 5}) == 0.3
+    assert lr(env_kwargs={"N": 5}, overrides=["learning_rate:0.4"]) == 0.4
+    assert load_hyperparams("maddpgk", "simple_adversary_v3", path=toy_file)["learning_rate"] == 0.1
+
+
+def test_mappings_merge_key_by_key(toy_file):
+    hyperparams = load_hyperparams(
+        "maddpgk", "simple_spread_v3", {"max_cycles": 40}, ["policy_kwargs:{net_arch: [32, 32]}"], toy_file
+    )
+    assert hyperparams["policy_kwargs"] == {"net_arch": [32, 32], "activation_fn": th.nn.Tanh}
+    assert hyperparams["env_kwargs"] == {"N": 3, "max_cycles": 40}
+
+
+def test_variant_is_chosen_by_env_kwargs_most_specific_first(toy_file):
+    _, used = merge_hyperparams("maddpgk", "simple_spread_v3", {"N": 5}, path=toy_file)
+    assert used == ["default", "simple_spread_v3", "simple_spread_v3_N5"]
+    _, used = merge_hyperparams("maddpgk", "simple_spread_v3", {"N": 5, "max_cycles": 50}, path=toy_file)
+    assert used[-1] == "simple_spread_v3_N5_max_cycles50"
+    _, used = merge_hyperparams("maddpgk", "simple_spread_v3", {"N": 7}, path=toy_file)
+    assert used == ["default", "simple_spread_v3"]
+    # the overrides' env_kwargs are the run's too
+    _, used = merge_hyperparams("maddpgk", "simple_spread_v3", overrides=["env_kwargs:{N: 5}"], path=toy_file)
+    assert used[-1] == "simple_spread_v3_N5"
+
+
+def test_equally_specific_variants_are_ambiguous(tmp_path):
+    path = tmp_path / "two.yml"
+    path.write_text(
+        "simple_spread_v3_N5: {env_kwargs: {N: 5}}\nsimple_spread_v3_max_cycles50: {env_kwargs: {max_cycles: 50}}\n"
+    )
+    with pytest.raises(ValueError, match="match the variants"):
+        load_hyperparams("maddpgk", "simple_spread_v3", {"N": 5, "max_cycles": 50}, path=path)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("simple_spread_v3_big: {env_kwargs: {N: 5}}", r"must be named 'simple_spread_v3_N5'"),
+        ("simple_spread_v3_N5: {learning_rate: 0.1}", r"needs a non-empty env_kwargs"),
+        ("simple_spraed_v3: {}", r"neither 'default', an environment id"),
+        ("default: [1, 2]", r"must be a mapping"),
+    ],
+)
+def test_entry_names_follow_the_rule(tmp_path, text, message):
+    path = tmp_path / "names.yml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v3", path=path)
+
+
+def test_unknown_algorithm_and_environment():
+    with pytest.raises(ValueError, match=r"Unknown algorithm 'td3'; expected one of \['maddpgk'"):
+        load_hyperparams("td3", "simple_spread_v3")
+    with pytest.raises(ValueError, match=r"Unknown environment 'simple_spraed_v3'"):
+        load_hyperparams("maddpgk", "simple_spraed_v3")
+    with pytest.raises(TypeError, match="env_kwargs must be a mapping"):
+        load_hyperparams("maddpgk", "simple_spread_v3", env_kwargs=["N:5"])
+
+
+def test_parse_kv_reads_values_as_yaml():
+    parsed = parse_kv(["learning_rate:1e-3", "N:5", "policy_kwargs:{net_arch: [32, 32]}", "k:", "flag:true", "s:abc"])
+    assert parsed == {
+        "learning_rate": 0.001,
+        "N": 5,
+        "policy_kwargs": {"net_arch": [32, 32]},
+        "k": None,
+        "flag": True,
+        "s": "abc",
+    }
+    with pytest.raises(ValueError, match=r"expected KEY:VALUE .*got 'learning_rate=0.1'"):
+        parse_kv(["learning_rate=0.1"])
+    with pytest.raises(ValueError, match=r"net_arch: cannot read"):
+        parse_kv(["net_arch:[1, 2"])
+    with pytest.raises(TypeError, match="list of 'KEY:VALUE' strings"):
+        parse_kv("N:5")
+
+
+@pytest.mark.parametrize("value", [5, 0.001, True, None, "1e-3", "abc", [32, 32], {"net_arch": [8], "agent_id": False}])
+def test_format_kv_round_trips_through_parse_kv(value):
+    assert parse_kv([format_kv("key", value)]) == {"key": value}
+
+
+def test_yaml_reads_scientific_notation_as_numbers():
+    assert load_yaml("a: 1e-3\nb: 2.5e5\nc: 1_000\nd: '1e-3'") == {"a": 0.001, "b": 250000.0, "c": 1000, "d": "1e-3"}
+
+
+def test_saved_run_config_loads_back_to_the_same_hyperparameters(tmp_path):
+    overrides = {
+        "train_freq": [1, "episode"],
+        "replay_buffer_class": "sb3_maddpgk.common.buffers.NeighborReplayBuffer",
+        "policy_kwargs": {"optimizer_class": "AdamW"},
+    }
+    hyperparams = load_hyperparams("maddpgk", "simple_tag_v3", overrides=overrides)
+    save_run_config(tmp_path, "maddpgk", "simple_tag_v3", 3, {"num_good": 1}, hyperparams)
+    config = load_run_config(tmp_path)
+    assert (config["algo"], config["env"], config["seed"], config["env_kwargs"]) == (
+        "maddpgk",
+        "simple_tag_v3",
+        3,
+        {"num_good": 1},
+    )
+    assert config["hyperparams"]["policy_kwargs"]["activation_fn"] == "ReLU"
+    assert load_hyperparams("maddpgk", "simple_tag_v3", overrides=config["hyperparams"]) == hyperparams

@@ -1,0 +1,142 @@
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3.common.monitor import LoadMonitorResultsError
+
+from zoo import plot
+from zoo.utils import load_monitor
+
+# 2 algorithms x 3 seeds on simple_spread_v3 N=3: 40 episodes of 25 steps (1000 steps), episode i
+# returning -100 + slope * i + (seed - 1), slope 2 for maddpgk and 0.5 for maddpg. maddpgk's runs have a
+# config.yml (k=2); maddpg's are known by their names only.
+FIXTURES = Path(__file__).parent / "fixtures" / "monitor_logs"
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return plot.find_runs(FIXTURES, ["maddpgk", "maddpg"])
+
+
+@pytest.fixture(scope="module")
+def curves(runs):
+    # Ten bins of 100 steps: bin b holds episodes 4b .. 4b+3.
+    return {curve.algo: curve for curve in plot.learning_curves(runs, bins=10, n_resamples=500)}
+
+
+def write_monitor(path, rows, t_start=0.0):
+    lines = ["#" + json.dumps({"t_start": t_start, "env_id": "simple_spread_v3"}), "r,l,t"]
+    path.write_text("\n".join([*lines, *(",".join(map(str, row)) for row in rows)]) + "\n")
+
+
+def test_load_monitor_reads_the_sb3_format():
+    data = load_monitor(FIXTURES / "maddpgk" / "simple_spread_v3_N3_s0" / "monitor.csv")
+    assert set(data) == {"r", "l", "t"}
+    assert data["r"][:3].tolist() == [-101.0, -99.0, -97.0]
+    assert data["l"].sum() == 1000 and data["t"][0] == pytest.approx(0.1)
+
+
+def test_load_monitor_orders_the_files_of_a_folder_by_time(tmp_path):
+    write_monitor(tmp_path / "0.monitor.csv", [(1, 25, 1.0), (3, 25, 3.0)], t_start=100.0)
+    write_monitor(tmp_path / "1.monitor.csv", [(2, 25, 1.0)], t_start=101.0)
+    data = load_monitor(tmp_path)
+    assert data["r"].tolist() == [1, 2, 3]
+    assert data["t"].tolist() == [1.0, 2.0, 3.0]
+
+
+def test_load_monitor_drops_a_half_written_last_line(tmp_path):
+    path = tmp_path / "monitor.csv"
+    write_monitor(path, [(1, 25, 1.0)])
+    with open(path, "a") as f:
+        f.write("2,2")
+    assert load_monitor(path)["r"].tolist() == [1.0]
+
+
+def test_load_monitor_rejects_what_is_not_a_monitor_file(tmp_path):
+    with pytest.raises(LoadMonitorResultsError, match="No monitor file"):
+        load_monitor(tmp_path)
+    (tmp_path / "monitor.csv").write_text("r,l,t\n1,2,3\n")
+    with pytest.raises(LoadMonitorResultsError, match="first line must be"):
+        load_monitor(tmp_path)
+    (tmp_path / "monitor.csv").write_text('#{"t_start": 0}\nr,t\n1,3\n')
+    with pytest.raises(LoadMonitorResultsError, match=r"lacks the columns \['l'\]"):
+        load_monitor(tmp_path)
+
+
+def test_runs_are_known_by_config_or_name(runs):
+    assert [(run.label, run.env_id, run.group, run.seed) for run in runs] == [
+        ("maddpgk (k=2)", "simple_spread_v3", "N3", 0),
+        ("maddpgk (k=2)", "simple_spread_v3", "N3", 1),
+        ("maddpgk (k=2)", "simple_spread_v3", "N3", 2),
+        ("maddpg", "simple_spread_v3", "N3", 0),
+        ("maddpg", "simple_spread_v3", "N3", 1),
+        ("maddpg", "simple_spread_v3", "N3", 2),
+    ]
+    assert runs[0].x[-1] == 1000
+    assert plot.find_runs(FIXTURES, ["maddpg"], envs=["simple_tag_v3"]) == []
+
+
+def test_curve_is_the_seed_mean_on_the_grid_inside_its_interval(curves):
+    curve = curves["maddpgk"]
+    assert curve.n_seeds == 3 and curve.seeds == [0, 1, 2]
+    assert curve.steps.tolist() == [100.0 * (b + 1) for b in range(10)]
+    # bin b: the mean of episodes 4b .. 4b+3 over seeds, -100 + 2 (4b + 1.5)
+    np.testing.assert_allclose(curve.mean, [-97.0 + 8 * b for b in range(10)])
+    np.testing.assert_allclose(curve.per_seed[0], curve.mean - 1)
+    assert np.all(curve.low <= curve.mean) and np.all(curve.mean <= curve.high)
+    assert np.all(curve.high - curve.low > 0) and np.all(curve.low >= curve.mean - 1)
+    assert np.all(curve.high <= curve.mean + 1)
+
+
+def test_final_table_by_hand(curves):
+    rows = {row["algo"]: row for row in plot.final_table(list(curves.values()), threshold=-60, n_resamples=500)}
+    # the last 10%: episodes 36 .. 39, mean -100 + slope * 37.5 (+ seed - 1)
+    assert rows["maddpgk"]["final_mean"] == pytest.approx(-25.0)
+    assert -26.0 <= rows["maddpgk"]["final_low"] <= -25.0 <= rows["maddpgk"]["final_high"] <= -24.0
+    assert rows["maddpg"]["final_mean"] == pytest.approx(-81.25)
+    # -97 + 8b >= -60 first at b = 5, whose bin ends at step 600; maddpg tops out at -81.25
+    assert rows["maddpgk"]["steps_to_threshold"] == 600.0
+    assert rows["maddpg"]["steps_to_threshold"] is None
+    table = plot.markdown_table(list(rows.values()))
+    assert "| simple_spread_v3 | N3 | maddpgk (k=2) | 3 | -25.00 [" in table
+    assert "steps to -60" in table and "not reached" in table
+
+
+def test_empty_bins_keep_the_last_mean_and_the_grid_ends_at_the_shortest_seed():
+    long = plot.RunCurve("maddpgk", "simple_spread_v3", "", 0, [10, 50, 100], [1.0, 2.0, 3.0])
+    short = plot.RunCurve("maddpgk", "simple_spread_v3", "", 1, [10, 80], [5.0, 7.0])
+    (curve,) = plot.learning_curves([long, short], bins=8)
+    assert curve.steps.tolist() == [10.0 * (b + 1) for b in range(8)]
+    assert curve.per_seed[0].tolist() == [1, 1, 1, 1, 2, 2, 2, 2]
+    assert curve.per_seed[1].tolist() == [5, 5, 5, 5, 5, 5, 5, 7]
+
+
+def test_one_seed_has_a_band_of_no_width():
+    run = plot.RunCurve("maddpg", "simple_spread_v3", "", 0, [25, 50], [-3.0, -1.0])
+    (curve,) = plot.learning_curves([run], bins=2)
+    assert curve.low.tolist() == curve.mean.tolist() == curve.high.tolist() == [-3.0, -1.0]
+
+
+def test_cli_writes_png_and_csvs(tmp_path, capsys):
+    out, csv_path = tmp_path / "results" / "spread.png", tmp_path / "results" / "spread.csv"
+    argv = ["-f", str(FIXTURES), "--algos", "maddpgk", "maddpg", "--envs", "simple_spread_v3", "--bins", "10"]
+    argv += ["--out", str(out), "--csv", str(csv_path), "--threshold", "-60", "--n-resamples", "200"]
+    assert plot.main(argv) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with open(csv_path) as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == list(plot.CURVE_COLUMNS)
+    assert len(rows) == 2 * 10
+    first = next(row for row in rows if row["algo"] == "maddpgk")
+    assert (first["group"], float(first["step"]), float(first["mean"]), first["n_seeds"]) == ("N3", 100.0, -97.0, "3")
+    with open(tmp_path / "results" / "spread_final.csv") as f:
+        table = {row["algo"]: row for row in csv.DictReader(f)}
+    assert float(table["maddpgk"]["steps_to_threshold"]) == 600 and table["maddpg"]["steps_to_threshold"] == ""
+    assert "not reached" in capsys.readouterr().out
+
+
+def test_x_must_be_known():
+    with pytest.raises(ValueError, match=r"x must be one of \['steps', 'episodes', 'time'\]"):
+        plot.load_run(FIXTURES / "maddpg" / "simple_spread_v3_N3_s0", "maddpg", x="updates")

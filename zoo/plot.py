@@ -1,0 +1,476 @@
+"""Learning curves and final returns of zoo runs (``python -m zoo.plot``).
+
+Every run's ``monitor.csv`` gives the team return ``r`` of each episode and its length ``l``; the
+x axis is the cumulative number of environment steps (or episodes, or seconds). Each run's episodes
+are averaged in bins of a common grid, and each grid point gets the mean over seeds with a bootstrap
+confidence interval (scipy.stats.bootstrap, percentile method, fixed seed). One subplot per
+environment and environment arguments, one line per algorithm (and ``k``).
+
+Example::
+
+    python -m zoo.plot --log-folder logs --algos maddpgk maddpg --envs simple_spread_v3 \\
+        --out docs/results/spread.png --csv docs/results/spread.csv --threshold -60
+
+A run is ``<log folder>/<algo>/<run name>/`` with a ``monitor.csv``. Its environment, seed and group
+(the label of the environment arguments it was asked for, ``N5``) come from its ``config.yml``,
+else from a sweep's run name ``<env id>_<label>_s<seed>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import inspect
+import io
+import math
+import re
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from scipy import stats
+
+from wrappers.mpe import MPE_ENVS
+from zoo.utils import MONITOR_NAME, atomic_write_bytes, atomic_write_text, kwargs_label, load_monitor, load_run_config
+
+X_AXES = {"steps": "environment steps", "episodes": "episodes", "time": "seconds"}
+"""What the x axis may count, with its axis label."""
+
+
+@dataclass
+class RunCurve:
+    """The episodes of one run: ``x`` at the end of each episode and the team return ``returns``."""
+
+    algo: str
+    env_id: str
+    group: str
+    seed: int | None
+    x: np.ndarray
+    returns: np.ndarray
+    label: str = ""
+    path: Path | None = None
+
+    def __post_init__(self) -> None:
+        self.x = np.asarray(self.x, dtype=np.float64)
+        self.returns = np.asarray(self.returns, dtype=np.float64)
+        if self.x.shape != self.returns.shape or self.x.ndim != 1:
+            raise ValueError(
+                f"x and returns must be 1-d and of one length, got {self.x.shape} and {self.returns.shape}"
+            )
+        if np.any(np.diff(self.x) < 0):
+            raise ValueError(f"x of the run {self.path or self.label} must not decrease")
+        if not self.label:
+            self.label = self.algo
+
+
+@dataclass
+class Curve:
+    """One line of a plot: a group of runs (seeds) on a common grid.
+
+    ``per_seed[s, j]`` is the mean return of seed ``s`` over the episodes that ended in bin ``j``
+    (the last bin with episodes carried forward over empty ones); ``mean``, ``low``, ``high`` are
+    the mean over seeds and its confidence interval at ``steps[j]``, the bin's right edge.
+    ``finals[s]`` is the mean return of seed ``s`` over the last ``last`` fraction of the grid.
+    """
+
+    algo: str
+    label: str
+    env_id: str
+    group: str
+    steps: np.ndarray
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    per_seed: np.ndarray
+    finals: np.ndarray
+    seeds: list[int | None] = field(default_factory=list)
+
+    @property
+    def n_seeds(self) -> int:
+        return int(self.per_seed.shape[0])
+
+
+def _seed_and_group(name: str, env_id: str) -> tuple[int | None, str | None]:
+    match = re.fullmatch(rf"{re.escape(env_id)}(?:_(?P<group>.+?))?_s(?P<seed>\d+)", name)
+    if match is None:
+        return None, None
+    return int(match["seed"]), match["group"] or ""
+
+
+def _env_from_name(name: str) -> str | None:
+    matches = [env_id for env_id in MPE_ENVS if name == env_id or name.startswith(f"{env_id}_")]
+    return max(matches, key=len) if matches else None
+
+
+def _k_label(k: Any) -> str:
+    if isinstance(k, Mapping):
+        return ",".join(f"{group}:{value}" for group, value in k.items())
+    return str(k)
+
+
+def load_run(path: str | Path, algo: str, x: str = "steps") -> RunCurve:
+    """The episodes of the run in ``path`` (a folder with ``monitor.csv``).
+
+    :param x: ``"steps"`` (cumulative ``l``), ``"episodes"`` or ``"time"`` (``t``)
+    :raises ValueError: the run's environment cannot be told
+    """
+    if x not in X_AXES:
+        raise ValueError(f"x must be one of {list(X_AXES)}, got {x!r}")
+    path = Path(path)
+    data = load_monitor(path / MONITOR_NAME if (path / MONITOR_NAME).is_file() else path)
+    config = load_run_config(path)
+    env_id = config.get("env") or _env_from_name(path.name)
+    if env_id is None:
+        raise ValueError(
+            f"cannot tell the environment of the run {path}: it has no config.yml and its name starts with no MPE id"
+        )
+    seed, group = _seed_and_group(path.name, env_id)
+    if config.get("seed") is not None:
+        seed = int(config["seed"])
+    if "env_kwargs" in config:
+        group = kwargs_label(config["env_kwargs"] or {})
+    label = algo
+    k = (config.get("hyperparams") or {}).get("k", "absent")
+    if algo == "maddpgk" and k != "absent":
+        label = f"{algo} (k={_k_label(k)})"
+    returns = data["r"]
+    if x == "steps":
+        xs = np.cumsum(data["l"])
+    elif x == "episodes":
+        xs = np.arange(1, len(returns) + 1, dtype=np.float64)
+    else:
+        xs = data["t"]
+    return RunCurve(algo, env_id, group or "", seed, xs, returns, label, path)
+
+
+def find_runs(
+    log_folder: str | Path,
+    algos: Sequence[str],
+    envs: Sequence[str] | None = None,
+    run_glob: str = "*",
+    x: str = "steps",
+) -> list[RunCurve]:
+    """Every run under ``<log_folder>/<algo>/<run_glob>`` that has a monitor file, of the given envs."""
+    runs = []
+    for algo in algos:
+        for path in sorted((Path(log_folder) / algo).glob(run_glob)):
+            if path.is_dir() and any(path.glob(f"*{MONITOR_NAME}")):
+                run = load_run(path, algo, x)
+                if envs is None or run.env_id in envs:
+                    runs.append(run)
+    return runs
+
+
+def _bootstrap(data: np.ndarray, confidence: float, n_resamples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile bootstrap interval of the mean over axis 0, column by column."""
+    if data.shape[0] < 2:
+        return data.mean(axis=0), data.mean(axis=0)
+    rng = np.random.default_rng(seed)
+    # scipy renamed random_state to rng in 1.15.
+    key = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
+    result = stats.bootstrap(
+        (data,),
+        np.mean,
+        axis=0,
+        vectorized=True,
+        confidence_level=confidence,
+        n_resamples=n_resamples,
+        method="percentile",
+        **{key: rng},
+    )
+    return result.confidence_interval.low, result.confidence_interval.high
+
+
+def _binned(run: RunCurve, edges: np.ndarray) -> np.ndarray:
+    inside = run.x <= edges[-1]
+    index = np.clip(np.searchsorted(edges, run.x[inside], side="left") - 1, 0, len(edges) - 2)
+    sums = np.bincount(index, weights=run.returns[inside], minlength=len(edges) - 1)
+    counts = np.bincount(index, minlength=len(edges) - 1)
+    means = np.full(len(edges) - 1, np.nan)
+    np.divide(sums, counts, out=means, where=counts > 0)
+    # An empty bin keeps the last episodes' mean: the policy has not been scored since.
+    filled = np.where(counts > 0, np.arange(len(means)), -1)
+    np.maximum.accumulate(filled, out=filled)
+    return np.where(filled >= 0, means[np.maximum(filled, 0)], np.nan)
+
+
+def _window_mean(run: RunCurve, start: float, end: float) -> float:
+    inside = (run.x > start) & (run.x <= end)
+    return float(run.returns[inside].mean()) if inside.any() else math.nan
+
+
+def learning_curves(
+    runs: Sequence[RunCurve],
+    bins: int = 100,
+    last: float = 0.1,
+    confidence: float = 0.95,
+    n_resamples: int = 2000,
+    seed: int = 0,
+) -> list[Curve]:
+    """Group runs by (environment, group, label) and put each group's seeds on one grid.
+
+    The grid has ``bins`` bins from 0 to the shortest seed's last episode, so every point has
+    every seed.
+
+    :param last: fraction of the grid whose episodes make a seed's final return
+    :param confidence: of the bootstrap interval
+    :param n_resamples: of the bootstrap
+    :param seed: of the bootstrap's generator, so that a plot is reproducible
+    """
+    if isinstance(bins, bool) or not isinstance(bins, int) or bins < 1:
+        raise ValueError(f"bins must be an integer >= 1, got {bins!r}")
+    if not 0 < last <= 1:
+        raise ValueError(f"last must be a fraction in (0, 1], got {last!r}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    lines: dict[tuple[str, str, str], list[RunCurve]] = {}
+    for run in runs:
+        if len(run.x):
+            lines.setdefault((run.env_id, run.group, run.label), []).append(run)
+    curves = []
+    for (env_id, group, label), members in sorted(lines.items()):
+        members = sorted(members, key=lambda run: (run.seed is None, run.seed or 0))
+        end = min(run.x[-1] for run in members)
+        edges = np.linspace(0.0, end, bins + 1)
+        per_seed = np.stack([_binned(run, edges) for run in members])
+        mean = per_seed.mean(axis=0)
+        low, high = np.full_like(mean, np.nan), np.full_like(mean, np.nan)
+        complete = ~np.isnan(per_seed).any(axis=0)
+        if complete.any():
+            low[complete], high[complete] = _bootstrap(per_seed[:, complete], confidence, n_resamples, seed)
+        finals = np.array([_window_mean(run, end * (1 - last), end) for run in members])
+        curves.append(
+            Curve(
+                members[0].algo,
+                label,
+                env_id,
+                group,
+                edges[1:],
+                mean,
+                low,
+                high,
+                per_seed,
+                finals,
+                [run.seed for run in members],
+            )
+        )
+    return curves
+
+
+def steps_to_threshold(curve: Curve, threshold: float) -> float | None:
+    """The first grid step where the mean over seeds reaches ``threshold``, or None."""
+    reached = np.flatnonzero(curve.mean >= threshold)
+    return float(curve.steps[reached[0]]) if len(reached) else None
+
+
+def final_table(
+    curves: Sequence[Curve],
+    threshold: float | None = None,
+    confidence: float = 0.95,
+    n_resamples: int = 2000,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """One row per curve: final return (mean over seeds of each seed's final return, and its
+    bootstrap interval) and, with a ``threshold``, the steps to reach it (None: not reached)."""
+    rows = []
+    for curve in curves:
+        finals = curve.finals[~np.isnan(curve.finals)]
+        if len(finals):
+            low, high = _bootstrap(finals[:, None], confidence, n_resamples, seed)
+            final_mean, final_low, final_high = float(finals.mean()), float(low[0]), float(high[0])
+        else:
+            final_mean = final_low = final_high = math.nan
+        row = {
+            "env": curve.env_id,
+            "group": curve.group,
+            "algo": curve.algo,
+            "label": curve.label,
+            "n_seeds": curve.n_seeds,
+            "final_mean": final_mean,
+            "final_low": final_low,
+            "final_high": final_high,
+        }
+        if threshold is not None:
+            row["threshold"] = threshold
+            row["steps_to_threshold"] = steps_to_threshold(curve, threshold)
+        rows.append(row)
+    return rows
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]], confidence: float = 0.95, x: str = "steps") -> str:
+    """The rows of :func:`final_table` as a Markdown table."""
+    has_threshold = any("threshold" in row for row in rows)
+    header = ["env", "group", "algo", "seeds", f"final return ({confidence:.0%} CI)"]
+    if has_threshold:
+        header.append(f"{x} to {rows[0]['threshold']:g}")
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    for row in rows:
+        cells = [
+            row["env"],
+            row["group"] or "-",
+            row["label"],
+            str(row["n_seeds"]),
+            f"{row['final_mean']:.2f} [{row['final_low']:.2f}, {row['final_high']:.2f}]",
+        ]
+        if has_threshold:
+            reached = row.get("steps_to_threshold")
+            cells.append("not reached" if reached is None else f"{reached:g}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+CURVE_COLUMNS = ("algo", "label", "env", "group", "step", "mean", "low", "high", "n_seeds")
+
+
+def curve_rows(curves: Sequence[Curve]) -> list[dict[str, Any]]:
+    """The curves' points, one row each, with :data:`CURVE_COLUMNS`."""
+    return [
+        {
+            "algo": curve.algo,
+            "label": curve.label,
+            "env": curve.env_id,
+            "group": curve.group,
+            "step": float(step),
+            "mean": float(mean),
+            "low": float(low),
+            "high": float(high),
+            "n_seeds": curve.n_seeds,
+        }
+        for curve in curves
+        for step, mean, low, high in zip(curve.steps, curve.mean, curve.low, curve.high)
+    ]
+
+
+def write_csv(path: str | Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None) -> Path:
+    """Write rows as CSV atomically (None as an empty cell)."""
+    columns = list(columns or (rows[0].keys() if rows else []))
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows({key: "" if row.get(key) is None else row.get(key) for key in columns} for row in rows)
+    return atomic_write_text(path, text.getvalue())
+
+
+def plot_curves(
+    curves: Sequence[Curve],
+    out_png: str | Path,
+    threshold: float | None = None,
+    x: str = "steps",
+    title: str | None = None,
+    dpi: int = 120,
+) -> Path:
+    """Draw one subplot per (environment, group), one line and band per label; write a PNG atomically."""
+    if not curves:
+        raise ValueError("no curves to plot: no run with episodes matched")
+    panels = sorted({(curve.env_id, curve.group) for curve in curves})
+    labels = sorted({curve.label for curve in curves})
+    colors = {label: f"C{i % 10}" for i, label in enumerate(labels)}
+    ncols = min(3, len(panels))
+    nrows = math.ceil(len(panels) / ncols)
+    # A Figure without pyplot draws headless (Agg) and leaves matplotlib's global state alone.
+    figure = Figure(figsize=(5 * ncols, 3.6 * nrows), layout="constrained")
+    axes = figure.subplots(nrows, ncols, squeeze=False).ravel()
+    for ax, (env_id, group) in zip(axes, panels):
+        for curve in curves:
+            if (curve.env_id, curve.group) != (env_id, group):
+                continue
+            color = colors[curve.label]
+            ax.plot(curve.steps, curve.mean, color=color, label=f"{curve.label} ({curve.n_seeds} seeds)")
+            ax.fill_between(curve.steps, curve.low, curve.high, color=color, alpha=0.25, linewidth=0)
+        if threshold is not None:
+            ax.axhline(threshold, color="0.4", linestyle="--", linewidth=1)
+        ax.set_title(f"{env_id} {group}".strip())
+        ax.set_xlabel(X_AXES.get(x, x))
+        ax.set_ylabel("team episode return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    for ax in axes[len(panels) :]:
+        ax.set_visible(False)
+    if title:
+        figure.suptitle(title)
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=dpi)
+    return atomic_write_bytes(out_png, buffer.getvalue())
+
+
+def plot_runs(
+    runs: Sequence[RunCurve],
+    out_png: str | Path,
+    threshold: float | None = None,
+    x: str = "steps",
+    bins: int = 100,
+    last: float = 0.1,
+    confidence: float = 0.95,
+    n_resamples: int = 2000,
+    seed: int = 0,
+    title: str | None = None,
+) -> list[Curve]:
+    """:func:`learning_curves` of ``runs`` drawn by :func:`plot_curves`; returns the curves."""
+    curves = learning_curves(runs, bins=bins, last=last, confidence=confidence, n_resamples=n_resamples, seed=seed)
+    plot_curves(curves, out_png, threshold=threshold, x=x, title=title)
+    return curves
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m zoo.plot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("-f", "--log-folder", default="logs")
+    parser.add_argument("--algos", nargs="+", default=["maddpgk", "maddpg", "iddpg"])
+    parser.add_argument("--envs", nargs="+", default=None, help="environment ids (default: all found)")
+    parser.add_argument("--run-glob", default="*", help="run folders to take, e.g. 'simple_spread_v3_N5_*'")
+    parser.add_argument("--x", choices=list(X_AXES), default="steps")
+    parser.add_argument("--bins", type=int, default=100, help="points of the common grid")
+    parser.add_argument("--last", type=float, default=0.1, help="fraction of the grid that makes the final return")
+    parser.add_argument("--threshold", type=float, default=None, help="return whose first crossing is reported")
+    parser.add_argument("--confidence", type=float, default=0.95)
+    parser.add_argument("--n-resamples", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0, help="of the bootstrap")
+    parser.add_argument("--title", default=None)
+    parser.add_argument("--out", required=True, help="the PNG to write")
+    parser.add_argument("--csv", default=None, help="the curves' points as CSV")
+    parser.add_argument(
+        "--table-csv", default=None, help="the final-return table as CSV (default: <--csv stem>_final.csv)"
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = make_parser().parse_args(argv)
+    runs = find_runs(args.log_folder, args.algos, args.envs, args.run_glob, args.x)
+    if not runs:
+        print(f"no runs with a {MONITOR_NAME} under {args.log_folder}/{{{','.join(args.algos)}}}/{args.run_glob}")
+        return 1
+    curves = plot_runs(
+        runs,
+        args.out,
+        args.threshold,
+        args.x,
+        args.bins,
+        args.last,
+        args.confidence,
+        args.n_resamples,
+        args.seed,
+        args.title,
+    )
+    rows = final_table(curves, args.threshold, args.confidence, args.n_resamples, args.seed)
+    print(markdown_table(rows, args.confidence, args.x))
+    print(f"plot: {args.out}")
+    if args.csv:
+        write_csv(args.csv, curve_rows(curves), CURVE_COLUMNS)
+        table_csv = args.table_csv or str(Path(args.csv).with_name(f"{Path(args.csv).stem}_final.csv"))
+        print(f"curves: {args.csv}")
+    else:
+        table_csv = args.table_csv
+    if table_csv:
+        write_csv(table_csv, rows)
+        print(f"table: {table_csv}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
