@@ -153,7 +153,7 @@ def gather_critic_input(
     # index_select on a contiguous table is several times faster than advanced indexing on CPU.
     slots = features.index_select(0, flat).reshape(*rows.shape, features.shape[-1])
     if own_actions is not None:
-        own = th.as_tensor(group.indices, device=device)[:, None]
+        own = th.tensor(group.indices, device=device)[:, None]
         own_cols = slice(obs_max, obs_max + group.action_dim)
         if bool((rows[:, :, 0] == own).all()):
             # Neighbour search puts the agent itself in slot 0: write its action there (autograd
