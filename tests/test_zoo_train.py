@@ -1,0 +1,183 @@
+import json
+
+import numpy as np
+import pytest
+
+from sb3_maddpgk import MADDPGK
+from zoo import train
+from zoo.utils import load_monitor, load_run_config, load_yaml, run_dir
+
+# Tiny budgets: each run is a second or two on one core.
+FAST = [
+    "--hyperparams",
+    "learning_starts:50",
+    "batch_size:32",
+    "train_freq:25",
+    "buffer_size:1000",
+    "policy_kwargs:{net_arch: [16]}",
+    "--verbose",
+    "0",
+]
+
+
+def argv(log_folder, *extra, n=200, name="spread_s0"):
+    return [
+        "--algo", "maddpgk", "--env", "simple_spread_v3", "--env-kwargs", "N:3", "--seed", "0",
+        "-f", str(log_folder), "--run-name", name, "-n", str(n), "--eval-freq", "100", "--eval-episodes", "2",
+        *FAST, *extra,
+    ]  # fmt: skip
+
+
+def test_smoke_run_writes_the_whole_layout(tmp_path):
+    assert train.main(argv(tmp_path, "--save-freq", "100")) == 0
+    path = run_dir(tmp_path, "maddpgk", "simple_spread_v3", "spread_s0")
+
+    config = load_run_config(path)
+    assert (config["algo"], config["env"], config["seed"], config["env_kwargs"]) == (
+        "maddpgk",
+        "simple_spread_v3",
+        0,
+        {"N": 3},
+    )
+    assert config["hyperparams"]["n_timesteps"] == 200
+    assert config["hyperparams"]["env_kwargs"]["N"] == 3
+    args = load_yaml((path / "args.yml").read_text())
+    assert args["algo"] == "maddpgk" and args["run_name"] == "spread_s0" and args["n_timesteps"] == 200
+    assert "-m zoo.train --algo maddpgk" in (path / "command.txt").read_text()
+
+    first = (path / "monitor.csv").read_text().splitlines()[:2]
+    assert json.loads(first[0][1:])["env_id"] == "simple_spread_v3"
+    assert first[1] == "r,l,t,r_agent"
+    episodes = load_monitor(path / "monitor.csv")
+    # 200 steps of 25-step episodes.
+    assert len(episodes["r"]) == 8 and (episodes["l"] == 25).all()
+    np.testing.assert_allclose(episodes["r"], episodes["r_agent"], rtol=1e-5)
+
+    with np.load(path / "evaluations.npz") as evaluations:
+        assert evaluations["timesteps"].tolist() == [100, 200]
+        assert evaluations["results"].shape == (2, 2)
+        assert evaluations["ep_lengths"].shape == (2, 2) and (evaluations["ep_lengths"] == 25).all()
+
+    checkpoints = path / "checkpoints"
+    assert (checkpoints / "rl_model_100_steps.zip").is_file() and (checkpoints / "rl_model_200_steps.zip").is_file()
+    # Only the newest periodic checkpoint keeps its (large) replay buffer.
+    assert sorted(p.name for p in checkpoints.glob("*.pkl")) == ["rl_model_replay_buffer_200_steps.pkl"]
+
+    model = MADDPGK.load(path / "simple_spread_v3.zip")
+    assert model.num_timesteps == 200 and model.k == 2 and model.batch_size == 32
+    # No temporary file of an atomic write is left behind.
+    assert not [p for p in path.rglob(".*")]
+
+
+def test_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch):
+    on_step = train.MonitorCallback._on_step
+
+    def stop_at_100(self):
+        # A Ctrl-C at a known step, so the checkpoint's step count is exact.
+        if self.num_timesteps >= 100:
+            raise KeyboardInterrupt
+        return on_step(self)
+
+    monkeypatch.setattr(train.MonitorCallback, "_on_step", stop_at_100)
+    assert train.main(argv(tmp_path)) == train.EXIT_INTERRUPTED
+    path = run_dir(tmp_path, "maddpgk", "simple_spread_v3", "spread_s0")
+    assert not (path / "simple_spread_v3.zip").exists()
+    assert (path / "checkpoints" / "interrupted_replay_buffer.pkl").is_file()
+    assert train.checkpoint_steps(path / "checkpoints" / "interrupted.zip") == 100
+    assert len(load_monitor(path / "monitor.csv")["r"]) == 3  # episodes ending at 25, 50, 75
+
+    monkeypatch.setattr(train.MonitorCallback, "_on_step", on_step)
+    assert train.main(argv(tmp_path, "--resume")) == 0
+    model = MADDPGK.load(path / "simple_spread_v3.zip")
+    assert model.num_timesteps == 200
+    lines = (path / "command.txt").read_text().splitlines()
+    assert len(lines) == 2 and "--resume" not in lines[0] and lines[1].endswith("--resume")
+    episodes = load_monitor(path / "monitor.csv")
+    assert len(episodes["r"]) == 3 + 4 and (episodes["l"] == 25).all()
+    with np.load(path / "evaluations.npz") as evaluations:
+        # The stop came before the evaluation due at step 100.
+        assert evaluations["timesteps"].tolist() == [200]
+
+
+def test_resume_keeps_the_replay_buffer(tmp_path, monkeypatch):
+    sizes = []
+    learn = MADDPGK.learn
+
+    def record_buffer(self, *args, **kwargs):
+        sizes.append((self.num_timesteps, self.replay_buffer.size()))
+        return learn(self, *args, **kwargs)
+
+    on_step = train.MonitorCallback._on_step
+    monkeypatch.setattr(
+        train.MonitorCallback,
+        "_on_step",
+        lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.num_timesteps >= 50 else on_step(self),
+    )
+    assert train.main(argv(tmp_path, n=100)) == train.EXIT_INTERRUPTED
+    monkeypatch.setattr(train.MonitorCallback, "_on_step", on_step)
+    monkeypatch.setattr(MADDPGK, "learn", record_buffer)
+    assert train.main(argv(tmp_path, "--resume", n=100)) == 0
+    # The interrupted step had been counted but not stored, so the buffer holds one transition less.
+    assert sizes == [(50, 49)]
+
+
+def test_resume_without_checkpoint_fails_before_training(tmp_path, capsys):
+    with pytest.raises(SystemExit) as error:
+        train.main(argv(tmp_path, "--resume"))
+    assert error.value.code == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_resume_refuses_other_hyperparameters(tmp_path, monkeypatch, capsys):
+    on_step = train.MonitorCallback._on_step
+    monkeypatch.setattr(
+        train.MonitorCallback,
+        "_on_step",
+        lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.num_timesteps >= 50 else on_step(self),
+    )
+    assert train.main(argv(tmp_path, n=100)) == train.EXIT_INTERRUPTED
+    with pytest.raises(SystemExit):
+        train.main(argv(tmp_path, "--resume", "--hyperparams", "learning_rate:0.5", n=100))
+    assert "hyperparameters ['learning_rate'] differ" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--hyperparams", "not_a_key:1"], "Unknown hyperparameter 'not_a_key'"),
+        (["--hyperparams", "batch_size:many"], "batch_size: expected an integer >= 1, got 'many'"),
+        (["--hyperparams", "batch_size"], "expected KEY:VALUE"),
+        (["--env-kwargs", "M:3"], "takes no argument 'M'"),
+        (["--hyperparams", "train_freq:[1, episode]"], "train_freq"),
+        (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
+        (["--hyperparams", "k:{adversary: 1}"], "adversary"),
+    ],
+)
+def test_bad_config_fails_before_training(tmp_path, capsys, extra, message):
+    with pytest.raises(SystemExit) as error:
+        train.main(argv(tmp_path, *extra))
+    assert error.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not tmp_path.joinpath("maddpgk").exists()
+
+
+def test_unknown_env_and_algo_fail_before_training(tmp_path, capsys):
+    bad_env = argv(tmp_path)
+    bad_env[bad_env.index("simple_spread_v3")] = "simple_nothing_v0"
+    with pytest.raises(SystemExit):
+        train.main(bad_env)
+    assert "Unknown environment 'simple_nothing_v0'" in capsys.readouterr().err
+    bad_algo = argv(tmp_path)
+    bad_algo[bad_algo.index("maddpgk")] = "ppo"
+    with pytest.raises(SystemExit):
+        train.main(bad_algo)
+    assert "invalid choice: 'ppo'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_action_noise_has_the_stacked_action_shape():
+    noise = train.make_action_noise({"type": "normal", "sigma": 0.2}, n_agents=3, action_max=5)
+    assert noise().shape == (3, 5)
+    noise = train.make_action_noise({"type": "ornstein-uhlenbeck", "sigma": 0.2, "theta": 0.1}, 2, 4)
+    assert noise().shape == (2, 4)
+    assert train.make_action_noise(None, 3, 5) is None

@@ -1,0 +1,569 @@
+"""Train one MADDPG-K / MADDPG / IDDPG agent team on a PettingZoo MPE environment (``python -m zoo.train``).
+
+    python -m zoo.train --algo maddpgk --env simple_spread_v3 --env-kwargs N:5 --seed 0 -n 100000
+    python -m zoo.train --algo maddpg --env simple_tag_v3 --hyperparams learning_rate:0.001 batch_size:256
+    python -m zoo.train --algo maddpgk --env simple_spread_v3 --run-name spread_s0 --save-freq 10000
+    python -m zoo.train --algo maddpgk --env simple_spread_v3 --run-name spread_s0 --resume
+
+The flags follow rl-baselines3-zoo's ``train.py``. Hyperparameters come from ``zoo/hyperparams/<algo>.yml``
+(see :mod:`zoo.config`), overridden by ``--env-kwargs``, ``--hyperparams``, ``-n`` and ``--n-envs``;
+everything is checked before anything is written or trained.
+
+A run lives in ``<log folder>/<algo>/<run name>/`` (``<env id>_<n>`` without ``--run-name``):
+
+- ``config.yml``: algorithm, environment, seed, env_kwargs and the merged hyperparameters;
+- ``args.yml``: the parsed command-line arguments; ``command.txt``: the command line (one a line
+  for each part of a resumed run);
+- ``monitor.csv``: one row per finished training episode, Stable-Baselines3's monitor format, with the
+  columns ``r`` (team return), ``l``, ``t`` and ``r_<group>`` (each group's return);
+- ``evaluations.npz``: ``timesteps [n_evals]``, ``results`` and ``ep_lengths [n_evals, n_eval_episodes]``
+  of the evaluations every ``--eval-freq`` steps, as SB3's ``EvalCallback`` writes them;
+- ``checkpoints/rl_model_<steps>_steps.zip`` every ``--save-freq`` steps, with
+  ``checkpoints/rl_model_replay_buffer_<steps>_steps.pkl`` for the newest only (a buffer is large);
+  ``checkpoints/interrupted.zip`` and ``checkpoints/interrupted_replay_buffer.pkl`` when the run is
+  stopped by Ctrl-C or SIGTERM (it then exits with status 130);
+- ``<env id>.zip``: the trained model, written last, so the run is finished exactly when it exists.
+
+``--resume`` (with the same ``--run-name``) loads the checkpoint with the most steps and its replay buffer
+and trains the remaining steps, the step count going on from the checkpoint's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import shlex
+import signal
+import sys
+import tempfile
+import time
+import zipfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
+
+from sb3_maddpgk import IDDPG, MADDPG, MADDPGK
+from sb3_maddpgk.common.evaluation import evaluate_policy
+from wrappers.mpe import VEC_ENV_CLASSES, make_mpe_env
+from zoo.config import ALGOS, hyperparams_path, load_hyperparams, parse_kv, split_hyperparams
+from zoo.utils import (
+    MONITOR_NAME,
+    atomic_save_yaml,
+    atomic_write_bytes,
+    atomic_write_text,
+    check_run_name,
+    is_finished,
+    load_run_config,
+    load_yaml,
+    model_name,
+    run_dir,
+    save_run_config,
+    to_yaml,
+)
+
+ALGO_CLASSES: dict[str, type[MADDPGK]] = {"maddpgk": MADDPGK, "maddpg": MADDPG, "iddpg": IDDPG}
+
+EVALUATIONS_NAME = "evaluations.npz"
+ARGS_NAME = "args.yml"
+COMMAND_NAME = "command.txt"
+CHECKPOINT_DIR = "checkpoints"
+INTERRUPTED = "interrupted"
+"""Stem of the checkpoint written when a run is stopped."""
+
+EXIT_INTERRUPTED = 130
+"""Exit status of a stopped run (128 + SIGINT, as shells report Ctrl-C)."""
+
+EVAL_SEED_OFFSET = 10_000
+"""The evaluation env is seeded with ``seed + EVAL_SEED_OFFSET`` so it never replays a training episode."""
+
+
+# ------------------------------------------------------------------------------------------------ arguments
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m zoo.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--algo", required=True, choices=ALGOS, help="algorithm")
+    parser.add_argument("--env", required=True, help="MPE environment id, e.g. simple_spread_v3")
+    # "extend": a repeated flag adds to the earlier ones rather than silently replacing them.
+    parser.add_argument(
+        "--env-kwargs", nargs="+", action="extend", default=[], metavar="K:V", help="environment arguments, e.g. N:5"
+    )
+    parser.add_argument(
+        "--hyperparams",
+        "-params",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="K:V",
+        help="hyperparameter overrides (YAML values)",
+    )
+    parser.add_argument(
+        "--conf-file", "-conf", default=None, help="hyperparameter file instead of zoo/hyperparams/<algo>.yml"
+    )
+    parser.add_argument("--seed", type=int, default=None, help="random seed (default: drawn at random and recorded)")
+    parser.add_argument("--n-timesteps", "-n", type=int, default=None, help="training steps (overrides n_timesteps)")
+    parser.add_argument("--n-envs", type=int, default=None, help="env copies stepped together (overrides n_envs)")
+    parser.add_argument("--vec", default="dummy", choices=sorted(VEC_ENV_CLASSES), help="vec env of the copies")
+    parser.add_argument("--tensorboard-log", "-tb", default=None, help="TensorBoard log folder")
+    parser.add_argument("--eval-freq", type=int, default=25_000, help="evaluate every this many steps (<= 0: never)")
+    parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
+    parser.add_argument("--save-freq", type=int, default=-1, help="checkpoint every this many steps (<= 0: never)")
+    parser.add_argument("--log-folder", "-f", default="logs", help="log folder")
+    parser.add_argument("--run-name", default=None, help="run folder name (default: <env>_<next id>)")
+    parser.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on small networks)")
+    parser.add_argument("--progress", action="store_true", help="show a progress bar")
+    parser.add_argument("--verbose", type=int, default=1, choices=(0, 1, 2), help="0 quiet, 1 info, 2 debug")
+    parser.add_argument("--resume", action="store_true", help="continue the run --run-name from its newest checkpoint")
+    return parser
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Checks argparse cannot make; raise ValueError naming the offending value."""
+    for name in ("n_timesteps", "n_envs"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.seed is not None and args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if args.eval_episodes < 1:
+        raise ValueError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    if args.run_name is not None:
+        check_run_name(args.run_name)
+    if args.resume and args.run_name is None:
+        raise ValueError("--resume needs the --run-name of the run to continue")
+    if args.conf_file is not None and not Path(args.conf_file).is_file():
+        raise ValueError(f"--conf-file {args.conf_file!r} is not a file")
+
+
+def _train_freq(value: Any) -> int:
+    # The algorithm updates every n vec env steps; "episode" units would need a rollout loop it lacks.
+    if isinstance(value, (tuple, list)):
+        n, unit = value
+        if unit != "step":
+            raise ValueError(f"train_freq: {value!r} is not supported, use an integer number of steps")
+        return n
+    return value
+
+
+def make_action_noise(spec: Mapping[str, Any] | None, n_agents: int, action_max: int):
+    """The SB3 noise ``spec`` names (``{type: normal, sigma: 0.1}``), of shape ``(n_agents, action_max)``."""
+    if spec is None:
+        return None
+    shape = (n_agents, action_max)
+    mean, sigma = np.zeros(shape), np.full(shape, spec["sigma"])
+    if spec["type"] == "normal":
+        return NormalActionNoise(mean, sigma)
+    extra = {key: spec[key] for key in ("theta", "dt") if key in spec}
+    return OrnsteinUhlenbeckActionNoise(mean, sigma, **extra)
+
+
+# ------------------------------------------------------------------------------------------------ files
+
+
+def atomic_save_model(model: MADDPGK, path: Path) -> Path:
+    """Save ``model`` to ``path`` (a ``.zip``) so that readers never see a partial file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # SB3 adds ".zip" to a path without a suffix, so the temporary name keeps one.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.zip")
+    os.close(fd)
+    try:
+        model.save(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_save_replay_buffer(model: MADDPGK, path: Path) -> Path:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.pkl")
+    os.close(fd)
+    try:
+        model.save_replay_buffer(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def save_checkpoint(model: MADDPGK, folder: Path, stem: str) -> Path:
+    """``<stem>.zip`` and its replay buffer; the buffer goes first so that a zip always has its buffer."""
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_save_replay_buffer(model, replay_buffer_path(folder / f"{stem}.zip"))
+    return atomic_save_model(model, folder / f"{stem}.zip")
+
+
+def replay_buffer_path(checkpoint: Path) -> Path:
+    """``rl_model_<n>_steps.zip`` -> ``rl_model_replay_buffer_<n>_steps.pkl`` (SB3's names);
+    ``interrupted.zip`` -> ``interrupted_replay_buffer.pkl``."""
+    stem = checkpoint.stem
+    if stem.startswith("rl_model_"):
+        return checkpoint.with_name(f"rl_model_replay_buffer_{stem[len('rl_model_') :]}.pkl")
+    return checkpoint.with_name(f"{stem}_replay_buffer.pkl")
+
+
+def checkpoint_steps(path: Path) -> int:
+    """``num_timesteps`` of a saved model, read from the zip's JSON without loading the networks."""
+    with zipfile.ZipFile(path) as archive:
+        return int(json.loads(archive.read("data"))["num_timesteps"])
+
+
+def newest_checkpoint(folder: Path) -> Path | None:
+    """The checkpoint (periodic or interrupted) with the most steps that has its replay buffer."""
+    candidates = [
+        path for path in folder.glob("*.zip") if not path.name.startswith(".") and replay_buffer_path(path).is_file()
+    ]
+    if not candidates:
+        return None
+    return max(candidates, key=lambda path: (checkpoint_steps(path), path.stat().st_mtime_ns))
+
+
+# ------------------------------------------------------------------------------------------------ callbacks
+
+
+class MonitorCallback(BaseCallback):
+    """Append one row per finished episode to ``monitor.csv`` (SB3's monitor format, per-group returns too).
+
+    Rows are appended and flushed rather than the file rewritten: rewriting it every episode would cost
+    time quadratic in the run's length, and readers drop a half-written last line.
+    """
+
+    def __init__(self, path: Path, env_id: str, groups: Sequence[str], resume: bool = False):
+        super().__init__()
+        self.path = path
+        self.groups = list(groups)
+        columns = ["r", "l", "t", *(f"r_{group}" for group in self.groups)]
+        header = None
+        if resume and path.is_file():
+            with open(path) as f:
+                first, names = f.readline(), f.readline().strip()
+            if first.startswith("#") and names == ",".join(columns):
+                header = json.loads(first[1:])
+        if header is None:
+            header = {"t_start": time.time(), "env_id": env_id}
+            atomic_write_text(path, f"#{json.dumps(header)}\n{','.join(columns)}\n")
+        self.t_start = float(header["t_start"])
+        self.file = None
+
+    def _on_training_start(self) -> None:
+        # Open for the whole of training (closed at its end or on a stop), not once per row.
+        self.file = open(self.path, "a", newline="")  # noqa: SIM115
+        # A run killed mid-line leaves a partial row; start on a fresh line so the next row stays whole.
+        if self.file.tell() > 0:
+            with open(self.path, "rb") as f:
+                f.seek(-1, os.SEEK_END)
+                if f.read(1) != b"\n":
+                    self.file.write("\n")
+
+    def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            episode = info.get("episode")
+            if episode is None:
+                continue
+            returns = episode.get("group_returns", {})
+            row = [f"{episode['r']:.6g}", str(int(episode["l"])), f"{time.time() - self.t_start:.6f}"]
+            row += [f"{returns.get(group, float('nan')):.6g}" for group in self.groups]
+            self.file.write(",".join(row) + "\n")
+            self.file.flush()
+        return True
+
+    def _on_training_end(self) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+
+
+class EvalCallback(BaseCallback):
+    """Every ``eval_freq`` steps, evaluate on ``eval_env`` and write ``evaluations.npz`` (as SB3's ``EvalCallback``).
+
+    Steps are timesteps of all env copies together, the unit of ``-n``, so the schedule does not
+    change with ``--n-envs``; a resumed run keeps its earlier evaluations.
+    """
+
+    def __init__(self, eval_env, path: Path, eval_freq: int, n_eval_episodes: int, resume: bool = False):
+        super().__init__()
+        self.eval_env = eval_env
+        self.path = path
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.timesteps: list[int] = []
+        self.results: list[list[float]] = []
+        self.ep_lengths: list[list[int]] = []
+        if resume and path.is_file():
+            with np.load(path) as data:
+                if data["results"].ndim == 2 and data["results"].shape[1] == n_eval_episodes:
+                    self.timesteps = data["timesteps"].tolist()
+                    self.results = data["results"].tolist()
+                    self.ep_lengths = data["ep_lengths"].tolist()
+        self._last = None
+
+    def _on_training_start(self) -> None:
+        self._last = self.num_timesteps
+
+    def _on_step(self) -> bool:
+        if self.eval_freq <= 0 or self.num_timesteps // self.eval_freq == self._last // self.eval_freq:
+            return True
+        self._last = self.num_timesteps
+        # Drop evaluations a resumed run made again after its checkpoint.
+        while self.timesteps and self.timesteps[-1] >= self.num_timesteps:
+            self.timesteps.pop(), self.results.pop(), self.ep_lengths.pop()
+        returns, lengths = evaluate_policy(
+            self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, return_episode_rewards=True
+        )
+        self.timesteps.append(self.num_timesteps)
+        self.results.append(returns)
+        self.ep_lengths.append(lengths)
+        buffer = _npz_bytes(
+            timesteps=np.asarray(self.timesteps, dtype=np.int64),
+            results=np.asarray(self.results, dtype=np.float64),
+            ep_lengths=np.asarray(self.ep_lengths, dtype=np.int64),
+        )
+        atomic_write_bytes(self.path, buffer)
+        self.logger.record("eval/mean_reward", float(np.mean(returns)))
+        self.logger.record("eval/std_reward", float(np.std(returns)))
+        self.logger.record("eval/mean_ep_length", float(np.mean(lengths)))
+        if self.verbose >= 1:
+            print(
+                f"Eval num_timesteps={self.num_timesteps}, team return {np.mean(returns):.2f} +/- {np.std(returns):.2f}"
+            )
+        self.logger.dump(self.num_timesteps)
+        return True
+
+
+def _npz_bytes(**arrays: np.ndarray) -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+class CheckpointCallback(BaseCallback):
+    """Every ``save_freq`` steps, save ``rl_model_<steps>_steps.zip`` and its replay buffer atomically.
+
+    SB3's ``CheckpointCallback`` writes in place, so a run killed while saving could leave a
+    truncated zip that ``--resume`` would then pick.
+    """
+
+    def __init__(self, folder: Path, save_freq: int):
+        super().__init__()
+        self.folder = folder
+        self.save_freq = save_freq
+        self._last = 0
+
+    def _on_training_start(self) -> None:
+        self._last = self.num_timesteps
+
+    def _on_step(self) -> bool:
+        if self.save_freq <= 0 or self.num_timesteps // self.save_freq == self._last // self.save_freq:
+            return True
+        self._last = self.num_timesteps
+        path = save_checkpoint(self.model, self.folder, f"rl_model_{self.num_timesteps}_steps")
+        # A buffer is as large as buffer_size allows; only the newest is needed to resume.
+        keep = replay_buffer_path(path)
+        for old in self.folder.glob("rl_model_replay_buffer_*_steps.pkl"):
+            if old != keep:
+                old.unlink(missing_ok=True)
+        if self.verbose >= 1:
+            print(f"Saving model checkpoint to {path}")
+        return True
+
+
+def _raise_keyboard_interrupt(signum, frame):
+    # SIGTERM (a sweep stopping its runs, a cluster's time limit) takes the same path as Ctrl-C.
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+# ------------------------------------------------------------------------------------------------ main
+
+
+def prepare(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, Any]]:
+    """Parse and check everything a run needs, writing nothing.
+
+    :return: the arguments (``seed`` filled in) and the checked hyperparameters
+    :raises ValueError: a bad algorithm, environment, argument or hyperparameter, named in the message
+    """
+    args = make_parser().parse_args(argv)
+    _check_args(args)
+    env_kwargs = parse_kv(args.env_kwargs)
+    overrides = parse_kv(args.hyperparams)
+    if args.n_timesteps is not None:
+        overrides["n_timesteps"] = args.n_timesteps
+    if args.n_envs is not None:
+        overrides["n_envs"] = args.n_envs
+    hyperparams = load_hyperparams(
+        args.algo, args.env, env_kwargs, overrides, hyperparams_path(args.algo, args.conf_file)
+    )
+    if "train_freq" in hyperparams:
+        hyperparams["train_freq"] = _train_freq(hyperparams["train_freq"])
+    if args.seed is None:
+        args.seed = int(np.random.randint(2**31 - 1))
+    args.env_kwargs_parsed = env_kwargs
+    return args, hyperparams
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Train one run; return 0 when finished, :data:`EXIT_INTERRUPTED` when stopped (a checkpoint is saved)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = make_parser()
+    try:
+        args, hyperparams = prepare(argv)
+    except (ValueError, TypeError) as error:
+        parser.error(str(error))
+    zoo_params, algo_kwargs = split_hyperparams(hyperparams)
+    n_timesteps = zoo_params.get("n_timesteps")
+    if n_timesteps is None:
+        parser.error(f"no n_timesteps for {args.algo} on {args.env}: pass -n or set it in the hyperparameter file")
+    n_envs = zoo_params.get("n_envs", 1)
+    env_kwargs = zoo_params.get("env_kwargs") or {}
+    th.set_num_threads(args.threads)
+
+    # The run's folder, and on --resume the checkpoint to go on from, before any env or file is made.
+    path = run_dir(args.log_folder, args.algo, args.env, args.run_name)
+    checkpoint_dir = path / CHECKPOINT_DIR
+    checkpoint = None
+    if args.run_name is not None and is_finished(path, args.env):
+        parser.error(f"the run {path} is finished ({model_name(args.env)} exists): pick another --run-name")
+    if args.resume:
+        config = load_run_config(path)
+        if config and (config.get("algo"), config.get("env")) != (args.algo, args.env):
+            parser.error(
+                f"--resume: {path} holds a run of {config.get('algo')} on {config.get('env')}, "
+                f"not {args.algo} on {args.env}"
+            )
+        checkpoint = newest_checkpoint(checkpoint_dir) if checkpoint_dir.is_dir() else None
+        if checkpoint is None:
+            parser.error(f"--resume: no checkpoint with its replay buffer in {checkpoint_dir}")
+        if config.get("seed") is not None:
+            args.seed = int(config["seed"])
+        # The checkpoint holds the hyperparameters it was trained with; others on the command line would
+        # be recorded in config.yml without taking effect. Only the step budget may change.
+        asked = load_yaml(to_yaml({k: v for k, v in hyperparams.items() if k != "n_timesteps"}))
+        saved = {k: v for k, v in (config.get("hyperparams") or {}).items() if k != "n_timesteps"}
+        changed = sorted(key for key in {*asked, *saved} if asked.get(key) != saved.get(key))
+        if config and changed:
+            parser.error(f"--resume: the hyperparameters {changed} differ from those of the run in {path}")
+    start_steps = checkpoint_steps(checkpoint) if checkpoint is not None else 0
+
+    # Environments. A resumed run's env gets a fresh seed so it does not replay the first episodes.
+    try:
+        env = make_mpe_env(args.env, n_envs=n_envs, vec=args.vec, seed=args.seed + start_steps, **env_kwargs)
+    except (ValueError, TypeError) as error:
+        parser.error(str(error))
+    eval_env = None
+    if args.eval_freq > 0:
+        eval_env = make_mpe_env(args.env, n_envs=1, seed=args.seed + EVAL_SEED_OFFSET, **env_kwargs)
+
+    # Model.
+    algo_class = ALGO_CLASSES[args.algo]
+    if checkpoint is not None:
+        model = algo_class.load(checkpoint, env=env, device=args.device, tensorboard_log=args.tensorboard_log)
+        model.load_replay_buffer(replay_buffer_path(checkpoint))
+        if args.verbose >= 1:
+            print(f"Resuming from {checkpoint} at {model.num_timesteps} steps")
+    else:
+        groups = env.agent_groups
+        algo_kwargs["action_noise"] = make_action_noise(
+            algo_kwargs.get("action_noise"), groups.n_agents, groups.action_max
+        )
+        try:
+            model = algo_class(
+                zoo_params.get("policy", "MlpPolicy"),
+                env,
+                tensorboard_log=args.tensorboard_log,
+                verbose=args.verbose,
+                seed=args.seed,
+                device=args.device,
+                **algo_kwargs,
+            )
+        except (ValueError, TypeError) as error:
+            # E.g. a k the environment's groups do not have: still before any file is written.
+            env.close()
+            parser.error(f"{args.algo} on {args.env}: {error}")
+        if checkpoint_dir.is_dir():
+            # Checkpoints of an earlier attempt at this run would be taken for this one's by --resume.
+            for stale in [*checkpoint_dir.glob("*.zip"), *checkpoint_dir.glob("*.pkl")]:
+                stale.unlink()
+
+    # Files describing the run, then the callbacks that write during training.
+    # Without --run-name the id is claimed only now, so a run that failed its checks takes none.
+    path = run_dir(args.log_folder, args.algo, args.env, args.run_name, create=True)
+    checkpoint_dir = path / CHECKPOINT_DIR
+    save_run_config(path, args.algo, args.env, args.seed, args.env_kwargs_parsed, hyperparams)
+    recorded = {key: value for key, value in vars(args).items() if key != "env_kwargs_parsed"}
+    atomic_save_yaml(path / ARGS_NAME, recorded)
+    command = shlex.join([sys.executable, "-m", "zoo.train", *argv]) + "\n"
+    if checkpoint is not None and (path / COMMAND_NAME).is_file():
+        # A resumed run keeps the command lines of its earlier parts, one a line.
+        command = (path / COMMAND_NAME).read_text() + command
+    atomic_write_text(path / COMMAND_NAME, command)
+    if args.verbose >= 1:
+        print(f"Run folder: {path}")
+
+    monitor = MonitorCallback(path / MONITOR_NAME, args.env, env.agent_groups.names, resume=checkpoint is not None)
+    callbacks: list[BaseCallback] = [monitor, CheckpointCallback(checkpoint_dir, args.save_freq)]
+    if eval_env is not None:
+        evaluations = EvalCallback(
+            eval_env, path / EVALUATIONS_NAME, args.eval_freq, args.eval_episodes, resume=checkpoint is not None
+        )
+        evaluations.verbose = args.verbose
+        callbacks.append(evaluations)
+
+    # Learn; a stop saves a checkpoint that --resume continues from.
+    remaining = n_timesteps - model.num_timesteps
+    previous_handler = None
+    # Outside the main thread signals cannot be handled; Ctrl-C still can.
+    with contextlib.suppress(ValueError):
+        previous_handler = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    try:
+        if remaining > 0:
+            model.learn(
+                remaining,
+                callback=CallbackList(callbacks),
+                reset_num_timesteps=checkpoint is None,
+                tb_log_name=path.name,
+                progress_bar=args.progress,
+            )
+    except KeyboardInterrupt:
+        monitor.close()
+        saved = save_checkpoint(model, checkpoint_dir, INTERRUPTED)
+        print(f"Interrupted at {model.num_timesteps} steps; saved {saved}; continue with --resume", file=sys.stderr)
+        env.close()
+        if eval_env is not None:
+            eval_env.close()
+        return EXIT_INTERRUPTED
+    finally:
+        if previous_handler is not None:
+            signal.signal(signal.SIGTERM, previous_handler)
+        monitor.close()
+
+    env.close()
+    if eval_env is not None:
+        eval_env.close()
+    # The model last: its existence marks the run as finished.
+    atomic_save_model(model, path / model_name(args.env))
+    if args.verbose >= 1:
+        print(f"Saved {path / model_name(args.env)} after {model.num_timesteps} steps")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
