@@ -172,33 +172,30 @@ def make_action_noise(spec: Mapping[str, Any] | None, n_agents: int, action_max:
 # ------------------------------------------------------------------------------------------------ files
 
 
-def atomic_save_model(model: MADDPGK, path: Path) -> Path:
-    """Save ``model`` to ``path`` (a ``.zip``) so that readers never see a partial file."""
+def _atomic_save(path: Path, save, suffix: str) -> Path:
+    """``save(temporary path)`` beside ``path``, then move it into place: readers never see a partial file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    # SB3 adds ".zip" to a path without a suffix, so the temporary name keeps one.
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.zip")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
     os.close(fd)
     try:
-        model.save(tmp)
+        save(tmp)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_save_model(model: MADDPGK, path: Path) -> Path:
+    """Save ``model`` to ``path`` (a ``.zip``) atomically."""
+    # SB3 adds ".zip" to a path without that suffix, so the temporary name keeps it.
+    return _atomic_save(path, model.save, ".tmp.zip")
 
 
 def atomic_save_replay_buffer(model: MADDPGK, path: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.pkl")
-    os.close(fd)
-    try:
-        model.save_replay_buffer(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Save the model's replay buffer to ``path`` (a ``.pkl``) atomically."""
+    return _atomic_save(path, model.save_replay_buffer, ".tmp.pkl")
 
 
 def save_checkpoint(model: MADDPGK, folder: Path, stem: str) -> Path:
