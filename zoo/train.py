@@ -37,7 +37,6 @@ import os
 import shlex
 import signal
 import sys
-import tempfile
 import time
 import zipfile
 from collections.abc import Mapping, Sequence
@@ -55,6 +54,7 @@ from wrappers.mpe import VEC_ENV_CLASSES, make_mpe_env
 from zoo.config import ALGOS, hyperparams_path, load_hyperparams, parse_kv, split_hyperparams
 from zoo.utils import (
     MONITOR_NAME,
+    atomic_save,
     atomic_save_yaml,
     atomic_write_bytes,
     atomic_write_text,
@@ -172,30 +172,15 @@ def make_action_noise(spec: Mapping[str, Any] | None, n_agents: int, action_max:
 # ------------------------------------------------------------------------------------------------ files
 
 
-def _atomic_save(path: Path, save, suffix: str) -> Path:
-    """``save(temporary path)`` beside ``path``, then move it into place: readers never see a partial file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
-    os.close(fd)
-    try:
-        save(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def atomic_save_model(model: MADDPGK, path: Path) -> Path:
     """Save ``model`` to ``path`` (a ``.zip``) atomically."""
     # SB3 adds ".zip" to a path without that suffix, so the temporary name keeps it.
-    return _atomic_save(path, model.save, ".tmp.zip")
+    return atomic_save(path, model.save, ".tmp.zip")
 
 
 def atomic_save_replay_buffer(model: MADDPGK, path: Path) -> Path:
     """Save the model's replay buffer to ``path`` (a ``.pkl``) atomically."""
-    return _atomic_save(path, model.save_replay_buffer, ".tmp.pkl")
+    return atomic_save(path, model.save_replay_buffer, ".tmp.pkl")
 
 
 def save_checkpoint(model: MADDPGK, folder: Path, stem: str) -> Path:

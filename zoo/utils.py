@@ -18,7 +18,7 @@ import math
 import os
 import re
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -43,20 +43,19 @@ def is_finished(run_path: str | Path, env_id: str) -> bool:
     return (Path(run_path) / model_name(env_id)).is_file()
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one, never a part.
+def atomic_save(path: str | Path, save: Callable[[str], object], suffix: str = ".tmp") -> Path:
+    """Call ``save(temporary path)`` beside ``path``, then move the file into place.
 
-    The data goes to a temporary file in the same folder (same file system), which then replaces
-    ``path`` with :func:`os.replace`. Missing parent folders are created.
+    Readers see the old file or the whole new one, never a part: the temporary file is in the same
+    folder (same file system) and replaces ``path`` with :func:`os.replace`. Missing parent folders
+    are created; on any error the temporary file is removed.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        save(tmp)
         # mkstemp makes the file private; results are meant to be read by others.
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
@@ -64,6 +63,18 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_save`), flushed to disk first."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+
+    return atomic_save(path, write)
 
 
 def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8") -> Path:
