@@ -4,20 +4,11 @@ import numpy as np
 import pytest
 
 from sb3_maddpgk import MADDPGK
+from tests.zoo_fast import FAST_HYPERPARAMS
 from zoo import train
 from zoo.utils import load_monitor, load_run_config, load_yaml, run_dir
 
-# Tiny budgets: each run is a second or two on one core.
-FAST = [
-    "--hyperparams",
-    "learning_starts:50",
-    "batch_size:32",
-    "train_freq:25",
-    "buffer_size:1000",
-    "policy_kwargs:{net_arch: [16]}",
-    "--verbose",
-    "0",
-]
+FAST = [*FAST_HYPERPARAMS, "--verbose", "0"]
 
 
 def argv(log_folder, *extra, n=200, name="spread_s0"):

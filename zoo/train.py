@@ -4,6 +4,7 @@
     python -m zoo.train --algo maddpg --env simple_tag_v3 --hyperparams learning_rate:0.001 batch_size:256
     python -m zoo.train --algo maddpgk --env simple_spread_v3 --run-name spread_s0 --save-freq 10000
     python -m zoo.train --algo maddpgk --env simple_spread_v3 --run-name spread_s0 --resume
+    python -m zoo.train --algo maddpgk --env simple_spread_v3 --optimize --n-trials 20 --pruner median
 
 The flags follow rl-baselines3-zoo's ``train.py``. Hyperparameters come from ``zoo/hyperparams/<algo>.yml``
 (see :mod:`zoo.config`), overridden by ``--env-kwargs``, ``--hyperparams``, ``-n`` and ``--n-envs``;
@@ -11,13 +12,19 @@ everything is checked before anything is written or trained.
 
 A run lives in ``<log folder>/<algo>/<run name>/`` (``<env id>_<n>`` without ``--run-name``):
 
-- ``config.yml``: algorithm, environment, seed, env_kwargs and the merged hyperparameters;
+- ``config.yml``: algorithm, environment, seed, env_kwargs, the merged hyperparameters, the number of
+  agents and ``critic_input_dims`` (each group's critic input width, constant in n under MADDPG-K
+  when observations are bounded);
 - ``args.yml``: the parsed command-line arguments; ``command.txt``: the command line (one a line
   for each part of a resumed run);
 - ``monitor.csv``: one row per finished training episode, Stable-Baselines3's monitor format, with the
   columns ``r`` (team return), ``l``, ``t`` and ``r_<group>`` (each group's return);
 - ``evaluations.npz``: ``timesteps [n_evals]``, ``results`` and ``ep_lengths [n_evals, n_eval_episodes]``
-  of the evaluations every ``--eval-freq`` steps, as SB3's ``EvalCallback`` writes them;
+  of the evaluations every ``--eval-freq`` steps, as SB3's ``EvalCallback`` writes them; for an environment
+  with the MADDPG paper's benchmark metrics (simple_spread_v3, simple_tag_v3, simple_adversary_v3, see
+  :mod:`wrappers.benchmark`), also one ``[n_evals, n_eval_episodes]`` array per metric, named after it
+  (e.g. ``avg_distance``, ``collisions``, ``occupied_landmarks``), from an evaluation env made with
+  ``benchmark_data=True`` (NaN for evaluations of a resumed run's earlier part that had no such array);
 - ``checkpoints/rl_model_<steps>_steps.zip`` every ``--save-freq`` steps, with
   ``checkpoints/rl_model_replay_buffer_<steps>_steps.pkl`` for the newest only (a buffer is large);
   ``checkpoints/interrupted.zip`` and ``checkpoints/interrupted_replay_buffer.pkl`` when the run is
@@ -26,6 +33,10 @@ A run lives in ``<log folder>/<algo>/<run name>/`` (``<env id>_<n>`` without ``-
 
 ``--resume`` (with the same ``--run-name``) loads the checkpoint with the most steps and its replay buffer
 and trains the remaining steps, the step count going on from the checkpoint's.
+
+``--optimize`` tunes the hyperparameters with Optuna instead of training one run (see :mod:`zoo.optimize`):
+its trials are kept in a study in ``<log folder>/<algo>/optuna/``, which running the same command again
+continues.
 """
 
 from __future__ import annotations
@@ -50,6 +61,7 @@ from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckA
 
 from sb3_maddpgk import IDDPG, MADDPG, MADDPGK
 from sb3_maddpgk.common.evaluation import evaluate_policy
+from wrappers.benchmark import BenchmarkRecorder, benchmark_metrics, has_benchmark, reported_benchmark
 from wrappers.mpe import VEC_ENV_CLASSES, make_mpe_env
 from zoo.config import ALGOS, hyperparams_path, load_hyperparams, parse_kv, split_hyperparams
 from zoo.utils import (
@@ -124,6 +136,47 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
     parser.add_argument("--verbose", type=int, default=1, choices=(0, 1, 2), help="0 quiet, 1 info, 2 debug")
     parser.add_argument("--resume", action="store_true", help="continue the run --run-name from its newest checkpoint")
+    tuning = parser.add_argument_group(
+        "hyperparameter tuning", "with --optimize: an Optuna study instead of one run (see zoo.optimize)"
+    )
+    tuning.add_argument(
+        "--optimize",
+        "--optimize-hyperparameters",
+        dest="optimize",
+        action="store_true",
+        help="tune the hyperparameters (--eval-freq, --save-freq, --run-name, --tensorboard-log, --progress unused)",
+    )
+    tuning.add_argument("--n-trials", type=int, default=None, help="trials to run this time (default: 500)")
+    tuning.add_argument(
+        "--max-total-trials",
+        type=int,
+        default=None,
+        help="stop once the study holds this many complete or pruned trials, earlier runs' included",
+    )
+    tuning.add_argument("--n-jobs", type=int, default=None, help="trials run in parallel threads (default: 1)")
+    tuning.add_argument("--sampler", default=None, choices=("random", "tpe"), help="Optuna sampler (default: tpe)")
+    tuning.add_argument(
+        "--pruner", default=None, choices=("median", "halving", "none"), help="Optuna pruner (default: median)"
+    )
+    tuning.add_argument(
+        "--n-startup-trials",
+        type=int,
+        default=None,
+        help="trials sampled at random, and run without pruning, before TPE and the median pruner act (default: 10)",
+    )
+    tuning.add_argument(
+        "--n-evaluations",
+        type=int,
+        default=None,
+        help="evaluations of each trial, evenly spaced (default: one per 25000 steps, at least 1)",
+    )
+    tuning.add_argument(
+        "--storage",
+        default=None,
+        help="database URL of the study, e.g. postgresql://user@host/db for several machines "
+        "(default: sqlite:///<log folder>/<algo>/optuna/<env id>[_<env kwargs>].db)",
+    )
+    tuning.add_argument("--study-name", default=None, help="study name (default: <algo>_<env id>[_<env kwargs>])")
     return parser
 
 
@@ -141,10 +194,59 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
     if args.run_name is not None:
         check_run_name(args.run_name)
+    if args.optimize and args.resume:
+        raise ValueError(
+            "--optimize cannot be combined with --resume: a study continues when the same --optimize command "
+            "runs again (its trials are kept in --storage)"
+        )
     if args.resume and args.run_name is None:
         raise ValueError("--resume needs the --run-name of the run to continue")
     if args.conf_file is not None and not Path(args.conf_file).is_file():
         raise ValueError(f"--conf-file {args.conf_file!r} is not a file")
+    # Defaults of the tuning flags; None on the command line tells a flag given from one left out.
+    tuning = {
+        "n_trials": 500,
+        "max_total_trials": None,
+        "n_jobs": 1,
+        "sampler": "tpe",
+        "pruner": "median",
+        "n_startup_trials": 10,
+        "n_evaluations": None,
+        "storage": None,
+        "study_name": None,
+    }
+    if not args.optimize:
+        given = [name for name in tuning if getattr(args, name) is not None]
+        if given:
+            flag = f"--{given[0].replace('_', '-')}"
+            raise ValueError(f"{flag} {getattr(args, given[0])!r} is for hyperparameter tuning: add --optimize")
+    else:
+        for name, default in tuning.items():
+            if getattr(args, name) is None:
+                setattr(args, name, default)
+        for name, least in (
+            ("n_trials", 1),
+            ("max_total_trials", 1),
+            ("n_jobs", 1),
+            ("n_startup_trials", 0),
+            ("n_evaluations", 1),
+        ):
+            value = getattr(args, name)
+            if value is not None and value < least:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= {least}, got {value}")
+        if args.storage is not None and "://" not in args.storage:
+            raise ValueError(
+                "--storage must be a database URL such as sqlite:///study.db or postgresql://user@host/db, "
+                f"got {args.storage!r}"
+            )
+        if args.study_name is not None:
+            try:
+                check_run_name(args.study_name)
+            except ValueError:
+                raise ValueError(
+                    f"--study-name {args.study_name!r} names the study's output folder: use letters, digits "
+                    "and '_.+=-', starting with a letter or digit"
+                ) from None
 
 
 def _train_freq(value: Any) -> int:
@@ -278,23 +380,49 @@ class EvalCallback(BaseCallback):
 
     Steps are timesteps of all env copies together, the unit of ``-n``, so the schedule does not
     change with ``--n-envs``; a resumed run keeps its earlier evaluations.
+
+    With benchmark metrics (:mod:`wrappers.benchmark`), each evaluation episode's metrics are stored in
+    ``evaluations.npz`` as ``[n_evals, n_eval_episodes]`` arrays named after the metrics, their means are
+    logged as ``eval/<metric>`` and printed with the evaluation line.
+
+    :param benchmark: ``"auto"``: the metrics of the eval env's environment when it has them and reports
+        benchmark data (an mpe2 env made with ``benchmark_data=True``); None: no metrics; an env id: that
+        environment's metrics (the eval env must report benchmark data)
+    :raises ValueError: if ``benchmark`` names an environment without metrics
     """
 
-    def __init__(self, eval_env, path: Path, eval_freq: int, n_eval_episodes: int, resume: bool = False):
+    def __init__(
+        self,
+        eval_env,
+        path: Path,
+        eval_freq: int,
+        n_eval_episodes: int,
+        resume: bool = False,
+        benchmark: str | None = "auto",
+    ):
         super().__init__()
         self.eval_env = eval_env
         self.path = path
         self.eval_freq = eval_freq
         self.n_eval_episodes = n_eval_episodes
+        self.benchmark = reported_benchmark(eval_env) if benchmark == "auto" else benchmark
+        self.metric_names = benchmark_metrics(self.benchmark) if self.benchmark is not None else ()
         self.timesteps: list[int] = []
         self.results: list[list[float]] = []
         self.ep_lengths: list[list[int]] = []
+        self.metrics: dict[str, list[list[float]]] = {name: [] for name in self.metric_names}
         if resume and path.is_file():
             with np.load(path) as data:
                 if data["results"].ndim == 2 and data["results"].shape[1] == n_eval_episodes:
                     self.timesteps = data["timesteps"].tolist()
                     self.results = data["results"].tolist()
                     self.ep_lengths = data["ep_lengths"].tolist()
+                    shape = (len(self.timesteps), n_eval_episodes)
+                    for name in self.metric_names:
+                        # An earlier part without this metric's array keeps NaN for its evaluations.
+                        saved = data[name] if name in data.files else None
+                        kept = saved if saved is not None and saved.shape == shape else np.full(shape, np.nan)
+                        self.metrics[name] = kept.astype(np.float64).tolist()
         self._last = None
 
     def _on_training_start(self) -> None:
@@ -307,24 +435,41 @@ class EvalCallback(BaseCallback):
         # Drop evaluations a resumed run made again after its checkpoint.
         while self.timesteps and self.timesteps[-1] >= self.num_timesteps:
             self.timesteps.pop(), self.results.pop(), self.ep_lengths.pop()
+            for values in self.metrics.values():
+                values.pop()
+        recorder = BenchmarkRecorder(self.benchmark) if self.benchmark is not None else None
         returns, lengths = evaluate_policy(
-            self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, return_episode_rewards=True
+            self.model,
+            self.eval_env,
+            n_eval_episodes=self.n_eval_episodes,
+            return_episode_rewards=True,
+            callback=recorder,
         )
         self.timesteps.append(self.num_timesteps)
         self.results.append(returns)
         self.ep_lengths.append(lengths)
+        means: dict[str, float] = {}
+        if recorder is not None:
+            for name, values in recorder.arrays().items():
+                self.metrics[name].append(values.tolist())
+                means[name] = float(np.mean(values))
         buffer = _npz_bytes(
             timesteps=np.asarray(self.timesteps, dtype=np.int64),
             results=np.asarray(self.results, dtype=np.float64),
             ep_lengths=np.asarray(self.ep_lengths, dtype=np.int64),
+            **{name: np.asarray(values, dtype=np.float64) for name, values in self.metrics.items()},
         )
         atomic_write_bytes(self.path, buffer)
         self.logger.record("eval/mean_reward", float(np.mean(returns)))
         self.logger.record("eval/std_reward", float(np.std(returns)))
         self.logger.record("eval/mean_ep_length", float(np.mean(lengths)))
+        for name, mean in means.items():
+            self.logger.record(f"eval/{name}", mean)
         if self.verbose >= 1:
+            metrics = "".join(f", {name} {mean:.3f}" for name, mean in means.items())
             print(
                 f"Eval num_timesteps={self.num_timesteps}, team return {np.mean(returns):.2f} +/- {np.std(returns):.2f}"
+                f"{metrics}"
             )
         self.logger.dump(self.num_timesteps)
         return True
@@ -410,6 +555,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         args, hyperparams = prepare(argv)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
+    if args.optimize:
+        from zoo.optimize import optimize
+
+        return optimize(args, hyperparams)
     zoo_params, algo_kwargs = split_hyperparams(hyperparams)
     n_timesteps = zoo_params.get("n_timesteps")
     if n_timesteps is None:
@@ -452,7 +601,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(error))
     eval_env = None
     if args.eval_freq > 0:
-        eval_env = make_mpe_env(args.env, n_envs=1, seed=args.seed + EVAL_SEED_OFFSET, **env_kwargs)
+        # Benchmark data only for evaluation: the training env is left as configured.
+        eval_kwargs = {**env_kwargs, "benchmark_data": True} if has_benchmark(args.env) else env_kwargs
+        eval_env = make_mpe_env(args.env, n_envs=1, seed=args.seed + EVAL_SEED_OFFSET, **eval_kwargs)
 
     # Model.
     algo_class = ALGO_CLASSES[args.algo]
@@ -489,7 +640,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Without --run-name the id is claimed only now, so a run that failed its checks takes none.
     path = run_dir(args.log_folder, args.algo, args.env, args.run_name, create=True)
     checkpoint_dir = path / CHECKPOINT_DIR
-    save_run_config(path, args.algo, args.env, args.seed, args.env_kwargs_parsed, hyperparams)
+    save_run_config(
+        path,
+        args.algo,
+        args.env,
+        args.seed,
+        args.env_kwargs_parsed,
+        hyperparams,
+        critic_input_dims=dict(model.policy.critic_input_dims),
+        n_agents=env.agent_groups.n_agents,
+    )
     recorded = {key: value for key, value in vars(args).items() if key != "env_kwargs_parsed"}
     atomic_save_yaml(path / ARGS_NAME, recorded)
     command = shlex.join([sys.executable, "-m", "zoo.train", *argv]) + "\n"

@@ -211,15 +211,18 @@ def save_run_config(
     seed: int | None,
     env_kwargs: Mapping[str, Any] | None,
     hyperparams: Mapping[str, Any],
+    **facts: Any,
 ) -> Path:
     """Write the run's ``config.yml``: ``algo``, ``env``, ``seed``, ``env_kwargs`` as asked for on the
-    command line (what names the run's group in plots) and the merged ``hyperparams``."""
+    command line (what names the run's group in plots), the merged ``hyperparams`` and any further
+    ``facts`` of the run (``zoo.train`` records ``critic_input_dims``, the critic input width of each group)."""
     config = {
         "algo": algo,
         "env": env_id,
         "seed": seed,
         "env_kwargs": dict(env_kwargs or {}),
         "hyperparams": dict(hyperparams),
+        **facts,
     }
     return atomic_save_yaml(Path(run_path) / CONFIG_NAME, config)
 

@@ -17,6 +17,7 @@ def evaluate_policy(
     deterministic: bool = True,
     return_episode_rewards: bool = False,
     episode_callback: Callable[[dict[str, Any]], None] | None = None,
+    callback: Callable[[dict[str, Any], dict[str, Any]], None] | None = None,
 ) -> tuple[float, float] | tuple[list[float], list[int]]:
     """Run ``n_eval_episodes`` complete episodes and report the team return (the sum over agents).
 
@@ -31,29 +32,42 @@ def evaluate_policy(
         their mean and standard deviation
     :param episode_callback: called with each finished episode's ``info`` (its ``episode`` entry and
         the environment's per-agent infos of the last step)
+    :param callback: ``callback(locals(), globals())`` after every step, once for each env copy ``i``
+        whose episodes are still counted, as in SB3's ``evaluate_policy``; the locals hold ``i``,
+        ``info`` (``infos[i]``, with the per-agent infos under ``"agent_infos"``), ``done`` (the step ended
+        an episode, which is then counted), ``infos``, ``dones``, ``rewards`` (``[n_envs, n_agents]``),
+        ``episode_counts`` and ``episode_count_targets`` (``[n_envs]``; the count does not include this
+        step's episode yet), ``episode_rewards`` and ``episode_lengths`` (the returns and lengths so far)
     :return: mean and standard deviation of the team return, or the per-episode lists
     """
     if not isinstance(env, MultiAgentVecEnv):
         raise TypeError(f"env must be a MultiAgentVecEnv, got {type(env).__name__}")
     if isinstance(n_eval_episodes, bool) or not isinstance(n_eval_episodes, int) or n_eval_episodes < 1:
         raise ValueError(f"n_eval_episodes must be a positive integer, got {n_eval_episodes!r}")
+    if callback is not None and not callable(callback):
+        raise TypeError(f"callback must be callable(locals, globals) or None, got {callback!r}")
     n_envs = env.num_envs
-    targets = np.array([(n_eval_episodes + i) // n_envs for i in range(n_envs)], dtype=int)
-    counts = np.zeros(n_envs, dtype=int)
-    returns: list[float] = []
-    lengths: list[int] = []
+    episode_count_targets = np.array([(n_eval_episodes + i) // n_envs for i in range(n_envs)], dtype=int)
+    episode_counts = np.zeros(n_envs, dtype=int)
+    episode_rewards: list[float] = []
+    episode_lengths: list[int] = []
     obs = env.reset()
-    while (counts < targets).any():
+    while (episode_counts < episode_count_targets).any():
         actions, _ = model.predict(obs, deterministic=deterministic)
-        obs, _, dones, infos = env.step(actions)
+        obs, rewards, dones, infos = env.step(actions)
+        if callback is not None:
+            for i in range(n_envs):
+                if episode_counts[i] < episode_count_targets[i]:
+                    info, done = infos[i], bool(dones[i])
+                    callback(locals(), globals())
         for i in np.flatnonzero(dones):
-            if counts[i] < targets[i]:
+            if episode_counts[i] < episode_count_targets[i]:
                 episode = infos[i]["episode"]
-                returns.append(float(episode["r"]))
-                lengths.append(int(episode["l"]))
-                counts[i] += 1
+                episode_rewards.append(float(episode["r"]))
+                episode_lengths.append(int(episode["l"]))
+                episode_counts[i] += 1
                 if episode_callback is not None:
                     episode_callback(infos[i])
     if return_episode_rewards:
-        return returns, lengths
-    return float(np.mean(returns)), float(np.std(returns))
+        return episode_rewards, episode_lengths
+    return float(np.mean(episode_rewards)), float(np.std(episode_rewards))

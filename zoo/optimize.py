@@ -1,0 +1,590 @@
+"""Hyperparameter tuning with Optuna (``python -m zoo.train ... --optimize``), as rl-baselines3-zoo's
+``--optimize-hyperparameters``.
+
+    python -m zoo.train --algo maddpgk --env simple_spread_v3 --optimize --n-trials 20 --sampler tpe --pruner median
+    python -m zoo.train --algo maddpg --env simple_tag_v3 -n 50000 --optimize --max-total-trials 100 \\
+        --storage postgresql://user@host/optuna --study-name maddpg_tag
+
+Each trial takes the run's hyperparameters (``zoo/hyperparams/<algo>.yml`` with ``--env-kwargs``,
+``--hyperparams``, ``-n`` and ``--n-envs``, see :mod:`zoo.config`), replaces the keys a sampler draws
+(:data:`SAMPLERS`; ``--hyperparams`` may not set these), trains ``n_timesteps`` steps and evaluates
+``--n-evaluations`` times, evenly spaced, on a separate env seeded with ``seed + EVAL_SEED_OFFSET``
+(``--eval-episodes`` episodes each). The mean team return of each evaluation is reported to the pruner,
+which may stop the trial there; a trial's value is the mean team return of its last evaluation and the
+study maximises it. Every trial uses ``--seed``, so trials differ by their hyperparameters only. A trial
+that fails (e.g. a sampled combination the algorithm rejects) is recorded as failed and the study goes on.
+
+The study lives in ``--storage`` (default: the SQLite file ``<log folder>/<algo>/optuna/<env id>[_<label>].db``,
+``<label>`` being :func:`zoo.utils.kwargs_label` of ``--env-kwargs``) under ``--study-name`` (default
+``<algo>_<env id>[_<label>]``). Running the same command again continues the study; any database URL
+Optuna takes (PostgreSQL, MySQL, ...) lets several machines share one. A study remembers the settings
+its trials were run with (hyperparameters, ``--n-evaluations``, ``--eval-episodes``) and refuses others.
+``--n-trials`` trials run each time, and no more once the study holds ``--max-total-trials`` complete or
+pruned trials.
+
+After the study, in ``<log folder>/<algo>/optuna/<study name>/`` (written atomically):
+
+- ``trials.csv``: one row per trial, the columns of Optuna's ``Study.trials_dataframe`` (``number``,
+  ``value``, ``datetime_start``, ``datetime_complete``, ``duration`` in seconds, ``params_<name>``,
+  ``user_attrs_<name>``, ``state``);
+- ``best.yml``: the best trial's hyperparameters as an entry of a hyperparameter file, named by the
+  environment (or its variant ``<env id>_<label>``), ready to paste into ``zoo/hyperparams/<algo>.yml``.
+
+Exit status: 0, 1 when no trial completed, 130 when stopped by Ctrl-C or SIGTERM (the files are still written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import io
+import re
+import signal
+import sys
+import warnings
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+import torch as th
+from optuna.trial import TrialState
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_maddpgk.common.evaluation import evaluate_policy
+from wrappers.mpe import make_mpe_env
+from zoo.config import (
+    MERGED_KEYS,
+    hyperparams_path,
+    load_hyperparams,
+    parse_kv,
+    split_hyperparams,
+    validate_hyperparams,
+)
+from zoo.train import (
+    ALGO_CLASSES,
+    EVAL_SEED_OFFSET,
+    EXIT_INTERRUPTED,
+    make_action_noise,
+    make_parser,
+)
+from zoo.utils import atomic_write_text, kwargs_label, load_yaml, to_yaml
+
+OPTUNA_DIR = "optuna"
+"""Folder of the studies in ``<log folder>/<algo>/``."""
+TRIALS_NAME = "trials.csv"
+BEST_NAME = "best.yml"
+
+STEPS_PER_EVALUATION = 25_000
+"""Without ``--n-evaluations``, one evaluation per this many steps (at least one)."""
+
+NET_ARCHS: dict[str, list[int]] = {
+    "small": [64, 64],
+    "medium": [128, 128],
+    "big": [256, 256],
+    "deep": [64, 64, 64],
+}
+"""Named choices of ``policy_kwargs.net_arch`` (actor and critic alike)."""
+
+K_CHOICES = (1, 2, 3, 4, 6, 8)
+"""Choices of MADDPG-K's ``k``, kept to those below the environment's number of agents."""
+
+CAUGHT = (AssertionError, ValueError, TypeError, RuntimeError, EOFError)
+"""Errors that fail a trial, not the study."""
+
+COUNTED_STATES = (TrialState.COMPLETE, TrialState.PRUNED)
+"""Trial states counted by ``--max-total-trials``."""
+
+
+# ------------------------------------------------------------------------------------------------ samplers
+
+
+def sample_shared_params(trial: optuna.Trial) -> dict[str, Any]:
+    """Hyperparameters common to MADDPG-K, MADDPG and IDDPG, as a hyperparameter file writes them."""
+    net_arch = trial.suggest_categorical("net_arch", list(NET_ARCHS))
+    return {
+        "learning_rate": trial.suggest_float("learning_rate", 1e-4, 5e-2, log=True),
+        "batch_size": trial.suggest_categorical("batch_size", [64, 128, 256, 512, 1024]),
+        "tau": trial.suggest_categorical("tau", [0.001, 0.005, 0.01, 0.02, 0.05]),
+        "gamma": trial.suggest_categorical("gamma", [0.9, 0.95, 0.98, 0.99]),
+        "train_freq": trial.suggest_categorical("train_freq", [1, 10, 25, 50, 100]),
+        "gradient_steps": trial.suggest_categorical("gradient_steps", [1, 2, 4]),
+        "max_grad_norm": trial.suggest_categorical("max_grad_norm", [0.3, 0.5, 1.0, 2.0, 5.0, 10.0]),
+        "actor_regularization": trial.suggest_float("actor_regularization", 1e-5, 1e-1, log=True),
+        "policy_kwargs": {"net_arch": list(NET_ARCHS[net_arch])},
+    }
+
+
+def k_choices(n_agents: int | None = None) -> list[int]:
+    """The choices of ``k`` for ``n_agents`` agents: :data:`K_CHOICES` below ``n_agents`` (``[0]`` for one agent)."""
+    if n_agents is None:
+        return list(K_CHOICES)
+    if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
+        raise ValueError(f"n_agents: expected an integer >= 1, got {n_agents!r}")
+    return [k for k in K_CHOICES if k < n_agents] or [0]
+
+
+def sample_maddpgk_params(trial: optuna.Trial, n_agents: int | None = None) -> dict[str, Any]:
+    """MADDPG-K's hyperparameters: the shared ones and ``k`` (one count for every group, see :func:`k_choices`)."""
+    return {**sample_shared_params(trial), "k": trial.suggest_categorical("k", k_choices(n_agents))}
+
+
+def sample_maddpg_params(trial: optuna.Trial, n_agents: int | None = None) -> dict[str, Any]:
+    """MADDPG's hyperparameters (its critics see every agent: no ``k``)."""
+    return sample_shared_params(trial)
+
+
+def sample_iddpg_params(trial: optuna.Trial, n_agents: int | None = None) -> dict[str, Any]:
+    """IDDPG's hyperparameters (its critics see their own agent only: no ``k``)."""
+    return sample_shared_params(trial)
+
+
+SAMPLERS: dict[str, Callable[[optuna.Trial, int | None], dict[str, Any]]] = {
+    "maddpgk": sample_maddpgk_params,
+    "maddpg": sample_maddpg_params,
+    "iddpg": sample_iddpg_params,
+}
+"""``sampler(trial, n_agents) -> hyperparameters`` of each algorithm."""
+
+
+class _FirstChoiceTrial:
+    """Answers every suggestion with its first choice or lower bound: the keys a sampler sets, without a study."""
+
+    def suggest_float(self, name: str, low: float, high: float, *, step=None, log: bool = False) -> float:
+        return low
+
+    def suggest_int(self, name: str, low: int, high: int, *, step: int = 1, log: bool = False) -> int:
+        return low
+
+    def suggest_categorical(self, name: str, choices):
+        return choices[0]
+
+
+def merge_sample(hyperparams: Mapping[str, Any], sample: Mapping[str, Any]) -> dict[str, Any]:
+    """``hyperparams`` with the sampled values in place (``policy_kwargs`` and the other mappings of
+    :data:`zoo.config.MERGED_KEYS` merged key by key, as a hyperparameter file's entries are)."""
+    merged = dict(hyperparams)
+    for key, value in sample.items():
+        if key in MERGED_KEYS and isinstance(merged.get(key), Mapping) and isinstance(value, Mapping):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    return merged
+
+
+def trial_hyperparams(
+    algo: str, env_id: str, hyperparams: Mapping[str, Any], trial: optuna.Trial, n_agents: int | None = None
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A trial's sample and the checked hyperparameters of its run (``hyperparams`` updated by the sample).
+
+    :raises ValueError: a sampled value that fails the checks of :func:`zoo.config.validate_hyperparams`
+    """
+    sample = SAMPLERS[algo](trial, n_agents)
+    validate_hyperparams(algo, env_id, sample)
+    return sample, validate_hyperparams(algo, env_id, merge_sample(hyperparams, sample))
+
+
+def make_sampler(name: str, n_startup_trials: int = 10, seed: int | None = None) -> optuna.samplers.BaseSampler:
+    """``"tpe"``: TPE after ``n_startup_trials`` random trials; ``"random"``: uniform sampling."""
+    if name == "tpe":
+        return optuna.samplers.TPESampler(n_startup_trials=n_startup_trials, seed=seed)
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    raise ValueError(f"Unknown sampler {name!r}; expected one of ['random', 'tpe']")
+
+
+def make_pruner(name: str, n_startup_trials: int = 10, n_evaluations: int = 1) -> optuna.pruners.BasePruner:
+    """``"median"``: prune below the median of earlier trials at the same evaluation, after
+    ``n_startup_trials`` trials and the first third of the evaluations; ``"halving"``: successive
+    halving; ``"none"``: never prune."""
+    if name == "median":
+        return optuna.pruners.MedianPruner(n_startup_trials=n_startup_trials, n_warmup_steps=n_evaluations // 3)
+    if name == "halving":
+        return optuna.pruners.SuccessiveHalvingPruner(min_resource=1, reduction_factor=4, min_early_stopping_rate=0)
+    if name == "none":
+        return optuna.pruners.NopPruner()
+    raise ValueError(f"Unknown pruner {name!r}; expected one of ['median', 'halving', 'none']")
+
+
+# ------------------------------------------------------------------------------------------------ objective
+
+
+class TrialEvalCallback(BaseCallback):
+    """Every ``eval_freq`` steps, evaluate, report the mean team return to the trial and stop training
+    when the pruner says so (:attr:`is_pruned`)."""
+
+    def __init__(self, trial: optuna.Trial, eval_env, eval_freq: int, n_eval_episodes: int):
+        super().__init__()
+        self.trial = trial
+        self.eval_env = eval_env
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.n_evaluations = 0
+        self.last_mean_return: float | None = None
+        self.is_pruned = False
+        self._last = 0
+
+    def _on_training_start(self) -> None:
+        self._last = self.num_timesteps
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps // self.eval_freq == self._last // self.eval_freq:
+            return True
+        self._last = self.num_timesteps
+        self.evaluate()
+        if self.trial.should_prune():
+            self.is_pruned = True
+            return False
+        return True
+
+    def evaluate(self) -> float:
+        """Evaluate now and report the mean team return as the trial's next intermediate value."""
+        returns, _ = evaluate_policy(
+            self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, return_episode_rewards=True
+        )
+        self.n_evaluations += 1
+        self.last_mean_return = float(np.mean(returns))
+        self.trial.report(self.last_mean_return, self.n_evaluations)
+        if self.verbose >= 1:
+            print(f"Trial {self.trial.number}: {self.num_timesteps} steps, team return {self.last_mean_return:.2f}")
+        return self.last_mean_return
+
+
+class Objective:
+    """Train and evaluate one trial's hyperparameters; the value is the last evaluation's mean team return.
+
+    :param args: the arguments of :func:`zoo.train.prepare` (``algo``, ``env``, ``seed``, ``vec``,
+        ``device``, ``verbose``, ``eval_episodes``)
+    :param hyperparams: the run's checked hyperparameters, which the sample updates
+    :param n_evaluations: evaluations per trial, evenly spaced over ``n_timesteps``
+    """
+
+    def __init__(self, args: argparse.Namespace, hyperparams: Mapping[str, Any], n_evaluations: int):
+        self.args = args
+        self.hyperparams = dict(hyperparams)
+        self.n_evaluations = n_evaluations
+        zoo_params, _ = split_hyperparams(self.hyperparams)
+        self.n_timesteps = int(zoo_params["n_timesteps"])
+        self.n_envs = int(zoo_params.get("n_envs", 1))
+        self.env_kwargs = dict(zoo_params.get("env_kwargs") or {})
+        self.eval_freq = self.n_timesteps // n_evaluations
+        self.n_agents: int | None = None
+        """Agents of the environment, once an env was made."""
+
+    def make_env(self):
+        """The training env (``n_envs`` copies seeded from ``seed``)."""
+        args = self.args
+        return make_mpe_env(args.env, n_envs=self.n_envs, vec=args.vec, seed=args.seed, **self.env_kwargs)
+
+    def make_model(self, env, hyperparams: Mapping[str, Any]):
+        """The algorithm on ``env`` with checked ``hyperparams`` (seeded with ``seed``)."""
+        args = self.args
+        zoo_params, algo_kwargs = split_hyperparams(hyperparams)
+        groups = env.agent_groups
+        algo_kwargs["action_noise"] = make_action_noise(
+            algo_kwargs.get("action_noise"), groups.n_agents, groups.action_max
+        )
+        return ALGO_CLASSES[args.algo](
+            zoo_params.get("policy", "MlpPolicy"),
+            env,
+            verbose=args.verbose if args.verbose >= 2 else 0,
+            seed=args.seed,
+            device=args.device,
+            **algo_kwargs,
+        )
+
+    def __call__(self, trial: optuna.Trial) -> float:
+        args = self.args
+        env = eval_env = None
+        try:
+            env = self.make_env()
+            self.n_agents = env.agent_groups.n_agents
+            _, hyperparams = trial_hyperparams(args.algo, args.env, self.hyperparams, trial, self.n_agents)
+            eval_env = make_mpe_env(args.env, n_envs=1, seed=args.seed + EVAL_SEED_OFFSET, **self.env_kwargs)
+            model = self.make_model(env, hyperparams)
+            callback = TrialEvalCallback(trial, eval_env, self.eval_freq, args.eval_episodes)
+            callback.verbose = 1 if args.verbose >= 2 else 0
+            model.learn(self.n_timesteps, callback=callback)
+            if not callback.is_pruned and callback.n_evaluations < self.n_evaluations:
+                # With several env copies the last step may not cross an evaluation boundary.
+                callback.evaluate()
+            trial.set_user_attr("timesteps", int(model.num_timesteps))
+        except CAUGHT as error:
+            # Kept with the failed trial, so trials.csv tells why it failed.
+            trial.set_user_attr("error", f"{type(error).__name__}: {error}")
+            raise
+        finally:
+            if env is not None:
+                env.close()
+            if eval_env is not None:
+                eval_env.close()
+        if callback.is_pruned:
+            raise optuna.TrialPruned(f"pruned at evaluation {callback.n_evaluations} ({model.num_timesteps} steps)")
+        return callback.last_mean_return
+
+
+# ------------------------------------------------------------------------------------------------ study
+
+
+def study_label(args: argparse.Namespace) -> str:
+    """``<env id>[_<kwargs_label(--env-kwargs)>]``."""
+    label = kwargs_label(args.env_kwargs_parsed)
+    return f"{args.env}_{label}" if label else args.env
+
+
+def optuna_dir(args: argparse.Namespace) -> Path:
+    """``<log folder>/<algo>/optuna``."""
+    return Path(args.log_folder) / args.algo / OPTUNA_DIR
+
+
+def default_storage(args: argparse.Namespace) -> str:
+    """``sqlite:///<log folder>/<algo>/optuna/<env id>[_<label>].db``."""
+    return f"sqlite:///{optuna_dir(args) / study_label(args)}.db"
+
+
+def default_study_name(args: argparse.Namespace) -> str:
+    """``<algo>_<env id>[_<label>]``."""
+    return f"{args.algo}_{study_label(args)}"
+
+
+def study_settings(args: argparse.Namespace, hyperparams: Mapping[str, Any], n_evaluations: int) -> dict[str, Any]:
+    """What a trial's value depends on besides its sample, as plain YAML values (stored with the study)."""
+    return {
+        "algo": args.algo,
+        "env": args.env,
+        "hyperparams": load_yaml(to_yaml(dict(hyperparams))),
+        "n_evaluations": n_evaluations,
+        "eval_episodes": args.eval_episodes,
+    }
+
+
+def shown_url(url: str) -> str:
+    """``url`` with its password masked, for messages and files (``postgresql://user:***@host/db``)."""
+    return re.sub(r"(://[^:/@]*:)[^@/]*@", r"\1***@", url)
+
+
+def _open_storage(url: str) -> optuna.storages.RDBStorage:
+    if url.startswith("sqlite:///") and url != "sqlite:///:memory:":
+        Path(url[len("sqlite:///") :]).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        # Heartbeats let a later run mark the trials of a killed one as failed rather than running forever.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return optuna.storages.RDBStorage(url, heartbeat_interval=60, grace_period=180)
+    except Exception as error:  # sqlalchemy's errors for a bad URL, a missing driver, no server
+        # Not chained: sqlalchemy's own message may hold the password.
+        shown = shown_url(url)
+        raise ValueError(f"--storage {shown!r}: cannot open the database: {str(error).replace(url, shown)}") from None
+
+
+def trials_csv(study: optuna.Study) -> str:
+    """The study's trials as CSV, with the columns of ``Study.trials_dataframe`` (no pandas needed)."""
+    trials = study.get_trials(deepcopy=False)
+    params = sorted({name for trial in trials for name in trial.params})
+    attrs = sorted({name for trial in trials for name in trial.user_attrs})
+    columns = ["number", "value", "datetime_start", "datetime_complete", "duration"]
+    columns += [f"params_{name}" for name in params] + [f"user_attrs_{name}" for name in attrs] + ["state"]
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    for trial in trials:
+        start, end = trial.datetime_start, trial.datetime_complete
+        row = [
+            trial.number,
+            "" if trial.value is None else repr(float(trial.value)),
+            start.isoformat() if start else "",
+            end.isoformat() if end else "",
+            f"{(end - start).total_seconds():.3f}" if start and end else "",
+        ]
+        row += [trial.params.get(name, "") for name in params]
+        row += [trial.user_attrs.get(name, "") for name in attrs]
+        writer.writerow([*row, trial.state.name])
+    return buffer.getvalue()
+
+
+def best_entry(
+    args: argparse.Namespace, trial: optuna.trial.FrozenTrial, n_agents: int | None = None
+) -> tuple[str, dict[str, Any]]:
+    """The name and hyperparameters of the entry that ``best.yml`` holds for ``trial``, checked as a
+    hyperparameter file's entry is (the name: the environment, or its variant when ``--env-kwargs`` is given).
+
+    :raises ValueError: the entry fails the checks of :mod:`zoo.config`
+    """
+    sample = SAMPLERS[args.algo](optuna.trial.FixedTrial(trial.params), n_agents)
+    entry = dict(sample)
+    if args.env_kwargs_parsed:
+        entry = {"env_kwargs": dict(args.env_kwargs_parsed), **entry}
+    validate_hyperparams(args.algo, args.env, entry)
+    load_hyperparams(args.algo, args.env, args.env_kwargs_parsed, entry, hyperparams_path(args.algo, args.conf_file))
+    return study_label(args), entry
+
+
+def best_yaml(args: argparse.Namespace, study: optuna.Study, storage: str, n_agents: int | None = None) -> str:
+    """``best.yml``: a comment on where the entry comes from, then the entry."""
+    trial = study.best_trial
+    name, entry = best_entry(args, trial, n_agents)
+    overrides = {key: value for key, value in parse_kv(args.hyperparams).items() if key not in entry}
+    lines = [
+        f"# Best trial {trial.number} of the study {study.study_name} ({storage}): mean team return {trial.value:.6g}.",
+        f"# Tuned with n_timesteps {study.user_attrs['settings']['hyperparams'].get('n_timesteps')}"
+        + (f" and --hyperparams {to_yaml(overrides, flow=True)}" if overrides else "")
+        + f"; paste into zoo/hyperparams/{args.algo}.yml.",
+    ]
+    return "\n".join(lines) + "\n" + to_yaml({name: entry})
+
+
+def _raise_keyboard_interrupt(signum, frame):
+    # SIGTERM (a cluster's time limit, a sweep stopping its runs) stops the study as Ctrl-C does.
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _tuned_conflicts(algo: str, overrides: Mapping[str, Any]) -> list[str]:
+    """The ``--hyperparams`` keys (``policy_kwargs.net_arch`` style for merged mappings) a sampler sets."""
+    sample = SAMPLERS[algo](_FirstChoiceTrial(), None)
+    conflicts = []
+    for key, value in overrides.items():
+        if key not in sample:
+            continue
+        if key in MERGED_KEYS and isinstance(value, Mapping) and isinstance(sample[key], Mapping):
+            conflicts += [f"{key}.{sub}" for sub in value if sub in sample[key]]
+        else:
+            conflicts.append(key)
+    return conflicts
+
+
+def optimize(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> int:
+    """Run the study of ``--optimize`` (see the module's doc) and write ``trials.csv`` and ``best.yml``.
+
+    Everything is checked before the study starts; a bad value exits with status 2 and a message naming it.
+
+    :param args: the arguments of :func:`zoo.train.prepare`, with ``--optimize``
+    :param hyperparams: the run's checked hyperparameters
+    :return: 0, 1 when no trial completed, :data:`zoo.train.EXIT_INTERRUPTED` when stopped
+    """
+    parser = make_parser()
+    optuna.logging.set_verbosity(optuna.logging.INFO if args.verbose >= 1 else optuna.logging.WARNING)
+    try:
+        setup = _prepare_study(args, hyperparams)
+    except (ValueError, TypeError) as error:
+        parser.error(str(error))
+    study, objective, storage_url, n_trials = setup
+    storage = shown_url(storage_url)
+    out = optuna_dir(args) / study.study_name
+    if args.verbose >= 1:
+        done = len(study.get_trials(deepcopy=False, states=COUNTED_STATES))
+        print(f"Study {study.study_name} in {storage}: {done} trials done, running {n_trials}")
+
+    callbacks = []
+    if args.max_total_trials is not None:
+        callbacks.append(optuna.study.MaxTrialsCallback(args.max_total_trials, states=COUNTED_STATES))
+    status = 0
+    previous_handler = None
+    with contextlib.suppress(ValueError):
+        previous_handler = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    try:
+        if n_trials > 0:
+            study.optimize(
+                objective, n_trials=n_trials, n_jobs=args.n_jobs, catch=CAUGHT, callbacks=callbacks, gc_after_trial=True
+            )
+    except KeyboardInterrupt:
+        print("Interrupted: the study keeps its finished trials; run the same command to go on", file=sys.stderr)
+        status = EXIT_INTERRUPTED
+    finally:
+        if previous_handler is not None:
+            signal.signal(signal.SIGTERM, previous_handler)
+
+    atomic_write_text(out / TRIALS_NAME, trials_csv(study))
+    if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        print(f"No trial of the study {study.study_name} completed; wrote {out / TRIALS_NAME}", file=sys.stderr)
+        return status or 1
+    text = best_yaml(args, study, storage, objective.n_agents)
+    atomic_write_text(out / BEST_NAME, text)
+    if args.verbose >= 1:
+        best = study.best_trial
+        print(f"Best trial: {best.number}, mean team return {best.value:.4g}")
+        print(text, end="")
+        print(f"Wrote {out / TRIALS_NAME} and {out / BEST_NAME}")
+    return status
+
+
+def _prepare_study(
+    args: argparse.Namespace, hyperparams: Mapping[str, Any]
+) -> tuple[optuna.Study, Objective, str, int]:
+    """Check everything, then open (or create) the study: ``(study, objective, storage URL, trials to run)``."""
+    zoo_params, _ = split_hyperparams(hyperparams)
+    n_timesteps = zoo_params.get("n_timesteps")
+    if n_timesteps is None:
+        raise ValueError(f"no n_timesteps for {args.algo} on {args.env}: pass -n or set it in the hyperparameter file")
+    n_envs = zoo_params.get("n_envs", 1)
+    n_evaluations = args.n_evaluations
+    if n_evaluations is None:
+        n_evaluations = max(1, n_timesteps // STEPS_PER_EVALUATION)
+    if n_evaluations > n_timesteps // n_envs:
+        raise ValueError(
+            f"--n-evaluations {n_evaluations}: expected at most n_timesteps // n_envs = {n_timesteps // n_envs} "
+            f"(n_timesteps {n_timesteps}, n_envs {n_envs})"
+        )
+    conflicts = _tuned_conflicts(args.algo, parse_kv(args.hyperparams))
+    if conflicts:
+        raise ValueError(
+            f"--hyperparams sets {conflicts}, which --optimize samples for each trial; leave them out "
+            "(zoo.optimize.SAMPLERS lists what each algorithm samples)"
+        )
+    storage_url = args.storage if args.storage is not None else default_storage(args)
+    study_name = args.study_name if args.study_name is not None else default_study_name(args)
+    th.set_num_threads(args.threads)
+
+    # One env and model with the first choice of every sampled value: errors that would fail every trial
+    # (an environment that rejects its arguments, a per-group setting naming no group) come out here.
+    objective = Objective(args, hyperparams, n_evaluations)
+    env = objective.make_env()
+    objective.n_agents = env.agent_groups.n_agents
+    try:
+        _, probe = trial_hyperparams(args.algo, args.env, hyperparams, _FirstChoiceTrial(), objective.n_agents)
+        probe["buffer_size"] = 1
+        objective.make_model(env, probe)
+    except (ValueError, TypeError) as error:
+        raise ValueError(f"{args.algo} on {args.env}: {error}") from error
+    finally:
+        env.close()
+
+    settings = study_settings(args, hyperparams, n_evaluations)
+    storage = _open_storage(storage_url)
+    try:
+        n_existing = len(optuna.load_study(study_name=study_name, storage=storage).trials)
+    except KeyError:
+        n_existing = 0
+    # A seeded sampler continuing a study must not draw the samples of the study's first trials again.
+    study = optuna.create_study(
+        storage=storage,
+        study_name=study_name,
+        direction="maximize",
+        sampler=make_sampler(args.sampler, args.n_startup_trials, args.seed + n_existing),
+        pruner=make_pruner(args.pruner, args.n_startup_trials, n_evaluations),
+        load_if_exists=True,
+    )
+    if study.direction != optuna.study.StudyDirection.MAXIMIZE:
+        raise ValueError(
+            f"the study {study_name!r} in {shown_url(storage_url)} minimises; --optimize maximises the return"
+        )
+    saved = study.user_attrs.get("settings")
+    if saved is None:
+        study.set_user_attr("settings", settings)
+    else:
+        changed = sorted(key for key in {*settings, *saved} if settings.get(key) != saved.get(key))
+        if "hyperparams" in changed:
+            asked, had = settings["hyperparams"], saved.get("hyperparams") or {}
+            changed.remove("hyperparams")
+            changed += sorted(f"hyperparams.{k}" for k in {*asked, *had} if asked.get(k) != had.get(k))
+        if changed:
+            raise ValueError(
+                f"the study {study_name!r} in {shown_url(storage_url)} was run with other settings: {changed} differ; "
+                "run it with its own, or pick another --study-name"
+            )
+    n_trials = args.n_trials
+    if args.max_total_trials is not None:
+        done = len(study.get_trials(deepcopy=False, states=COUNTED_STATES))
+        n_trials = max(0, min(n_trials, args.max_total_trials - done))
+    return study, objective, storage_url, n_trials
