@@ -148,6 +148,21 @@ def test_dry_run_prints_the_commands_and_runs_nothing(tmp_path, capsys):
     assert not any(tmp_path.iterdir())
 
 
+def test_evaluation_and_checkpoint_flags_reach_every_run(tmp_path, capsys):
+    argv = ["--envs", "simple_spread_v3", "--seeds", "0", "1", "-f", str(tmp_path), "--dry-run"]
+    argv += ["--eval-freq", "500", "--eval-episodes", "3", "--save-freq", "1000"]
+    assert sweep.main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2
+    for line in lines:
+        command = shlex.split(line)
+        assert command[command.index("--eval-freq") + 1] == "500"
+        assert command[command.index("--eval-episodes") + 1] == "3"
+        assert command[command.index("--save-freq") + 1] == "1000"
+    with pytest.raises(ValueError, match="--eval-episodes must be >= 1, got 0"):
+        sweep.main([*argv[:7], "--eval-episodes", "0"])
+
+
 def test_main_checks_hyperparameters_before_running(tmp_path):
     with pytest.raises(ValueError, match="Unknown hyperparameter 'k' for maddpg"):
         sweep.main(["--algos", "maddpg", "--envs", "simple_spread_v3", "-f", str(tmp_path), "--hyperparams", "k:1"])

@@ -130,9 +130,13 @@ def train_command(
     hyperparams: Sequence[str] = (),
     threads: int | None = 1,
     prefix: Sequence[str] = TRAIN_COMMAND,
+    train_args: Sequence[str] = (),
 ) -> list[str]:
     """The command line of one run: ``prefix --algo A --env E [--env-kwargs K:V ...] --seed S
-    --log-folder LOG --run-name NAME [-n T] [--hyperparams K:V ...] [--threads N]``."""
+    --log-folder LOG --run-name NAME [-n T] [--hyperparams K:V ...] [--threads N] [train_args ...]``.
+
+    :param train_args: further ``zoo.train`` arguments, e.g. ``["--eval-freq", "10000"]``
+    """
     command = [*prefix, "--algo", algo, "--env", env_id]
     if env_kwargs:
         command += ["--env-kwargs", *(f"{key}:{to_yaml(value, flow=True)}" for key, value in env_kwargs.items())]
@@ -143,7 +147,7 @@ def train_command(
         command += ["--hyperparams", *hyperparams]
     if threads is not None:
         command += ["--threads", str(threads)]
-    return command
+    return command + list(train_args)
 
 
 def expand(
@@ -157,6 +161,7 @@ def expand(
     hyperparams: Sequence[str] = (),
     threads: int | None = 1,
     prefix: Sequence[str] = TRAIN_COMMAND,
+    train_args: Sequence[str] = (),
 ) -> list[Run]:
     """The runs of a sweep, algorithm-major: ``algos x envs x env_kwargs_grid x seeds``.
 
@@ -165,6 +170,7 @@ def expand(
     :param hyperparams: ``KEY:VALUE`` overrides passed to every run
     :param threads: torch threads of each run (``--threads``); None passes none
     :param prefix: the command a run's arguments follow (tests give a stand-in for ``zoo.train``)
+    :param train_args: further ``zoo.train`` arguments of every run (see :func:`train_command`)
     """
     for name, values in (("algos", algos), ("envs", envs), ("seeds", seeds)):
         if isinstance(values, str) or not values:
@@ -191,7 +197,9 @@ def expand(
         path = run_dir(log_folder, algo, env_id, name)
         if path in seen:
             raise ValueError(f"the sweep has the run {algo}/{name} twice")
-        command = train_command(algo, env_id, kwargs, seed, log_folder, name, n_timesteps, hyperparams, threads, prefix)
+        command = train_command(
+            algo, env_id, kwargs, seed, log_folder, name, n_timesteps, hyperparams, threads, prefix, train_args
+        )
         seen[path] = Run(algo, env_id, kwargs, seed, name, path, command)
         runs.append(seen[path])
     return runs
@@ -436,6 +444,9 @@ def make_parser() -> argparse.ArgumentParser:
         "--hyperparams", nargs="+", default=[], metavar="KEY:VALUE", help="overrides for every run: learning_rate:0.001"
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (and CPUs) of each run")
+    parser.add_argument("--eval-freq", type=int, default=None, help="zoo.train's --eval-freq for every run")
+    parser.add_argument("--eval-episodes", type=int, default=None, help="zoo.train's --eval-episodes for every run")
+    parser.add_argument("--save-freq", type=int, default=None, help="zoo.train's --save-freq for every run")
     parser.add_argument("--backend", choices=BACKENDS, default="local")
     parser.add_argument(
         "--jobs",
@@ -462,6 +473,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    if args.eval_episodes is not None and args.eval_episodes < 1:
+        raise ValueError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+    train_args = []
+    for flag in ("eval_freq", "eval_episodes", "save_freq"):
+        if getattr(args, flag) is not None:
+            train_args += [f"--{flag.replace('_', '-')}", str(getattr(args, flag))]
     runs = expand(
         args.algos,
         args.envs,
@@ -473,6 +490,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.hyperparams,
         args.threads,
         shlex.split(args.train_command),
+        train_args,
     )
     _check_hyperparams(runs, args.hyperparams)
     if args.dry_run:

@@ -1,0 +1,655 @@
+"""The paper's figures, reproduced with one command each (``python -m zoo.reproduce <figure>``).
+
+    python -m zoo.reproduce spread --budget quick --out docs/results/quick
+    python -m zoo.reproduce tag --budget paper --jobs 16
+    python -m zoo.reproduce runtime --budget quick --out docs/results/quick
+    python -m zoo.reproduce spread --budget quick --dry-run      # the runs, without running them
+
+Figures (:data:`FIGURES`):
+
+- ``tag``: simple_tag_v3 (3 adversaries, 1 good agent, 2 obstacles), DDPG (``iddpg``), MADDPG and MADDPG-K;
+- ``spread``: simple_spread_v3, N in {3, 5, 7, 9}, MADDPG-K (k=2) against MADDPG;
+- ``adversary``: simple_adversary_v3, N in {3, 5, 7, 9} good agents (and one adversary), k=2 against MADDPG;
+- ``runtime``: training time per 100 episodes against the number of agents (simple_spread), MADDPG-K
+  against MADDPG with the same networks, and mpe2 stepping alone.
+
+MPE observations grow with n, so under MADDPG-K the critic input still grows with n through each
+agent's observation. ``spread`` and ``adversary`` therefore also run with bounded observations (mpe2's
+``num_agent_neighbors`` and ``num_landmark_neighbors``, :data:`BOUNDED`), where the critic input of
+MADDPG-K is the same for every n; ``--observations full`` or ``bounded`` runs one of the two.
+Every run's ``config.yml`` records its critic input width (``critic_input_dims``), and the runs table
+lists it.
+
+Budgets (:data:`BUDGETS`): ``paper`` is the paper's, 50 000 episodes of 25 steps and 10 seeds, with the
+settings of ``zoo/hyperparams``; ``quick`` is what two CPU cores train in about an hour per figure:
+2000 episodes, 3 seeds, N in {3, 5}, and learning after 1024 steps instead of the paper's 25 600 random
+ones (which would be half of so short a run). Quick curves show early learning, not the paper's end.
+
+Runs are ``zoo.train`` runs started by :mod:`zoo.sweep` (``--jobs`` at a time, or on a Ray cluster with
+``--backend ray``) into ``<log folder>/<algo>/<run name>`` with ``<log folder>`` = ``logs/reproduce/<budget>``
+by default; a finished run is skipped, so an interrupted reproduction continues where it stopped.
+Then, in ``--out`` (default ``<log folder>/figures``):
+
+- ``<figure>.png``: learning curves (team return of the training episodes, mean and 95% bootstrap CI
+  over seeds), one panel per N and observation kind;
+- ``<figure>.csv``: the curves' points; ``<figure>_final.csv``: final return per curve (mean of each
+  seed's last 10% of episodes);
+- ``<figure>_runs.csv``: one row per run: critic input width, seconds, final training return, and the last
+  evaluation's return and benchmark metrics (``evaluations.npz``);
+- ``<figure>.md``: the command, the budget, the machine and the tables, ready for ``docs/``.
+
+``runtime`` writes ``runtime.png``, ``runtime.csv`` and ``runtime.md``: per n and algorithm, the median
+(min-max) over ``repeats`` interleaved measurements of ``learn()`` over ``episodes`` episodes after a
+warm-up past ``learning_starts``, scaled to 100 episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import math
+import shlex
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from zoo import plot, sweep
+from zoo.utils import atomic_write_bytes, atomic_write_text, load_run_config, to_yaml
+
+MAX_CYCLES = 25
+"""Steps of an MPE episode (the paper's, and mpe2's default)."""
+
+BOUNDED: dict[str, dict[str, int]] = {
+    # Each agent observes its 2 nearest other agents (what a k=2 critic sees of the others) and the
+    # 3 nearest landmarks (as many as N=3 has).
+    "simple_spread_v3": {"num_agent_neighbors": 2, "num_landmark_neighbors": 3},
+    # The goal's relative position stays in good agents' observations whatever the bound.
+    "simple_adversary_v3": {"num_agent_neighbors": 2, "num_landmark_neighbors": 2},
+}
+"""The bounded-observation arguments of each environment's figure."""
+
+OBSERVATIONS = ("full", "bounded")
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    """One learning figure of the paper: an environment, the algorithms, and the sizes it scales."""
+
+    name: str
+    env_id: str
+    algos: tuple[str, ...]
+    title: str
+    sizes: tuple[int, ...] = ()
+    """Values of ``N`` (none: one size, the YAML's)."""
+    bounded: Mapping[str, int] | None = None
+    """Environment arguments of the bounded-observation runs (None: none)."""
+
+    def points(self, sizes: Sequence[int] | None, observations: Sequence[str]) -> list[dict[str, Any]]:
+        """The environment arguments of each panel: ``sizes x observations`` (sizes None: the YAML's N)."""
+        points = []
+        for n in sizes or [None]:
+            for kind in observations:
+                if kind == "bounded" and self.bounded is None:
+                    continue
+                point: dict[str, Any] = {} if n is None else {"N": n}
+                if kind == "bounded":
+                    point.update(self.bounded)
+                points.append(point)
+        return points
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How long, how many seeds, which sizes."""
+
+    name: str
+    episodes: int
+    seeds: tuple[int, ...]
+    sizes: tuple[int, ...] | None
+    """Values of ``N`` (None: every size of the figure)."""
+    hyperparams: tuple[str, ...] = ()
+    """``KEY:VALUE`` overrides of every run."""
+    eval_episodes: int = 20
+    n_evaluations: int = 5
+    runtime_sizes: tuple[int, ...] = ()
+    runtime_episodes: int = 8
+    runtime_repeats: int = 3
+
+    @property
+    def n_timesteps(self) -> int:
+        return self.episodes * MAX_CYCLES
+
+
+FIGURES: dict[str, FigureSpec] = {
+    "tag": FigureSpec("tag", "simple_tag_v3", ("iddpg", "maddpg", "maddpgk"), "Simple Tag: DDPG, MADDPG and MADDPG-K"),
+    "spread": FigureSpec(
+        "spread",
+        "simple_spread_v3",
+        ("maddpgk", "maddpg"),
+        "Simple Spread: MADDPG-K (k=2) and MADDPG",
+        (3, 5, 7, 9),
+        BOUNDED["simple_spread_v3"],
+    ),
+    "adversary": FigureSpec(
+        "adversary",
+        "simple_adversary_v3",
+        ("maddpgk", "maddpg"),
+        "Simple Adversary: MADDPG-K (k=2) and MADDPG",
+        (3, 5, 7, 9),
+        BOUNDED["simple_adversary_v3"],
+    ),
+}
+"""The learning figures; ``runtime`` is measured by :func:`runtime`."""
+
+FIGURE_NAMES = (*FIGURES, "runtime")
+
+BUDGETS: dict[str, Budget] = {
+    "paper": Budget(
+        "paper",
+        episodes=50_000,
+        seeds=tuple(range(10)),
+        sizes=None,
+        runtime_sizes=(10, 20, 30, 40, 50, 60),
+        runtime_episodes=100,
+        runtime_repeats=3,
+    ),
+    "quick": Budget(
+        "quick",
+        episodes=2000,
+        seeds=(0, 1, 2),
+        sizes=(3, 5),
+        hyperparams=("learning_starts:1024",),
+        runtime_sizes=(3, 6, 12, 24),
+        runtime_episodes=8,
+        runtime_repeats=3,
+    ),
+}
+
+RUNTIME_ALGOS = ("maddpgk", "maddpg")
+
+
+@dataclass
+class Plan:
+    """The runs of one learning figure."""
+
+    figure: FigureSpec
+    budget: Budget
+    n_timesteps: int = 0
+    runs: list[sweep.Run] = field(default_factory=list)
+    observations: dict[Path, str] = field(default_factory=dict)
+    """Run folder -> ``full`` or ``bounded``."""
+
+
+def _positive_ints(name: str, values: Sequence[int] | None) -> None:
+    if values is None:
+        return
+    if isinstance(values, (str, bytes)) or not values:
+        raise ValueError(f"{name} must be a non-empty list of integers, got {values!r}")
+    for value in values:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"{name} must be integers >= 0, got {value!r} in {list(values)}")
+    if len(set(values)) != len(values):
+        raise ValueError(f"{name} repeats a value: {list(values)}")
+
+
+def plan(
+    figure: str,
+    budget: str = "quick",
+    log_folder: str | Path | None = None,
+    sizes: Sequence[int] | None = None,
+    seeds: Sequence[int] | None = None,
+    observations: Sequence[str] = OBSERVATIONS,
+    episodes: int | None = None,
+    threads: int = 1,
+    prefix: Sequence[str] = sweep.TRAIN_COMMAND,
+) -> Plan:
+    """The runs a learning figure needs under a budget, checked (nothing is written).
+
+    :param sizes: values of N instead of the budget's (figures that scale N only)
+    :param seeds: seeds instead of the budget's
+    :param observations: ``full`` and/or ``bounded``
+    :param episodes: episodes per run instead of the budget's
+    :raises ValueError: an unknown figure, budget, size or observation kind, naming it
+    """
+    if figure not in FIGURES:
+        raise ValueError(f"unknown figure {figure!r}; expected one of {list(FIGURES)} (or 'runtime', run by runtime())")
+    if budget not in BUDGETS:
+        raise ValueError(f"unknown budget {budget!r}; expected one of {list(BUDGETS)}")
+    spec, chosen = FIGURES[figure], BUDGETS[budget]
+    _positive_ints("sizes", sizes)
+    _positive_ints("seeds", seeds)
+    if sizes is not None and not spec.sizes:
+        raise ValueError(
+            f"the {figure} figure has one size; --sizes applies to {[f for f in FIGURES if FIGURES[f].sizes]}"
+        )
+    if sizes is not None and min(sizes) < 2:
+        raise ValueError(f"sizes must be >= 2 agents, got {list(sizes)}")
+    if isinstance(observations, str) or not observations or any(kind not in OBSERVATIONS for kind in observations):
+        raise ValueError(f"observations must be a non-empty list from {list(OBSERVATIONS)}, got {observations!r}")
+    if episodes is not None and (isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1):
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if sizes is None and spec.sizes:
+        sizes = chosen.sizes or spec.sizes
+    n_episodes = episodes or chosen.episodes
+    n_timesteps = n_episodes * MAX_CYCLES
+    eval_freq = max(MAX_CYCLES, n_timesteps // chosen.n_evaluations)
+    train_args = ["--eval-freq", str(eval_freq), "--eval-episodes", str(chosen.eval_episodes)]
+    folder = Path(log_folder) if log_folder is not None else Path("logs") / "reproduce" / budget
+    points = spec.points(sizes, list(dict.fromkeys(observations)))
+    runs = sweep.expand(
+        spec.algos,
+        [spec.env_id],
+        list(seeds if seeds is not None else chosen.seeds),
+        folder,
+        points,
+        None,
+        n_timesteps,
+        chosen.hyperparams,
+        threads,
+        prefix,
+        train_args,
+    )
+    bounded_keys = set(spec.bounded or ())
+    kinds = {run.path: "bounded" if bounded_keys & set(run.env_kwargs) else "full" for run in runs}
+    return Plan(spec, chosen, n_timesteps, runs, kinds)
+
+
+# ------------------------------------------------------------------------------------------------ results
+
+
+def _evaluation_summary(path: Path) -> dict[str, float]:
+    """The last evaluation of a run: mean return and the mean of each benchmark metric."""
+    file = path / "evaluations.npz"
+    if not file.is_file():
+        return {}
+    with np.load(file) as data:
+        if "results" not in data or len(data["timesteps"]) == 0:
+            return {}
+        summary = {"eval_steps": int(data["timesteps"][-1]), "eval_return": float(np.mean(data["results"][-1]))}
+        for key in data.files:
+            if key not in ("timesteps", "results", "ep_lengths") and data[key].ndim == 2 and len(data[key]):
+                summary[f"eval_{key}"] = float(np.nanmean(data[key][-1]))
+    return summary
+
+
+def _dims_label(dims: Any) -> str:
+    if isinstance(dims, Mapping):
+        return " ".join(f"{group}:{width}" for group, width in dims.items())
+    return "" if dims is None else str(dims)
+
+
+def run_rows(
+    planned: Plan, results: Sequence[sweep.RunResult] | None = None, last: float = 0.1
+) -> list[dict[str, Any]]:
+    """One row per run of the plan: what it was, its critic input width, its final returns."""
+    seconds = {result.run.path: result for result in results or ()}
+    rows = []
+    for run in planned.runs:
+        config = load_run_config(run.path)
+        row: dict[str, Any] = {
+            "algo": run.algo,
+            "env": run.env_id,
+            "N": run.env_kwargs.get("N", (config.get("env_kwargs") or {}).get("N", "")),
+            "observations": planned.observations[run.path],
+            "env_kwargs": to_yaml(run.env_kwargs, flow=True),
+            "seed": run.seed,
+            "n_agents": config.get("n_agents", ""),
+            "critic_input_dims": _dims_label(config.get("critic_input_dims")),
+            "finished": run.finished,
+            "seconds": f"{seconds[run.path].seconds:.1f}" if run.path in seconds else "",
+        }
+        final = math.nan
+        if (run.path / plot.MONITOR_NAME).is_file():
+            curve = plot.load_run(run.path, run.algo)
+            if len(curve.x):
+                inside = curve.x > curve.x[-1] * (1 - last)
+                final = float(curve.returns[inside].mean())
+        row["final_train_return"] = final
+        row.update(_evaluation_summary(run.path))
+        row["run_dir"] = str(run.path)
+        rows.append(row)
+    return rows
+
+
+def _format(value: Any) -> str:
+    if isinstance(value, float):
+        return "nan" if math.isnan(value) else f"{value:.3g}" if abs(value) < 10 else f"{value:.2f}"
+    return str(value)
+
+
+def _markdown(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+    lines = ["| " + " | ".join(columns) + " |", "|" + "|".join("---" for _ in columns) + "|"]
+    lines += ["| " + " | ".join(_format(row.get(column, "")) for column in columns) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def critic_size_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Critic input width per algorithm, N and observation kind (one line each, from the runs' configs)."""
+    seen: dict[tuple, dict[str, Any]] = {}
+    for row in rows:
+        if row["critic_input_dims"]:
+            key = (row["observations"], row["N"], row["algo"])
+            seen.setdefault(key, {k: row[k] for k in ("observations", "N", "algo", "n_agents", "critic_input_dims")})
+    return _markdown(
+        [seen[key] for key in sorted(seen, key=str)], ("observations", "N", "algo", "n_agents", "critic_input_dims")
+    )
+
+
+def write_figure(
+    planned: Plan,
+    out: str | Path,
+    results: Sequence[sweep.RunResult] | None = None,
+    command: str = "",
+    machine: str = "",
+) -> dict[str, Path]:
+    """Plot the plan's finished runs and write the figure's files (see the module's description)."""
+    out = Path(out)
+    name = planned.figure.name
+    curves_of = [plot.load_run(run.path, run.algo) for run in planned.runs if (run.path / plot.MONITOR_NAME).is_file()]
+    if not curves_of:
+        raise ValueError(f"no run of the {name} figure has episodes yet under {planned.runs[0].path.parents[1]}")
+    env_kwargs = {run.path: run.env_kwargs for run in planned.runs}
+    for curve in curves_of:
+        # Panels are titled "N5" and "N5 bounded obs" rather than by every environment argument.
+        n = env_kwargs[curve.path].get("N")
+        bounded = planned.observations[curve.path] == "bounded"
+        curve.group = " ".join(
+            part for part in ("" if n is None else f"N{n}", "bounded obs" if bounded else "") if part
+        )
+    files = {
+        "png": out / f"{name}.png",
+        "csv": out / f"{name}.csv",
+        "final": out / f"{name}_final.csv",
+        "runs": out / f"{name}_runs.csv",
+        "md": out / f"{name}.md",
+    }
+    title = f"{planned.figure.title} ({planned.budget.name} budget)"
+    curves = plot.plot_runs(curves_of, files["png"], title=title)
+    plot.write_csv(files["csv"], plot.curve_rows(curves), plot.CURVE_COLUMNS)
+    table = plot.final_table(curves)
+    plot.write_csv(files["final"], table)
+    rows = run_rows(planned, results)
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    plot.write_csv(files["runs"], rows, columns)
+
+    budget = planned.budget
+    seeds = sorted({run.seed for run in planned.runs})
+    text = io.StringIO()
+    text.write(f"# {planned.figure.title}: {budget.name} budget\n\n")
+    if command:
+        text.write(f"Command: `{command}`\n\n")
+    text.write(
+        f"{len(planned.runs)} runs ({sum(r.finished for r in planned.runs)} finished): "
+        f"{planned.n_timesteps} steps ({planned.n_timesteps // MAX_CYCLES} episodes) each, seeds {seeds}, "
+        f"hyperparameters of zoo/hyperparams with {list(budget.hyperparams) or 'no overrides'}.\n"
+    )
+    if machine:
+        text.write(f"\n{machine}\n")
+    text.write(f"\n![{name}]({files['png'].name})\n\n## Final training return\n\n")
+    text.write("Mean over seeds of each seed's mean team return over its last 10% of training episodes.\n\n")
+    text.write(plot.markdown_table(table) + "\n\n## Critic input width\n\n")
+    text.write(critic_size_table(rows) + "\n\n## Runs\n\n")
+    shown = [
+        c for c in ("algo", "N", "observations", "seed", "seconds", "final_train_return", "eval_return") if c in columns
+    ]
+    shown += [c for c in columns if c.startswith("eval_") and c not in shown and c != "eval_steps"]
+    text.write(_markdown(rows, shown) + "\n")
+    atomic_write_text(files["md"], text.getvalue())
+    return files
+
+
+# ------------------------------------------------------------------------------------------------ runtime
+
+
+def _runtime_model(algo: str, n: int, seed: int = 0):
+    from wrappers.mpe import make_mpe_env
+    from zoo.config import load_hyperparams, split_hyperparams
+    from zoo.train import ALGO_CLASSES
+
+    zoo_params, algo_kwargs = split_hyperparams(load_hyperparams(algo, "simple_spread_v3", {"N": n}))
+    env_kwargs = dict(zoo_params.get("env_kwargs") or {})
+    env = make_mpe_env("simple_spread_v3", seed=seed, **env_kwargs)
+    # Warm up past one batch rather than the paper's 25 600 random steps: only the timed part counts.
+    algo_kwargs["learning_starts"] = algo_kwargs["batch_size"]
+    algo_kwargs.pop("action_noise", None)
+    return ALGO_CLASSES[algo]("MlpPolicy", env, seed=seed, **algo_kwargs)
+
+
+def runtime(
+    sizes: Sequence[int], episodes: int, repeats: int, algos: Sequence[str] = RUNTIME_ALGOS, verbose: bool = True
+) -> list[dict[str, Any]]:
+    """Seconds per 100 training episodes of simple_spread at each n, for each algorithm and for mpe2 alone.
+
+    Per n, each model is warmed up past ``learning_starts``, then ``learn()`` over ``episodes`` episodes
+    and mpe2 stepping with random actions over as many steps are timed ``repeats`` times, interleaved.
+    """
+    from zoo.benchmark.adapter import bare_steps_per_second
+    from zoo.benchmark.common import interleaved, summary
+
+    _positive_ints("sizes", sizes)
+    for name, value in (("episodes", episodes), ("repeats", repeats)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    steps = episodes * MAX_CYCLES
+    rows = []
+    for n in sizes:
+        models = {algo: _runtime_model(algo, n) for algo in algos}
+        for model in models.values():
+            model.learn(model.learning_starts + MAX_CYCLES * 4)
+
+        def timed(model) -> float:
+            start = time.perf_counter()
+            model.learn(steps, reset_num_timesteps=False)
+            return time.perf_counter() - start
+
+        candidates = {algo: (lambda model=model: timed(model)) for algo, model in models.items()}
+        candidates["mpe2"] = lambda n=n: steps / bare_steps_per_second(n, steps)
+        times = interleaved(candidates, repeats)
+        for name, values in times.items():
+            median, low, high = summary([value * 100 / episodes for value in values])
+            dims = models[name].policy.critic_input_dims if name in models else {}
+            rows.append(
+                {
+                    "n_agents": n,
+                    "algo": name,
+                    "seconds_per_100_episodes": median,
+                    "min": low,
+                    "max": high,
+                    "repeats": repeats,
+                    "episodes_timed": episodes,
+                    "critic_input_dims": _dims_label(dims),
+                }
+            )
+            if verbose:
+                print(f"n={n:3d} {name:8s} {median:8.2f} s / 100 episodes (min {low:.2f}, max {high:.2f})", flush=True)
+        for model in models.values():
+            model.env.close()
+    return rows
+
+
+def write_runtime(
+    rows: Sequence[Mapping[str, Any]], out: str | Path, budget: str, command: str = "", machine: str = ""
+) -> dict[str, Path]:
+    """``runtime.png`` (time per 100 episodes against n), ``runtime.csv`` and ``runtime.md``."""
+    from matplotlib.figure import Figure
+
+    out = Path(out)
+    files = {"png": out / "runtime.png", "csv": out / "runtime.csv", "md": out / "runtime.md"}
+    plot.write_csv(files["csv"], rows)
+    figure = Figure(figsize=(6, 4.2), layout="constrained")
+    ax = figure.subplots()
+    labels = {"maddpgk": "MADDPG-K (k=2)", "maddpg": "MADDPG", "iddpg": "DDPG", "mpe2": "mpe2 alone (random actions)"}
+    for i, algo in enumerate(dict.fromkeys(row["algo"] for row in rows)):
+        mine = [row for row in rows if row["algo"] == algo]
+        n = [row["n_agents"] for row in mine]
+        ax.plot(
+            n,
+            [row["seconds_per_100_episodes"] for row in mine],
+            marker="o",
+            color=f"C{i}",
+            label=labels.get(algo, algo),
+        )
+        ax.fill_between(
+            n, [row["min"] for row in mine], [row["max"] for row in mine], color=f"C{i}", alpha=0.2, linewidth=0
+        )
+    ax.set_xlabel("number of agents")
+    ax.set_ylabel("seconds per 100 training episodes")
+    ax.set_title(f"Runtime scaling, simple_spread ({budget} budget)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=120)
+    atomic_write_bytes(files["png"], buffer.getvalue())
+    text = io.StringIO()
+    text.write(f"# Runtime scaling: {budget} budget\n\n")
+    if command:
+        text.write(f"Command: `{command}`\n\n")
+    if machine:
+        text.write(f"{machine}\n\n")
+    text.write(
+        "Seconds per 100 training episodes of simple_spread (updates every 100 steps, batch 1024, 64x64 networks "
+        "for both algorithms), median (min-max) of interleaved repeats, scaled from the episodes timed.\n\n"
+        f"![runtime]({files['png'].name})\n\n"
+    )
+    text.write(
+        _markdown(rows, ("n_agents", "algo", "seconds_per_100_episodes", "min", "max", "critic_input_dims")) + "\n"
+    )
+    atomic_write_text(files["md"], text.getvalue())
+    return files
+
+
+# ------------------------------------------------------------------------------------------------ command line
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m zoo.reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("figure", choices=FIGURE_NAMES, help="the paper's figure")
+    parser.add_argument("--budget", choices=list(BUDGETS), default="quick")
+    parser.add_argument("--sizes", type=int, nargs="+", default=None, help="values of N instead of the budget's")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds instead of the budget's")
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="episodes per run (or timed, runtime) instead of the budget's"
+    )
+    parser.add_argument(
+        "--observations", nargs="+", choices=OBSERVATIONS, default=list(OBSERVATIONS), help="full and/or bounded"
+    )
+    parser.add_argument("-f", "--log-folder", default=None, help="runs' folder (default: logs/reproduce/<budget>)")
+    parser.add_argument("--out", default=None, help="figure files' folder (default: <log folder>/figures)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of each run")
+    parser.add_argument("--jobs", type=int, default=None, help="runs at a time (default: CPUs / threads)")
+    parser.add_argument("--backend", choices=sweep.BACKENDS, default="local")
+    parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
+    parser.add_argument("--timeout", type=float, default=None, help="seconds after which a run is stopped as failed")
+    parser.add_argument(
+        "--repeats", type=int, default=None, help="runtime: interleaved repeats instead of the budget's"
+    )
+    parser.add_argument("--dry-run", action="store_true", help="print the runs' commands and run nothing")
+    parser.add_argument(
+        "--plot-only", action="store_true", help="draw the figure from the runs there are, training none"
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The command line; 0 when every run finished, 1 when some failed (the figure is drawn from the rest)."""
+    from zoo.benchmark.common import machine_line, set_single_thread
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    if args.jobs is not None and args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
+    budget = BUDGETS[args.budget]
+    log_folder = Path(args.log_folder) if args.log_folder else Path("logs") / "reproduce" / args.budget
+    out = Path(args.out) if args.out else log_folder / "figures"
+    command = shlex.join(["python", "-m", "zoo.reproduce", *argv])
+
+    if args.figure == "runtime":
+        sizes = args.sizes or budget.runtime_sizes
+        episodes = args.episodes or budget.runtime_episodes
+        repeats = args.repeats or budget.runtime_repeats
+        try:
+            _positive_ints("--sizes", sizes)
+            if min(sizes) < 2:
+                raise ValueError(f"--sizes must be >= 2 agents, got {list(sizes)}")
+            if episodes < 1 or repeats < 1:
+                raise ValueError(f"--episodes and --repeats must be >= 1, got {episodes} and {repeats}")
+        except ValueError as error:
+            parser.error(str(error))
+        if args.dry_run:
+            print(
+                f"runtime: n in {list(sizes)}, {episodes} episodes timed, {repeats} repeats, "
+                f"algos {list(RUNTIME_ALGOS)}"
+            )
+            return 0
+        set_single_thread(args.threads)
+        machine = machine_line()
+        print(machine)
+        rows = runtime(sizes, episodes, repeats)
+        files = write_runtime(rows, out, args.budget, command, machine)
+        print("\n".join(f"{kind}: {path}" for kind, path in files.items()))
+        return 0
+
+    try:
+        planned = plan(
+            args.figure,
+            args.budget,
+            log_folder,
+            args.sizes,
+            args.seeds,
+            args.observations,
+            args.episodes,
+            args.threads,
+        )
+        sweep._check_hyperparams(planned.runs, budget.hyperparams)
+    except (ValueError, TypeError) as error:
+        parser.error(str(error))
+    if args.dry_run:
+        for run in planned.runs:
+            print(f"# finished, skipped: {shlex.join(run.command)}" if run.finished else shlex.join(run.command))
+        return 0
+    results: list[sweep.RunResult] = []
+    if not args.plot_only:
+        done = iter(range(1, len(planned.runs) + 1))
+
+        def report(result: sweep.RunResult) -> None:
+            where = f"  log: {result.log}" if result.status == "failed" else ""
+            print(
+                f"[{next(done)}/{len(planned.runs)}] {result.status:8} {result.run.algo}/{result.run.name} "
+                f"{result.seconds:.1f} s{where}",
+                flush=True,
+            )
+
+        if args.backend == "ray":
+            init_kwargs = {"num_cpus": args.jobs} if args.address is None and args.jobs is not None else {}
+            results = sweep.run_ray(planned.runs, args.address, args.timeout, report, args.threads, **init_kwargs)
+        else:
+            import os
+
+            jobs = args.jobs or max(1, (os.cpu_count() or 1) // args.threads)
+            results = sweep.run_local(planned.runs, jobs, args.timeout, report)
+        sweep.write_csv(log_folder / f"{args.figure}_{sweep.CSV_NAME}", results)
+    try:
+        files = write_figure(planned, out, results, command, machine_line())
+    except ValueError as error:
+        print(error, file=sys.stderr)
+        return 1
+    print(Path(files["md"]).read_text())
+    print("\n".join(f"{kind}: {path}" for kind, path in files.items()))
+    failed = [result for result in results if result.status == "failed"]
+    for result in failed:
+        print(f"failed: {result.run.algo}/{result.run.name}: {result.error}; log: {result.log}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
