@@ -61,6 +61,9 @@ def test_evaluates_and_writes_a_gif_of_the_final_model(logs, capsys):
     assert f"Episode length: {STEPS_PER_EPISODE}.00 +/- 0.00" in out
     # One group only: no per-group lines.
     assert "  agent:" not in out
+    # The MADDPG paper's metrics of simple_spread, measured on the evaluation episodes.
+    for metric in ("avg_distance", "collisions", "occupied_landmarks"):
+        assert re.search(rf"^{metric}: [0-9.]+ \+/- [0-9.]+$", out, re.M), metric
 
     gif = path / "videos" / "simple_spread_v3.gif"
     assert f"Saved {gif}: {2 * STEPS_PER_EPISODE} frames at 5 fps, 2 complete episodes" in out

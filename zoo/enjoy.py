@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from wrappers.benchmark import EpisodeBenchmark, has_benchmark, make_benchmark
 from wrappers.mpe import check_mpe_kwargs, make_mpe_env, make_mpe_parallel_env
 from zoo.config import ALGOS, parse_kv
 from zoo.train import ALGO_CLASSES, CHECKPOINT_DIR, INTERRUPTED, checkpoint_steps
@@ -68,12 +69,22 @@ class Episodes:
     returns: list[float] = field(default_factory=list)
     group_returns: dict[str, list[float]] = field(default_factory=dict)
     lengths: list[int] = field(default_factory=list)
+    metrics: dict[str, list[float]] = field(default_factory=dict)
+    """The MADDPG paper's benchmark metrics of each episode (:mod:`wrappers.benchmark`), when measured."""
 
-    def add(self, team_return: float, group_returns: Mapping[str, float], length: int) -> None:
+    def add(
+        self,
+        team_return: float,
+        group_returns: Mapping[str, float],
+        length: int,
+        metrics: Mapping[str, float] | None = None,
+    ) -> None:
         self.returns.append(float(team_return))
         for name, value in group_returns.items():
             self.group_returns.setdefault(name, []).append(float(value))
         self.lengths.append(int(length))
+        for name, value in (metrics or {}).items():
+            self.metrics.setdefault(name, []).append(float(value))
 
     def __len__(self) -> int:
         return len(self.returns)
@@ -85,6 +96,7 @@ class Episodes:
         if len(self.group_returns) > 1:
             lines += [f"  {name}: {_mean_std(values)}" for name, values in self.group_returns.items()]
         lines.append(f"Episode length: {_mean_std(self.lengths)}")
+        lines += [f"{name}: {_mean_std(values)}" for name, values in self.metrics.items()]
         return "\n".join(lines)
 
 
@@ -266,11 +278,14 @@ def evaluate(
     n_episodes: int | None = None,
     n_timesteps: int | None = None,
     deterministic: bool = True,
+    benchmark: EpisodeBenchmark | None = None,
 ) -> Episodes:
     """Play complete episodes on the first copy of the multi-agent vec env ``env`` (reset first).
 
     :param n_episodes: stop after this many episodes
     :param n_timesteps: or stop at the end of the episode during which this many steps have been played
+    :param benchmark: the environment's benchmark metrics to measure each episode (``env`` made with
+        ``benchmark_data=True``)
     """
     if (n_episodes is None) == (n_timesteps is None):
         raise ValueError(f"give n_episodes or n_timesteps, got {n_episodes!r} and {n_timesteps!r}")
@@ -285,9 +300,12 @@ def evaluate(
         actions, _ = model.predict(obs, deterministic=deterministic)
         obs, _, dones, infos = env.step(actions)
         steps += 1
+        if benchmark is not None:
+            benchmark.step(infos[0]["agent_infos"])
         if dones[0]:
             episode = infos[0]["episode"]
-            episodes.add(episode["r"], episode.get("group_returns", {}), episode["l"])
+            metrics = benchmark.end_episode() if benchmark is not None else None
+            episodes.add(episode["r"], episode.get("group_returns", {}), episode["l"], metrics)
             if len(episodes) == n_episodes or (n_timesteps is not None and steps >= n_timesteps):
                 return episodes
 
@@ -473,7 +491,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     th.set_num_threads(args.threads)
 
     try:
-        env = make_mpe_env(args.env, n_envs=1, seed=args.seed, **env_kwargs)
+        # The MADDPG paper's metrics need mpe2's benchmark data, which changes nothing else.
+        measured = has_benchmark(args.env) and "benchmark_data" not in env_kwargs
+        eval_kwargs = {**env_kwargs, "benchmark_data": True} if measured else env_kwargs
+        env = make_mpe_env(args.env, n_envs=1, seed=args.seed, **eval_kwargs)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
     try:
@@ -484,7 +505,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(str(error))
         print(f"Loaded {model_path} ({model.num_timesteps} steps); env {args.env} {env_kwargs}")
         model.set_random_seed(args.seed)
-        episodes = evaluate(model, env, n_episodes, args.n_timesteps, deterministic=deterministic)
+        benchmark = make_benchmark(args.env) if measured else None
+        episodes = evaluate(model, env, n_episodes, args.n_timesteps, deterministic=deterministic, benchmark=benchmark)
     finally:
         env.close()
     kind = "deterministic" if deterministic else "stochastic"
