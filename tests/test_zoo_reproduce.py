@@ -115,7 +115,8 @@ def test_reproduction_trains_plots_and_records_the_critic_input_width(tmp_path, 
 
 
 def test_runtime_times_each_algorithm_and_mpe2_and_writes_its_figure(tmp_path):
-    rows = reproduce.runtime([3], episodes=4, repeats=1, verbose=False)
+    # A small batch so the warm-up past it is short; the timed part still includes updates.
+    rows = reproduce.runtime([3], episodes=4, repeats=1, verbose=False, overrides={"batch_size": 64})
     assert [row["algo"] for row in rows] == ["maddpgk", "maddpg", "mpe2"]
     for row in rows:
         assert row["n_agents"] == 3

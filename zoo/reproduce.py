@@ -406,12 +406,12 @@ def write_figure(
 # ------------------------------------------------------------------------------------------------ runtime
 
 
-def _runtime_model(algo: str, n: int, seed: int = 0):
+def _runtime_model(algo: str, n: int, seed: int = 0, overrides: Mapping[str, Any] | None = None):
     from wrappers.mpe import make_mpe_env
     from zoo.config import load_hyperparams, split_hyperparams
     from zoo.train import ALGO_CLASSES
 
-    zoo_params, algo_kwargs = split_hyperparams(load_hyperparams(algo, "simple_spread_v3", {"N": n}))
+    zoo_params, algo_kwargs = split_hyperparams(load_hyperparams(algo, "simple_spread_v3", {"N": n}, overrides))
     env_kwargs = dict(zoo_params.get("env_kwargs") or {})
     env = make_mpe_env("simple_spread_v3", seed=seed, **env_kwargs)
     # Warm up past one batch rather than the paper's 25 600 random steps: only the timed part counts.
@@ -421,12 +421,19 @@ def _runtime_model(algo: str, n: int, seed: int = 0):
 
 
 def runtime(
-    sizes: Sequence[int], episodes: int, repeats: int, algos: Sequence[str] = RUNTIME_ALGOS, verbose: bool = True
+    sizes: Sequence[int],
+    episodes: int,
+    repeats: int,
+    algos: Sequence[str] = RUNTIME_ALGOS,
+    verbose: bool = True,
+    overrides: Mapping[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Seconds per 100 training episodes of simple_spread at each n, for each algorithm and for mpe2 alone.
 
     Per n, each model is warmed up past ``learning_starts``, then ``learn()`` over ``episodes`` episodes
     and mpe2 stepping with random actions over as many steps are timed ``repeats`` times, interleaved.
+
+    :param overrides: hyperparameters instead of ``zoo/hyperparams``' (the same for every algorithm)
     """
     from zoo.benchmark.adapter import bare_steps_per_second
     from zoo.benchmark.common import interleaved, summary
@@ -438,7 +445,7 @@ def runtime(
     steps = episodes * MAX_CYCLES
     rows = []
     for n in sizes:
-        models = {algo: _runtime_model(algo, n) for algo in algos}
+        models = {algo: _runtime_model(algo, n, overrides=overrides) for algo in algos}
         for model in models.values():
             model.learn(model.learning_starts + MAX_CYCLES * 4)
 
