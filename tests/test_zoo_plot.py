@@ -140,3 +140,27 @@ def test_cli_writes_png_and_csvs(tmp_path, capsys):
 def test_x_must_be_known():
     with pytest.raises(ValueError, match=r"x must be one of \['steps', 'episodes', 'time'\]"):
         plot.load_run(FIXTURES / "maddpg" / "simple_spread_v3_N3_s0", "maddpg", x="updates")
+
+
+def test_panels_come_in_the_order_asked_with_the_columns_asked():
+    runs = [
+        plot.RunCurve("maddpgk", "simple_spread_v3", group, 0, [25, 50], [-3.0, -1.0])
+        for group in ("N3", "N5", "N3 bounded obs", "N5 bounded obs")
+    ]
+    curves = plot.learning_curves(runs, bins=2)
+    order = [("simple_spread_v3", "N3"), ("simple_spread_v3", "N5"), ("simple_spread_v3", "N3 bounded obs")]
+    figure = plot.curves_figure(curves, panels=order, ncols=2)
+    axes = [ax for ax in figure.axes if ax.get_visible()]
+    assert [ax.get_title() for ax in axes] == [
+        "simple_spread_v3 N3",
+        "simple_spread_v3 N5",
+        "simple_spread_v3 N3 bounded obs",
+        "simple_spread_v3 N5 bounded obs",  # not asked for: after the others
+    ]
+    assert axes[1].get_subplotspec().colspan.start == 1 and axes[2].get_subplotspec().rowspan.start == 1
+    assert [ax.get_title() for ax in plot.curves_figure(curves).axes[:2]] == [
+        "simple_spread_v3 N3",
+        "simple_spread_v3 N3 bounded obs",
+    ]
+    with pytest.raises(ValueError, match="ncols must be an integer >= 1 or None, got 0"):
+        plot.curves_figure(curves, ncols=0)

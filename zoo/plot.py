@@ -362,14 +362,42 @@ def plot_curves(
     x: str = "steps",
     title: str | None = None,
     dpi: int = 120,
+    panels: Sequence[tuple[str, str]] | None = None,
+    ncols: int | None = None,
 ) -> Path:
-    """Draw one subplot per (environment, group), one line and band per label; write a PNG atomically."""
+    """Draw :func:`curves_figure` and write it as a PNG atomically."""
+    figure = curves_figure(curves, threshold, x, title, panels, ncols)
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=dpi)
+    return atomic_write_bytes(out_png, buffer.getvalue())
+
+
+def curves_figure(
+    curves: Sequence[Curve],
+    threshold: float | None = None,
+    x: str = "steps",
+    title: str | None = None,
+    panels: Sequence[tuple[str, str]] | None = None,
+    ncols: int | None = None,
+) -> Figure:
+    """One subplot per (environment, group), one line and band per label.
+
+    :param panels: the ``(env id, group)`` of the first subplots, in order (the others follow, sorted;
+        default: every one, sorted)
+    :param ncols: subplots per row (default: up to 3)
+    """
     if not curves:
         raise ValueError("no curves to plot: no run with episodes matched")
-    panels = sorted({(curve.env_id, curve.group) for curve in curves})
+    present = {(curve.env_id, curve.group) for curve in curves}
+    if panels is None:
+        panels = sorted(present)
+    else:
+        panels = [panel for panel in panels if panel in present] + sorted(present - set(panels))
     labels = sorted({curve.label for curve in curves})
     colors = {label: f"C{i % 10}" for i, label in enumerate(labels)}
-    ncols = min(3, len(panels))
+    if ncols is not None and (isinstance(ncols, bool) or not isinstance(ncols, int) or ncols < 1):
+        raise ValueError(f"ncols must be an integer >= 1 or None, got {ncols!r}")
+    ncols = min(ncols or 3, len(panels))
     nrows = math.ceil(len(panels) / ncols)
     # A Figure without pyplot draws headless (Agg) and leaves matplotlib's global state alone.
     figure = Figure(figsize=(5 * ncols, 3.6 * nrows), layout="constrained")
@@ -392,9 +420,7 @@ def plot_curves(
         ax.set_visible(False)
     if title:
         figure.suptitle(title)
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=dpi)
-    return atomic_write_bytes(out_png, buffer.getvalue())
+    return figure
 
 
 def plot_runs(
@@ -408,10 +434,12 @@ def plot_runs(
     n_resamples: int = 2000,
     seed: int = 0,
     title: str | None = None,
+    panels: Sequence[tuple[str, str]] | None = None,
+    ncols: int | None = None,
 ) -> list[Curve]:
     """:func:`learning_curves` of ``runs`` drawn by :func:`plot_curves`; returns the curves."""
     curves = learning_curves(runs, bins=bins, last=last, confidence=confidence, n_resamples=n_resamples, seed=seed)
-    plot_curves(curves, out_png, threshold=threshold, x=x, title=title)
+    plot_curves(curves, out_png, threshold=threshold, x=x, title=title, panels=panels, ncols=ncols)
     return curves
 
 

@@ -34,7 +34,7 @@ Then, in ``--out`` (default ``<log folder>/figures``):
   over seeds), one panel per N and observation kind;
 - ``<figure>.csv``: the curves' points; ``<figure>_final.csv``: final return per curve (mean of each
   seed's last 10% of episodes);
-- ``<figure>_runs.csv``: one row per run: critic input width, seconds, final training return, and the last
+- ``<figure>_runs.csv``: one row per run: critic input width, training seconds, final training return, and the last
   evaluation's return and benchmark metrics (``evaluations.npz``);
 - ``<figure>.md``: the command, the budget, the machine and the tables, ready for ``docs/``.
 
@@ -283,11 +283,10 @@ def _dims_label(dims: Any) -> str:
     return "" if dims is None else str(dims)
 
 
-def run_rows(
-    planned: Plan, results: Sequence[sweep.RunResult] | None = None, last: float = 0.1
-) -> list[dict[str, Any]]:
-    """One row per run of the plan: what it was, its critic input width, its final returns."""
-    seconds = {result.run.path: result for result in results or ()}
+def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
+    """One row per run of the plan: what it was, its critic input width, its training time (``t`` of its
+    monitor's last episode), its final training return (mean of the last ``last`` of its steps) and its
+    last evaluation."""
     rows = []
     for run in planned.runs:
         config = load_run_config(run.path)
@@ -301,14 +300,15 @@ def run_rows(
             "n_agents": config.get("n_agents", ""),
             "critic_input_dims": _dims_label(config.get("critic_input_dims")),
             "finished": run.finished,
-            "seconds": f"{seconds[run.path].seconds:.1f}" if run.path in seconds else "",
         }
-        final = math.nan
+        final = seconds = math.nan
         if (run.path / plot.MONITOR_NAME).is_file():
             curve = plot.load_run(run.path, run.algo)
             if len(curve.x):
                 inside = curve.x > curve.x[-1] * (1 - last)
                 final = float(curve.returns[inside].mean())
+                seconds = float(plot.load_run(run.path, run.algo, x="time").x[-1])
+        row["train_seconds"] = seconds
         row["final_train_return"] = final
         row.update(_evaluation_summary(run.path))
         row["run_dir"] = str(run.path)
@@ -340,10 +340,15 @@ def critic_size_table(rows: Sequence[Mapping[str, Any]]) -> str:
     )
 
 
+def _panel_order(curve: plot.RunCurve) -> tuple[bool, int]:
+    bounded = curve.group.endswith("bounded obs")
+    n = curve.group.split(" ")[0]
+    return bounded, int(n[1:]) if n.startswith("N") and n[1:].isdigit() else 0
+
+
 def write_figure(
     planned: Plan,
     out: str | Path,
-    results: Sequence[sweep.RunResult] | None = None,
     command: str = "",
     machine: str = "",
 ) -> dict[str, Path]:
@@ -369,11 +374,15 @@ def write_figure(
         "md": out / f"{name}.md",
     }
     title = f"{planned.figure.title} ({planned.budget.name} budget)"
-    curves = plot.plot_runs(curves_of, files["png"], title=title)
+    # One row per observation kind, one column per N.
+    groups = list(dict.fromkeys(curve.group for curve in sorted(curves_of, key=_panel_order)))
+    sizes = {curve.group.split(" ")[0] for curve in curves_of}
+    panels = [(planned.figure.env_id, group) for group in groups]
+    curves = plot.plot_runs(curves_of, files["png"], title=title, panels=panels, ncols=max(2, len(sizes)))
     plot.write_csv(files["csv"], plot.curve_rows(curves), plot.CURVE_COLUMNS)
     table = plot.final_table(curves)
     plot.write_csv(files["final"], table)
-    rows = run_rows(planned, results)
+    rows = run_rows(planned)
     columns = list(dict.fromkeys(key for row in rows for key in row))
     plot.write_csv(files["runs"], rows, columns)
 
@@ -394,8 +403,16 @@ def write_figure(
     text.write("Mean over seeds of each seed's mean team return over its last 10% of training episodes.\n\n")
     text.write(plot.markdown_table(table) + "\n\n## Critic input width\n\n")
     text.write(critic_size_table(rows) + "\n\n## Runs\n\n")
+    text.write(
+        "`train_seconds` is a run's wall time as its monitor recorded it, with other runs sharing the machine: "
+        "the runtime figure, not this column, compares speeds. `eval_*`: the last evaluation "
+        f"({budget.eval_episodes} deterministic episodes on a separately seeded env), the MADDPG paper's "
+        "benchmark metrics included (see wrappers/benchmark.py).\n\n"
+    )
     shown = [
-        c for c in ("algo", "N", "observations", "seed", "seconds", "final_train_return", "eval_return") if c in columns
+        c
+        for c in ("algo", "N", "observations", "seed", "train_seconds", "final_train_return", "eval_return")
+        if c in columns
     ]
     shown += [c for c in columns if c.startswith("eval_") and c not in shown and c != "eval_steps"]
     text.write(_markdown(rows, shown) + "\n")
@@ -646,7 +663,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             results = sweep.run_local(planned.runs, jobs, args.timeout, report)
         sweep.write_csv(log_folder / f"{args.figure}_{sweep.CSV_NAME}", results)
     try:
-        files = write_figure(planned, out, results, command, machine_line())
+        files = write_figure(planned, out, command, machine_line())
     except ValueError as error:
         print(error, file=sys.stderr)
         return 1
