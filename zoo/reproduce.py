@@ -311,7 +311,8 @@ def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
         row["train_seconds"] = seconds
         row["final_train_return"] = final
         row.update(_evaluation_summary(run.path))
-        row["run_dir"] = str(run.path)
+        # Relative to where the reproduction was started, so that a committed table names no local path.
+        row["run_dir"] = str(run.path.relative_to(Path.cwd())) if run.path.is_relative_to(Path.cwd()) else str(run.path)
         rows.append(row)
     return rows
 
@@ -596,6 +597,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     log_folder = Path(args.log_folder) if args.log_folder else Path("logs") / "reproduce" / args.budget
     out = Path(args.out) if args.out else log_folder / "figures"
     command = shlex.join(["python", "-m", "zoo.reproduce", *argv])
+    # The runtime is measured here, the runs train in their own processes: the machine line shows their threads.
+    set_single_thread(args.threads)
 
     if args.figure == "runtime":
         sizes = args.sizes or budget.runtime_sizes
@@ -615,7 +618,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"algos {list(RUNTIME_ALGOS)}"
             )
             return 0
-        set_single_thread(args.threads)
         machine = machine_line()
         print(machine)
         rows = runtime(sizes, episodes, repeats)
