@@ -112,6 +112,13 @@ def test_reproduction_trains_plots_and_records_the_critic_input_width(tmp_path, 
     capsys.readouterr()
     assert reproduce.main(argv) == 0
     assert capsys.readouterr().out.count("skipped") == 4
+    # --plot-only redraws from the runs there are, starting none; with none there is nothing to draw.
+    (out / "spread.png").unlink()
+    assert reproduce.main([*argv, "--plot-only"]) == 0
+    assert "skipped" not in capsys.readouterr().out and (out / "spread.png").is_file()
+    empty = ["spread", "--sizes", "3", "-f", str(tmp_path / "none"), "--out", str(out), "--plot-only"]
+    assert reproduce.main(empty) == 1
+    assert "no run of the spread figure has episodes yet" in capsys.readouterr().err
 
 
 def test_runtime_times_each_algorithm_and_mpe2_and_writes_its_figure(tmp_path):
