@@ -148,13 +148,28 @@ def test_samplers_and_pruners_by_name():
     assert isinstance(optimize.make_sampler("random", 5, 0), optuna.samplers.RandomSampler)
     median = optimize.make_pruner("median", 5, n_evaluations=9)
     assert isinstance(median, optuna.pruners.MedianPruner)
-    assert (median._n_startup_trials, median._n_warmup_steps) == (5, 3)
+    assert median._n_startup_trials == 5
     assert isinstance(optimize.make_pruner("halving"), optuna.pruners.SuccessiveHalvingPruner)
     assert isinstance(optimize.make_pruner("none"), optuna.pruners.NopPruner)
     with pytest.raises(ValueError, match="Unknown sampler 'grid'"):
         optimize.make_sampler("grid")
     with pytest.raises(ValueError, match="Unknown pruner 'hyperband'"):
         optimize.make_pruner("hyperband")
+
+
+def test_median_pruner_spares_the_first_third_of_the_evaluations():
+    study = optuna.create_study(direction="maximize", pruner=optimize.make_pruner("median", 1, n_evaluations=6))
+    good = study.ask()
+    for step in range(1, 7):
+        good.report(0.0, step)
+    study.tell(good, 0.0)
+    bad = study.ask()
+    verdicts = []
+    for step in range(1, 7):
+        bad.report(-10.0, step)
+        verdicts.append(bad.should_prune())
+    # 6 evaluations: the first 2 are never pruned, a trial below the median is pruned from the 3rd.
+    assert verdicts == [False, False, True, True, True, True]
 
 
 def test_pruned_trial_stops_training_at_the_evaluation(tmp_path):

@@ -200,7 +200,8 @@ def make_pruner(name: str, n_startup_trials: int = 10, n_evaluations: int = 1) -
     ``n_startup_trials`` trials and the first third of the evaluations; ``"halving"``: successive
     halving; ``"none"``: never prune."""
     if name == "median":
-        return optuna.pruners.MedianPruner(n_startup_trials=n_startup_trials, n_warmup_steps=n_evaluations // 3)
+        # Evaluations are reported as steps 1, 2, ...; Optuna prunes from step n_warmup_steps on.
+        return optuna.pruners.MedianPruner(n_startup_trials=n_startup_trials, n_warmup_steps=n_evaluations // 3 + 1)
     if name == "halving":
         return optuna.pruners.SuccessiveHalvingPruner(min_resource=1, reduction_factor=4, min_early_stopping_rate=0)
     if name == "none":
