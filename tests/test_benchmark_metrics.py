@@ -272,14 +272,20 @@ def test_evaluate_policy_callback_sees_every_counted_step():
 FAST = FAST_HYPERPARAMS
 
 
-def test_zoo_train_records_the_metrics_of_each_evaluation(tmp_path, monkeypatch, capsys):
-    made = []
+@pytest.fixture
+def made(monkeypatch):
+    """The keyword arguments of every env zoo.train makes, in order."""
+    calls = []
 
     def recording_make_mpe_env(name, **kwargs):
-        made.append(kwargs)
+        calls.append(kwargs)
         return make_mpe_env(name, **kwargs)
 
     monkeypatch.setattr(train, "make_mpe_env", recording_make_mpe_env)
+    return calls
+
+
+def test_zoo_train_records_the_metrics_of_each_evaluation(tmp_path, made, capsys):
     argv = [
         "--algo", "maddpgk", "--env", "simple_spread_v3", "--env-kwargs", "N:3", "--seed", "0",
         "-f", str(tmp_path), "--run-name", "spread", "-n", "100", "--eval-freq", "50", "--eval-episodes", "2",
@@ -322,14 +328,7 @@ def test_zoo_train_records_the_metrics_of_each_evaluation(tmp_path, monkeypatch,
     np.testing.assert_allclose([value for _, value in logged], means, rtol=1e-6)
 
 
-def test_zoo_train_without_metrics_keeps_sb3_arrays(tmp_path, monkeypatch):
-    made = []
-
-    def recording_make_mpe_env(name, **kwargs):
-        made.append(kwargs)
-        return make_mpe_env(name, **kwargs)
-
-    monkeypatch.setattr(train, "make_mpe_env", recording_make_mpe_env)
+def test_zoo_train_without_metrics_keeps_sb3_arrays(tmp_path, made):
     argv = [
         "--algo", "maddpgk", "--env", "simple_push_v3", "--seed", "0", "-f", str(tmp_path), "--run-name", "push",
         "-n", "50", "--eval-freq", "50", "--eval-episodes", "1", "--verbose", "0", *FAST,

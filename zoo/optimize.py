@@ -36,11 +36,9 @@ Exit status: 0, 1 when no trial completed, 130 when stopped by Ctrl-C or SIGTERM
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
 import io
 import re
-import signal
 import sys
 import warnings
 from collections.abc import Callable, Mapping
@@ -70,7 +68,7 @@ from zoo.train import (
     make_action_noise,
     make_parser,
 )
-from zoo.utils import atomic_write_text, kwargs_label, load_yaml, to_yaml
+from zoo.utils import atomic_write_text, kwargs_label, load_yaml, sigterm_as_keyboard_interrupt, to_yaml
 
 OPTUNA_DIR = "optuna"
 """Folder of the studies in ``<log folder>/<algo>/``."""
@@ -436,11 +434,6 @@ def best_yaml(args: argparse.Namespace, study: optuna.Study, storage: str, n_age
     return "\n".join(lines) + "\n" + to_yaml({name: entry})
 
 
-def _raise_keyboard_interrupt(signum, frame):
-    # SIGTERM (a cluster's time limit, a sweep stopping its runs) stops the study as Ctrl-C does.
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 def _tuned_conflicts(algo: str, overrides: Mapping[str, Any]) -> list[str]:
     """The ``--hyperparams`` keys (``policy_kwargs.net_arch`` style for merged mappings) a sampler sets."""
     sample = SAMPLERS[algo](_FirstChoiceTrial(), None)
@@ -481,20 +474,21 @@ def optimize(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> int:
     if args.max_total_trials is not None:
         callbacks.append(optuna.study.MaxTrialsCallback(args.max_total_trials, states=COUNTED_STATES))
     status = 0
-    previous_handler = None
-    with contextlib.suppress(ValueError):
-        previous_handler = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     try:
-        if n_trials > 0:
-            study.optimize(
-                objective, n_trials=n_trials, n_jobs=args.n_jobs, catch=CAUGHT, callbacks=callbacks, gc_after_trial=True
-            )
+        # SIGTERM (a cluster's time limit, a sweep stopping its runs) stops the study as Ctrl-C does.
+        with sigterm_as_keyboard_interrupt():
+            if n_trials > 0:
+                study.optimize(
+                    objective,
+                    n_trials=n_trials,
+                    n_jobs=args.n_jobs,
+                    catch=CAUGHT,
+                    callbacks=callbacks,
+                    gc_after_trial=True,
+                )
     except KeyboardInterrupt:
         print("Interrupted: the study keeps its finished trials; run the same command to go on", file=sys.stderr)
         status = EXIT_INTERRUPTED
-    finally:
-        if previous_handler is not None:
-            signal.signal(signal.SIGTERM, previous_handler)
 
     atomic_write_text(out / TRIALS_NAME, trials_csv(study))
     if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):

@@ -42,11 +42,9 @@ continues.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import shlex
-import signal
 import sys
 import time
 import zipfile
@@ -77,6 +75,7 @@ from zoo.utils import (
     model_name,
     run_dir,
     save_run_config,
+    sigterm_as_keyboard_interrupt,
     to_yaml,
 )
 
@@ -514,11 +513,6 @@ class CheckpointCallback(BaseCallback):
         return True
 
 
-def _raise_keyboard_interrupt(signum, frame):
-    # SIGTERM (a sweep stopping its runs, a cluster's time limit) takes the same path as Ctrl-C.
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 # ------------------------------------------------------------------------------------------------ main
 
 
@@ -671,19 +665,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # Learn; a stop saves a checkpoint that --resume continues from.
     remaining = n_timesteps - model.num_timesteps
-    previous_handler = None
-    # Outside the main thread signals cannot be handled; Ctrl-C still can.
-    with contextlib.suppress(ValueError):
-        previous_handler = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     try:
-        if remaining > 0:
-            model.learn(
-                remaining,
-                callback=CallbackList(callbacks),
-                reset_num_timesteps=checkpoint is None,
-                tb_log_name=path.name,
-                progress_bar=args.progress,
-            )
+        with sigterm_as_keyboard_interrupt():
+            if remaining > 0:
+                model.learn(
+                    remaining,
+                    callback=CallbackList(callbacks),
+                    reset_num_timesteps=checkpoint is None,
+                    tb_log_name=path.name,
+                    progress_bar=args.progress,
+                )
     except KeyboardInterrupt:
         monitor.close()
         saved = save_checkpoint(model, checkpoint_dir, INTERRUPTED)
@@ -693,8 +684,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             eval_env.close()
         return EXIT_INTERRUPTED
     finally:
-        if previous_handler is not None:
-            signal.signal(signal.SIGTERM, previous_handler)
         monitor.close()
 
     env.close()

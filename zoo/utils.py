@@ -12,13 +12,15 @@ A run lives in ``<log folder>/<algo>/<run name>/`` (rl-baselines3-zoo's layout; 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
 import re
+import signal
 import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -307,3 +309,24 @@ def load_monitor(path: str | Path) -> dict[str, np.ndarray]:
         order = np.argsort(merged["t"], kind="stable")
         merged = {name: values[order] for name, values in merged.items()}
     return merged
+
+
+def _raise_keyboard_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+@contextlib.contextmanager
+def sigterm_as_keyboard_interrupt() -> Iterator[None]:
+    """Within the block SIGTERM (a sweep stopping its runs, a cluster's time limit) raises
+    ``KeyboardInterrupt`` as Ctrl-C does, so one ``except`` saves what a stop must not lose.
+
+    Outside the main thread signals cannot be handled: there only Ctrl-C stops the block.
+    """
+    previous = None
+    with contextlib.suppress(ValueError):
+        previous = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
