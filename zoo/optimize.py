@@ -49,7 +49,6 @@ import numpy as np
 import optuna
 import torch as th
 from optuna.trial import TrialState
-from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers.mpe import make_mpe_env
@@ -65,6 +64,7 @@ from zoo.train import (
     ALGO_CLASSES,
     EVAL_SEED_OFFSET,
     EXIT_INTERRUPTED,
+    PeriodicCallback,
     make_action_noise,
     make_parser,
 )
@@ -210,28 +210,20 @@ def make_pruner(name: str, n_startup_trials: int = 10, n_evaluations: int = 1) -
 # ------------------------------------------------------------------------------------------------ objective
 
 
-class TrialEvalCallback(BaseCallback):
+class TrialEvalCallback(PeriodicCallback):
     """Every ``eval_freq`` steps, evaluate, report the mean team return to the trial and stop training
     when the pruner says so (:attr:`is_pruned`)."""
 
     def __init__(self, trial: optuna.Trial, eval_env, eval_freq: int, n_eval_episodes: int):
-        super().__init__()
+        super().__init__(eval_freq)
         self.trial = trial
         self.eval_env = eval_env
-        self.eval_freq = eval_freq
         self.n_eval_episodes = n_eval_episodes
         self.n_evaluations = 0
         self.last_mean_return: float | None = None
         self.is_pruned = False
-        self._last = 0
 
-    def _on_training_start(self) -> None:
-        self._last = self.num_timesteps
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps // self.eval_freq == self._last // self.eval_freq:
-            return True
-        self._last = self.num_timesteps
+    def _on_period(self) -> bool:
         self.evaluate()
         if self.trial.should_prune():
             self.is_pruned = True

@@ -48,6 +48,7 @@ from __future__ import annotations
 import argparse
 import io
 import math
+import os
 import shlex
 import sys
 import time
@@ -197,6 +198,19 @@ def _positive_ints(name: str, values: Sequence[int] | None) -> None:
         raise ValueError(f"{name} repeats a value: {list(values)}")
 
 
+def _check_sizes(sizes: Sequence[int] | None) -> None:
+    _positive_ints("sizes", sizes)
+    if sizes is not None and min(sizes) < 2:
+        raise ValueError(f"sizes must be >= 2 agents, got {list(sizes)}")
+
+
+def _check_runtime(sizes: Sequence[int], episodes: int, repeats: int) -> None:
+    _check_sizes(sizes)
+    for name, value in (("episodes", episodes), ("repeats", repeats)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+
+
 def plan(
     figure: str,
     budget: str = "quick",
@@ -221,7 +235,7 @@ def plan(
     if budget not in BUDGETS:
         raise ValueError(f"unknown budget {budget!r}; expected one of {list(BUDGETS)}")
     spec, chosen = FIGURES[figure], BUDGETS[budget]
-    _positive_ints("sizes", sizes)
+    _check_sizes(sizes)
     _positive_ints("seeds", seeds)
     if sizes is not None and not spec.sizes:
         raise ValueError(
@@ -456,10 +470,7 @@ def runtime(
     from zoo.benchmark.adapter import bare_steps_per_second
     from zoo.benchmark.common import interleaved, summary
 
-    _positive_ints("sizes", sizes)
-    for name, value in (("episodes", episodes), ("repeats", repeats)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    _check_runtime(sizes, episodes, repeats)
     steps = episodes * MAX_CYCLES
     rows = []
     for n in sizes:
@@ -605,11 +616,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         episodes = args.episodes or budget.runtime_episodes
         repeats = args.repeats or budget.runtime_repeats
         try:
-            _positive_ints("--sizes", sizes)
-            if min(sizes) < 2:
-                raise ValueError(f"--sizes must be >= 2 agents, got {list(sizes)}")
-            if episodes < 1 or repeats < 1:
-                raise ValueError(f"--episodes and --repeats must be >= 1, got {episodes} and {repeats}")
+            _check_runtime(sizes, episodes, repeats)
         except ValueError as error:
             parser.error(str(error))
         if args.dry_run:
@@ -636,7 +643,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.episodes,
             args.threads,
         )
-        sweep._check_hyperparams(planned.runs, budget.hyperparams)
+        sweep.check_hyperparams(planned.runs, budget.hyperparams)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
     if args.dry_run:
@@ -659,8 +666,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             init_kwargs = {"num_cpus": args.jobs} if args.address is None and args.jobs is not None else {}
             results = sweep.run_ray(planned.runs, args.address, args.timeout, report, args.threads, **init_kwargs)
         else:
-            import os
-
             jobs = args.jobs or max(1, (os.cpu_count() or 1) // args.threads)
             results = sweep.run_local(planned.runs, jobs, args.timeout, report)
         sweep.write_csv(log_folder / f"{args.figure}_{sweep.CSV_NAME}", results)

@@ -413,7 +413,9 @@ def summary_table(results: Sequence[RunResult]) -> str:
     return "\n".join(lines)
 
 
-def _check_hyperparams(runs: Sequence[Run], hyperparams: Sequence[str]) -> None:
+def check_hyperparams(runs: Sequence[Run], hyperparams: Sequence[str]) -> None:
+    """Load the hyperparameters of each distinct (algorithm, environment, arguments) of the runs with
+    ``hyperparams`` on top, so that a bad one fails before any run starts."""
     from zoo.config import load_hyperparams
 
     distinct = {(r.algo, r.env_id, kwargs_label(r.env_kwargs)): r for r in runs}
@@ -492,7 +494,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         shlex.split(args.train_command),
         train_args,
     )
-    _check_hyperparams(runs, args.hyperparams)
+    check_hyperparams(runs, args.hyperparams)
     if args.dry_run:
         for run in runs:
             print(f"# finished, skipped: {shlex.join(run.command)}" if run.finished else shlex.join(run.command))

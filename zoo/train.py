@@ -319,6 +319,32 @@ def newest_checkpoint(folder: Path) -> Path | None:
 # ------------------------------------------------------------------------------------------------ callbacks
 
 
+class PeriodicCallback(BaseCallback):
+    """Calls :meth:`_on_period` each time the step count crosses a multiple of ``freq`` (``freq <= 0``: never).
+
+    Steps are timesteps of all env copies together, the unit of ``-n``, so the schedule does not
+    change with ``--n-envs``; a resumed run goes on from its checkpoint's count.
+    """
+
+    def __init__(self, freq: int):
+        super().__init__()
+        self.freq = freq
+        self._last = 0
+
+    def _on_training_start(self) -> None:
+        self._last = self.num_timesteps
+
+    def _on_step(self) -> bool:
+        if self.freq <= 0 or self.num_timesteps // self.freq == self._last // self.freq:
+            return True
+        self._last = self.num_timesteps
+        return self._on_period()
+
+    def _on_period(self) -> bool:
+        """The periodic work; False stops training."""
+        raise NotImplementedError
+
+
 class MonitorCallback(BaseCallback):
     """Append one row per finished episode to ``monitor.csv`` (SB3's monitor format, per-group returns too).
 
@@ -374,11 +400,10 @@ class MonitorCallback(BaseCallback):
             self.file = None
 
 
-class EvalCallback(BaseCallback):
+class EvalCallback(PeriodicCallback):
     """Every ``eval_freq`` steps, evaluate on ``eval_env`` and write ``evaluations.npz`` (as SB3's ``EvalCallback``).
 
-    Steps are timesteps of all env copies together, the unit of ``-n``, so the schedule does not
-    change with ``--n-envs``; a resumed run keeps its earlier evaluations.
+    A resumed run keeps its earlier evaluations.
 
     With benchmark metrics (:mod:`wrappers.benchmark`), each evaluation episode's metrics are stored in
     ``evaluations.npz`` as ``[n_evals, n_eval_episodes]`` arrays named after the metrics, their means are
@@ -399,10 +424,9 @@ class EvalCallback(BaseCallback):
         resume: bool = False,
         benchmark: str | None = "auto",
     ):
-        super().__init__()
+        super().__init__(eval_freq)
         self.eval_env = eval_env
         self.path = path
-        self.eval_freq = eval_freq
         self.n_eval_episodes = n_eval_episodes
         self.benchmark = reported_benchmark(eval_env) if benchmark == "auto" else benchmark
         self.metric_names = benchmark_metrics(self.benchmark) if self.benchmark is not None else ()
@@ -422,15 +446,8 @@ class EvalCallback(BaseCallback):
                         saved = data[name] if name in data.files else None
                         kept = saved if saved is not None and saved.shape == shape else np.full(shape, np.nan)
                         self.metrics[name] = kept.astype(np.float64).tolist()
-        self._last = None
 
-    def _on_training_start(self) -> None:
-        self._last = self.num_timesteps
-
-    def _on_step(self) -> bool:
-        if self.eval_freq <= 0 or self.num_timesteps // self.eval_freq == self._last // self.eval_freq:
-            return True
-        self._last = self.num_timesteps
+    def _on_period(self) -> bool:
         # Drop evaluations a resumed run made again after its checkpoint.
         while self.timesteps and self.timesteps[-1] >= self.num_timesteps:
             self.timesteps.pop(), self.results.pop(), self.ep_lengths.pop()
@@ -482,7 +499,7 @@ def _npz_bytes(**arrays: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-class CheckpointCallback(BaseCallback):
+class CheckpointCallback(PeriodicCallback):
     """Every ``save_freq`` steps, save ``rl_model_<steps>_steps.zip`` and its replay buffer atomically.
 
     SB3's ``CheckpointCallback`` writes in place, so a run killed while saving could leave a
@@ -490,18 +507,10 @@ class CheckpointCallback(BaseCallback):
     """
 
     def __init__(self, folder: Path, save_freq: int):
-        super().__init__()
+        super().__init__(save_freq)
         self.folder = folder
-        self.save_freq = save_freq
-        self._last = 0
 
-    def _on_training_start(self) -> None:
-        self._last = self.num_timesteps
-
-    def _on_step(self) -> bool:
-        if self.save_freq <= 0 or self.num_timesteps // self.save_freq == self._last // self.save_freq:
-            return True
-        self._last = self.num_timesteps
+    def _on_period(self) -> bool:
         path = save_checkpoint(self.model, self.folder, f"rl_model_{self.num_timesteps}_steps")
         # A buffer is as large as buffer_size allows; only the newest is needed to resume.
         keep = replay_buffer_path(path)
