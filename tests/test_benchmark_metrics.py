@@ -64,14 +64,14 @@ class RandomModel:
 
 
 def test_registry_and_metric_names():
-    assert sorted(BENCHMARKS) == ["simple_adversary_v3", "simple_spread_v3", "simple_tag_v3"]
-    assert has_benchmark("simple_spread_v3") and not has_benchmark("simple_push_v3")
-    assert benchmark_metrics("simple_spread_v3") == ("avg_distance", "collisions", "occupied_landmarks")
-    assert benchmark_metrics("simple_tag_v3") == ("touches",)
-    assert isinstance(make_benchmark("simple_tag_v3"), TagBenchmark)
+    assert sorted(BENCHMARKS) == ["simple_adversary_v3", "simple_spread_v4", "simple_tag_v4"]
+    assert has_benchmark("simple_spread_v4") and not has_benchmark("simple_push_v3")
+    assert benchmark_metrics("simple_spread_v4") == ("avg_distance", "collisions", "occupied_landmarks")
+    assert benchmark_metrics("simple_tag_v4") == ("touches",)
+    assert isinstance(make_benchmark("simple_tag_v4"), TagBenchmark)
     assert make_benchmark("simple_adversary_v3", success_distance=0.3).success_distance == 0.3
     assert AdversaryBenchmark().success_distance == SUCCESS_DISTANCE == 0.1
-    with pytest.raises(ValueError, match="'simple_push_v3' has no benchmark metrics.*simple_spread_v3"):
+    with pytest.raises(ValueError, match="'simple_push_v3' has no benchmark metrics.*simple_spread_v4"):
         make_benchmark("simple_push_v3")
     with pytest.raises(ValueError, match="'simple_push_v3' has no benchmark metrics"):
         BenchmarkRecorder("simple_push_v3")
@@ -91,9 +91,9 @@ def test_infos_without_benchmark_data_or_of_another_env_are_refused():
         spread.step({"agent_0": {"position": np.zeros(2)}})
     with pytest.raises(ValueError, match="non-empty mapping"):
         spread.step({})
-    with pytest.raises(ValueError, match="simple_spread_v3: expected a sequence of 4 numbers.*'agent_0', got 3"):
+    with pytest.raises(ValueError, match="simple_spread_v4: expected a sequence of 4 numbers.*'agent_0', got 3"):
         spread.step({"agent_0": {"benchmark_data": 3}})
-    with pytest.raises(ValueError, match="simple_tag_v3: expected a number.*'adversary_0', got \\(1, 2\\)"):
+    with pytest.raises(ValueError, match="simple_tag_v4: expected a number.*'adversary_0', got \\(1, 2\\)"):
         TagBenchmark().step({"adversary_0": {"benchmark_data": (1, 2)}})
     with pytest.raises(ValueError, match="at least one adversary .* and one good agent"):
         AdversaryBenchmark().step({"agent_0": {"benchmark_data": (0.1, 0.2, 0.2)}})
@@ -102,14 +102,14 @@ def test_infos_without_benchmark_data_or_of_another_env_are_refused():
 
 
 def test_make_mpe_env_passes_benchmark_data_with_other_env_kwargs():
-    env = make_mpe_env("simple_spread_v3", N=4, num_agent_neighbors=2, seed=0, benchmark_data=True)
-    assert reported_benchmark(env) == "simple_spread_v3"
+    env = make_mpe_env("simple_spread_v4", N=4, num_agent_neighbors=2, seed=0, benchmark_data=True)
+    assert reported_benchmark(env) == "simple_spread_v4"
     env.reset()
     _, _, _, infos = env.step(no_op(env))
     data = [info["benchmark_data"] for info in infos[0]["agent_infos"].values()]
     assert len(data) == 4 and all(len(d) == 4 for d in data)
     env.close()
-    plain = make_mpe_env("simple_spread_v3", N=4, num_agent_neighbors=2, seed=0)
+    plain = make_mpe_env("simple_spread_v4", N=4, num_agent_neighbors=2, seed=0)
     assert reported_benchmark(plain) is None
     plain.reset()
     _, _, _, infos = plain.step(no_op(plain))
@@ -120,21 +120,21 @@ def test_make_mpe_env_passes_benchmark_data_with_other_env_kwargs():
     assert reported_benchmark(push) is None
     push.close()
     with pytest.raises(ValueError, match="benchmark_data must be True or False, got 'yes'"):
-        make_mpe_env("simple_spread_v3", benchmark_data="yes")
+        make_mpe_env("simple_spread_v4", benchmark_data="yes")
 
 
 # ------------------------------------------------------------------------------------------------ definitions
 
 
 def test_spread_metrics_match_the_world_positions():
-    env, world = parallel_env("simple_spread_v3", N=3, max_cycles=6)
+    env, world = parallel_env("simple_spread_v4", N=3, max_cycles=6)
     a0, a1, a2 = world.agents
     lm0, lm1, lm2 = world.landmarks
     # Two agents on top of each other (they collide, then push apart), one sitting on a landmark.
     a0.state.p_pos, a1.state.p_pos, a2.state.p_pos = np.array([0.0, 0.0]), np.array([0.05, 0.0]), np.array([0.8, 0.8])
     lm0.state.p_pos, lm1.state.p_pos = np.array([-0.7, 0.5]), np.array([0.5, -0.6])
     lm2.state.p_pos = a2.state.p_pos.copy()
-    benchmark = make_benchmark("simple_spread_v3")
+    benchmark = make_benchmark("simple_spread_v4")
     min_dists, pairs, occupied = [], [], []
     done = False
     while not done:
@@ -159,8 +159,8 @@ def test_spread_metrics_match_the_world_positions():
 def test_spread_metrics_of_random_episodes_match_the_team_return():
     # Team return of an episode of L steps (local_ratio 0.5): -N/2 * sum of min_dists - colliding pairs.
     n, length = 3, 8
-    env = make_mpe_env("simple_spread_v3", N=n, max_cycles=length, seed=5, benchmark_data=True)
-    recorder = BenchmarkRecorder("simple_spread_v3")
+    env = make_mpe_env("simple_spread_v4", N=n, max_cycles=length, seed=5, benchmark_data=True)
+    recorder = BenchmarkRecorder("simple_spread_v4")
     returns, lengths = evaluate_policy(
         RandomModel(n, seed=1), env, n_eval_episodes=4, return_episode_rewards=True, callback=recorder
     )
@@ -177,13 +177,13 @@ def test_spread_metrics_of_random_episodes_match_the_team_return():
 
 
 def test_tag_touches_match_the_world_positions():
-    env, world = parallel_env("simple_tag_v3", num_good=1, num_adversaries=2, num_obstacles=0, max_cycles=5)
+    env, world = parallel_env("simple_tag_v4", num_good=1, num_adversaries=2, num_obstacles=0, max_cycles=5)
     adversaries = [a for a in world.agents if a.adversary]
     good = [a for a in world.agents if not a.adversary]
     good[0].state.p_pos = np.array([0.2, 0.2])
     adversaries[0].state.p_pos = np.array([0.25, 0.2])
     adversaries[1].state.p_pos = np.array([0.2, 0.14])
-    benchmark = make_benchmark("simple_tag_v3")
+    benchmark = make_benchmark("simple_tag_v4")
     touches = []
     for _ in range(5):
         infos, done = step(env)
@@ -244,7 +244,7 @@ def test_adversary_success_at_the_last_step():
 
 
 def test_evaluate_policy_callback_sees_every_counted_step():
-    env = make_mpe_env("simple_spread_v3", N=3, max_cycles=4, n_envs=2, seed=0, benchmark_data=True)
+    env = make_mpe_env("simple_spread_v4", N=3, max_cycles=4, n_envs=2, seed=0, benchmark_data=True)
     calls = []
     ended = []
 
@@ -287,7 +287,7 @@ def made(monkeypatch):
 
 def test_zoo_train_records_the_metrics_of_each_evaluation(tmp_path, made, capsys):
     argv = [
-        "--algo", "maddpgk", "--env", "simple_spread_v3", "--env-kwargs", "N:3", "--seed", "0",
+        "--algo", "maddpgk", "--env", "simple_spread_v4", "--env-kwargs", "N:3", "--seed", "0",
         "-f", str(tmp_path), "--run-name", "spread", "-n", "100", "--eval-freq", "50", "--eval-episodes", "2",
         "-tb", str(tmp_path / "tb"), "--verbose", "1", *FAST,
     ]  # fmt: skip
@@ -340,7 +340,7 @@ def test_zoo_train_without_metrics_keeps_sb3_arrays(tmp_path, made):
 
 
 def test_eval_callback_resume_reloads_metrics_or_fills_nan(tmp_path):
-    env = make_mpe_env("simple_tag_v3", n_envs=1, seed=0, benchmark_data=True)
+    env = make_mpe_env("simple_tag_v4", n_envs=1, seed=0, benchmark_data=True)
     path = tmp_path / "evaluations.npz"
     np.savez(
         path,
@@ -350,7 +350,7 @@ def test_eval_callback_resume_reloads_metrics_or_fills_nan(tmp_path):
         touches=np.arange(6.0).reshape(2, 3),
     )
     callback = train.EvalCallback(env, path, 50, 3, resume=True)
-    assert callback.benchmark == "simple_tag_v3" and callback.metric_names == ("touches",)
+    assert callback.benchmark == "simple_tag_v4" and callback.metric_names == ("touches",)
     assert callback.metrics["touches"] == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
     # A file of the wrong shape for the metric (or without it) keeps the evaluations, with NaN metrics.
     np.savez(path, timesteps=np.array([50]), results=np.zeros((1, 3)), ep_lengths=np.full((1, 3), 25))
@@ -367,7 +367,7 @@ def test_eval_callback_resume_reloads_metrics_or_fills_nan(tmp_path):
 def test_eval_callback_after_resume_replaces_the_repeated_evaluation(tmp_path):
     from stable_baselines3.common.logger import Logger
 
-    env = make_mpe_env("simple_tag_v3", max_cycles=5, n_envs=1, seed=0, benchmark_data=True)
+    env = make_mpe_env("simple_tag_v4", max_cycles=5, n_envs=1, seed=0, benchmark_data=True)
     path = tmp_path / "evaluations.npz"
     saved_touches = np.array([[1.0, 2.0, 3.0], [-1.0, -1.0, -1.0]])
     np.savez(

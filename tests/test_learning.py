@@ -19,7 +19,7 @@ THRESHOLD = -72.0
 @pytest.mark.slow
 def test_maddpgk_learns_simple_spread():
     seed = 0
-    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v3", N=3, seed=seed), k=2, seed=seed)
+    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=3, seed=seed), k=2, seed=seed)
     model.learn(40_000)
-    mean, _ = evaluate_policy(model, make_mpe_env("simple_spread_v3", N=3, seed=1000 + seed), n_eval_episodes=50)
+    mean, _ = evaluate_policy(model, make_mpe_env("simple_spread_v4", N=3, seed=1000 + seed), n_eval_episodes=50)
     assert mean > THRESHOLD > RANDOM_RETURN, f"evaluation team return {mean:.1f}, threshold {THRESHOLD}"

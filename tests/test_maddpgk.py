@@ -13,9 +13,9 @@ from wrappers import make_mpe_env
 TINY = dict(learning_starts=40, batch_size=32, train_freq=20, buffer_size=1000, policy_kwargs=dict(net_arch=[16]))
 
 ENVS = {
-    "simple_spread_v3": ({"N": 3}, {"agent": 1}),
+    "simple_spread_v4": ({"N": 3}, {"agent": 1}),
     "simple_adversary_v3": ({"N": 2}, {"adversary": 1, "agent": 1}),
-    "simple_tag_v3": ({"num_obstacles": 1}, {"adversary": 1, "agent": 1}),
+    "simple_tag_v4": ({"num_obstacles": 1}, {"adversary": 1, "agent": 1}),
 }
 
 
@@ -97,7 +97,7 @@ def test_targets_bootstrap_unless_terminated(monkeypatch, k):
 
 
 def test_save_load_same_predictions_and_training_resumes(tmp_path):
-    env = make_mpe_env("simple_tag_v3", n_envs=2, seed=0, max_cycles=10)
+    env = make_mpe_env("simple_tag_v4", n_envs=2, seed=0, max_cycles=10)
     model = MADDPGK("MlpPolicy", env, k={"adversary": 1, "agent": 1}, seed=0, **TINY)
     model.learn(100)
     model.save(tmp_path / "model")
@@ -118,7 +118,7 @@ def test_save_load_same_predictions_and_training_resumes(tmp_path):
 
 
 def test_load_without_env_predicts(tmp_path):
-    env = make_mpe_env("simple_spread_v3", seed=0)
+    env = make_mpe_env("simple_spread_v4", seed=0)
     model = MADDPG("MlpPolicy", env, seed=0, **TINY)
     model.save(tmp_path / "m.zip")
     loaded = MADDPG.load(tmp_path / "m.zip")
@@ -150,7 +150,7 @@ def test_same_seed_same_result():
 def test_predict_dict_in_dict_out():
     from wrappers import make_mpe_parallel_env
 
-    parallel = make_mpe_parallel_env("simple_tag_v3", continuous_actions=True)
+    parallel = make_mpe_parallel_env("simple_tag_v4", continuous_actions=True)
     model = MADDPGK("MlpPolicy", parallel, k=1, seed=0, **TINY)  # a ParallelEnv is wrapped
     obs, _ = parallel.reset(seed=0)
     actions, _ = model.predict(obs, deterministic=True)
@@ -161,14 +161,14 @@ def test_predict_dict_in_dict_out():
 
 
 def test_mpe_spread_is_learnable_api_smoke():
-    env = make_mpe_env("simple_spread_v3", N=5, seed=0)
+    env = make_mpe_env("simple_spread_v4", N=5, seed=0)
     model = MADDPGK("MlpPolicy", env, k=2, seed=0, **TINY).learn(60)
     mean, std = evaluate_policy(model, env, n_eval_episodes=2)
     assert np.isfinite(mean) and std >= 0
 
 
 def test_maddpg_and_iddpg_fix_k():
-    env = make_mpe_env("simple_spread_v3", seed=0)
+    env = make_mpe_env("simple_spread_v4", seed=0)
     assert MADDPG("MlpPolicy", env, **TINY).k is None
     assert IDDPG("MlpPolicy", env, **TINY).k == 0
     assert IDDPG("MlpPolicy", env, **TINY).policy.critic_input_dims == {"agent": 18 + 5}
@@ -187,7 +187,7 @@ def test_maddpg_and_iddpg_need_no_positions():
     "make, kwargs, error, message",
     [
         (lambda: gym.make("CartPole-v1"), {}, TypeError, "MultiAgentVecEnv or a PettingZoo ParallelEnv"),
-        (lambda: "simple_spread_v3", {}, TypeError, r"make_mpe_env\('simple_spread_v3'\)"),
+        (lambda: "simple_spread_v4", {}, TypeError, r"make_mpe_env\('simple_spread_v4'\)"),
         (lambda: _line_env(report_positions=False), {"k": 2}, ValueError, "AgentPositions"),
         (lambda: _line_env(), {"k": -1}, ValueError, "-1"),
         (lambda: _line_env(), {"k": 1.5}, TypeError, "1.5"),
@@ -205,18 +205,18 @@ def test_bad_input_is_named_before_training(make, kwargs, error, message):
 
 
 def test_wrong_observation_shape_to_predict():
-    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v3"), **TINY)
+    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4"), **TINY)
     with pytest.raises(ValueError, match=r"observation shape \(3, 17\)"):
         model.predict(np.zeros((3, 17), dtype=np.float32))
 
 
 def test_mismatched_env_is_rejected(tmp_path):
-    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v3", N=3), **TINY)
+    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=3), **TINY)
     with pytest.raises(ValueError, match="differ"):
-        model.set_env(make_mpe_env("simple_spread_v3", N=4))
+        model.set_env(make_mpe_env("simple_spread_v4", N=4))
     model.save(tmp_path / "m")
     with pytest.raises(ValueError):
-        MADDPGK.load(tmp_path / "m", env=make_mpe_env("simple_spread_v3", N=4))
+        MADDPGK.load(tmp_path / "m", env=make_mpe_env("simple_spread_v4", N=4))
 
 
 def test_corrupt_save_file_is_named(tmp_path):

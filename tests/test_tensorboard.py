@@ -7,7 +7,7 @@ from wrappers import make_mpe_env
 
 
 def test_tensorboard_event_file_has_sb3_and_per_group_keys(tmp_path):
-    env = make_mpe_env("simple_tag_v3", seed=0, max_cycles=10, num_obstacles=1)
+    env = make_mpe_env("simple_tag_v4", seed=0, max_cycles=10, num_obstacles=1)
     model = MADDPGK(
         "MlpPolicy",
         env,

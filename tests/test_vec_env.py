@@ -23,12 +23,12 @@ def _rollout(venv, seed, steps):
 
 
 CASES = [
-    ("simple_spread_v3", {"N": 3}, 3, [18] * 3),
-    ("simple_spread_v3", {"N": 7}, 7, [42] * 7),
+    ("simple_spread_v4", {"N": 3}, 3, [18] * 3),
+    ("simple_spread_v4", {"N": 7}, 7, [42] * 7),
     ("simple_adversary_v3", {"N": 2}, 3, [8, 10, 10]),
     ("simple_adversary_v3", {"N": 5}, 6, [20] + [22] * 5),
-    ("simple_tag_v3", {}, 4, [16, 16, 16, 14]),
-    ("simple_tag_v3", {"num_adversaries": 6}, 7, [22] * 6 + [20]),
+    ("simple_tag_v4", {}, 4, [16, 16, 16, 14]),
+    ("simple_tag_v4", {"num_adversaries": 6}, 7, [22] * 6 + [20]),
 ]
 
 
@@ -51,7 +51,7 @@ def test_stacked_shapes(name, kwargs, n_agents, obs_dims, continuous):
     venv.close()
 
 
-@pytest.mark.parametrize("name, kwargs", [("simple_spread_v3", {"N": 4}), ("simple_adversary_v3", {"N": 3})])
+@pytest.mark.parametrize("name, kwargs", [("simple_spread_v4", {"N": 4}), ("simple_adversary_v3", {"N": 3})])
 def test_positions_are_the_simulator_state(name, kwargs):
     venv = make_mpe_env(name, n_envs=2, **kwargs)
     venv.reset(seed=3)
@@ -64,7 +64,7 @@ def test_positions_are_the_simulator_state(name, kwargs):
 
 
 def test_auto_reset_returns_final_observation_and_flags_truncation():
-    venv = make_mpe_env("simple_spread_v3", n_envs=1, N=3, max_cycles=4)
+    venv = make_mpe_env("simple_spread_v4", n_envs=1, N=3, max_cycles=4)
     venv.reset(seed=0)
     rng = np.random.default_rng(0)
     for t in range(4):
@@ -107,18 +107,18 @@ def test_episode_statistics_sum_rewards():
 
 
 def test_same_seed_same_trajectory_and_other_seed_differs():
-    a = _rollout(make_mpe_env("simple_tag_v3", n_envs=2), seed=7, steps=30)
-    b = _rollout(make_mpe_env("simple_tag_v3", n_envs=2), seed=7, steps=30)
-    c = _rollout(make_mpe_env("simple_tag_v3", n_envs=2), seed=8, steps=30)
+    a = _rollout(make_mpe_env("simple_tag_v4", n_envs=2), seed=7, steps=30)
+    b = _rollout(make_mpe_env("simple_tag_v4", n_envs=2), seed=7, steps=30)
+    c = _rollout(make_mpe_env("simple_tag_v4", n_envs=2), seed=8, steps=30)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
     assert not np.array_equal(a[0], c[0])
 
 
 def test_seed_method_seeds_next_reset():
-    venv = make_mpe_env("simple_spread_v3", n_envs=2, seed=11)
+    venv = make_mpe_env("simple_spread_v4", n_envs=2, seed=11)
     first = venv.reset()
-    np.testing.assert_array_equal(first, make_mpe_env("simple_spread_v3", n_envs=2).reset(seed=11))
+    np.testing.assert_array_equal(first, make_mpe_env("simple_spread_v4", n_envs=2).reset(seed=11))
     assert not np.array_equal(first[0], first[1])  # copy i gets seed + i
 
 
@@ -146,7 +146,7 @@ def test_subprocess_worker_error_is_raised_in_parent():
 
 
 def test_get_attr_set_attr_env_method():
-    venv = make_mpe_env("simple_spread_v3", n_envs=2)
+    venv = make_mpe_env("simple_spread_v4", n_envs=2)
     venv.reset()
     assert venv.get_attr("max_cycles") == [25, 25]
     venv.set_attr("max_cycles", 3, indices=[1])
@@ -173,7 +173,7 @@ def test_env_without_positions_names_agent_positions():
 
 
 def test_wrong_action_shape_is_rejected():
-    venv = make_mpe_env("simple_spread_v3", n_envs=2)
+    venv = make_mpe_env("simple_spread_v4", n_envs=2)
     venv.reset()
     with pytest.raises(ValueError, match=r"Expected actions of shape \(2, 3\)"):
         venv.step(np.zeros((2, 4), dtype=np.int64))

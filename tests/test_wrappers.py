@@ -25,7 +25,7 @@ def test_padded_env_passes_the_parallel_api_test(continuous):
 
 
 def test_positions_are_copies_not_views():
-    env = make_mpe_parallel_env("simple_spread_v3")
+    env = make_mpe_parallel_env("simple_spread_v4")
     _, infos = env.reset(seed=0)
     first = infos["agent_0"]["position"].copy()
     for _ in range(3):
@@ -48,20 +48,20 @@ def test_agent_positions_needs_a_position_fn_outside_mpe():
 
 
 def test_bounded_observations_are_fixed_size():
-    small = make_mpe_env("simple_spread_v3", N=4, num_agent_neighbors=2, num_landmark_neighbors=2)
-    large = make_mpe_env("simple_spread_v3", N=9, num_agent_neighbors=2, num_landmark_neighbors=2)
+    small = make_mpe_env("simple_spread_v4", N=4, num_agent_neighbors=2, num_landmark_neighbors=2)
+    large = make_mpe_env("simple_spread_v4", N=9, num_agent_neighbors=2, num_landmark_neighbors=2)
     assert small.reset().shape[-1] == large.reset().shape[-1]
 
 
 def test_unknown_env_lists_valid_names():
-    with pytest.raises(ValueError, match=r"Unknown MPE environment 'simple_sprad_v3'.*simple_spread_v3"):
+    with pytest.raises(ValueError, match=r"Unknown environment 'simple_sprad_v3' \(did you mean 'simple_spread_v4'"):
         make_mpe_env("simple_sprad_v3")
 
 
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        ({"num_good": 2}, r"simple_spread_v3 takes no argument 'num_good'; valid arguments are \[.*'N'"),
+        ({"num_good": 2}, r"simple_spread_v4 takes no argument 'num_good'; valid arguments are \[.*'N'"),
         ({"N": 0}, "N must be an integer >= 1, got 0"),
         ({"N": "3"}, "N must be an integer >= 1, got '3'"),
         ({"continuous_actions": 1}, "continuous_actions must be True or False"),
@@ -70,7 +70,7 @@ def test_unknown_env_lists_valid_names():
 )
 def test_bad_env_kwargs_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        make_mpe_env("simple_spread_v3", **kwargs)
+        make_mpe_env("simple_spread_v4", **kwargs)
 
 
 @pytest.mark.parametrize(
@@ -83,4 +83,4 @@ def test_bad_env_kwargs_are_named(kwargs, message):
 )
 def test_bad_factory_arguments_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        make_mpe_env("simple_spread_v3", **kwargs)
+        make_mpe_env("simple_spread_v4", **kwargs)

@@ -19,14 +19,14 @@ default:
   n_timesteps: 1000
   learning_rate: 0.1
   policy_kwargs: {net_arch: [64, 64], activation_fn: ReLU}
-simple_spread_v3:
+simple_spread_v4:
   learning_rate: 0.2
   env_kwargs: {N: 3}
   policy_kwargs: {activation_fn: Tanh}
-simple_spread_v3_N5:
+simple_spread_v4_N5:
   learning_rate: 0.3
   env_kwargs: {N: 5}
-simple_spread_v3_N5_max_cycles50:
+simple_spread_v4_N5_max_cycles50:
   learning_rate: 0.5
   env_kwargs: {N: 5, max_cycles: 50}
 """
@@ -42,16 +42,16 @@ def toy_file(tmp_path):
 @pytest.mark.parametrize("algo", ALGOS)
 def test_every_shipped_entry_loads_and_validates(algo):
     checked = check_hyperparams_file(algo)
-    assert {"default", "simple_spread_v3", "simple_adversary_v3", "simple_tag_v3"} <= set(checked)
+    assert {"default", "simple_spread_v4", "simple_adversary_v3", "simple_tag_v4"} <= set(checked)
     for name, hyperparams in checked.items():
         assert set(hyperparams) <= set(ZOO_KEYS) | set(ALGO_KEYS[algo]), name
         assert hyperparams["policy_kwargs"]["activation_fn"] is th.nn.ReLU
-    assert checked["simple_spread_v3_N5"]["env_kwargs"]["N"] == 5
+    assert checked["simple_spread_v4_N5"]["env_kwargs"]["N"] == 5
 
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_shipped_defaults_are_the_papers(algo):
-    hyperparams = load_hyperparams(algo, "simple_spread_v3")
+    hyperparams = load_hyperparams(algo, "simple_spread_v4")
     expected = {
         "learning_rate": 0.01,
         "tau": 0.01,
@@ -69,7 +69,7 @@ def test_shipped_defaults_are_the_papers(algo):
 
 
 def test_simple_tag_takes_k_per_group():
-    hyperparams = load_hyperparams("maddpgk", "simple_tag_v3")
+    hyperparams = load_hyperparams("maddpgk", "simple_tag_v4")
     assert hyperparams["k"] == {"adversary": 2, "agent": 1}
     assert hyperparams["env_kwargs"]["num_adversaries"] == 3
 
@@ -81,21 +81,21 @@ def test_environment_without_entry_uses_default():
 @pytest.mark.parametrize("algo", ["maddpg", "iddpg"])
 def test_k_is_unknown_where_it_is_fixed(algo):
     with pytest.raises(ValueError, match=r"Unknown hyperparameter 'k' for " + algo):
-        load_hyperparams(algo, "simple_spread_v3", overrides=["k:2"])
+        load_hyperparams(algo, "simple_spread_v4", overrides=["k:2"])
 
 
 def test_unknown_key_is_named_with_the_valid_ones():
     with pytest.raises(ValueError, match=r"'learnin_rate'.*valid keys are \[.*'learning_rate'"):
-        load_hyperparams("maddpgk", "simple_spread_v3", overrides=["learnin_rate:0.1"])
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=["learnin_rate:0.1"])
     with pytest.raises(ValueError, match=r"policy_kwargs.'net_arc'.*'net_arch'"):
-        load_hyperparams("maddpgk", "simple_spread_v3", overrides=["policy_kwargs:{net_arc: [8]}"])
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=["policy_kwargs:{net_arc: [8]}"])
 
 
 def test_unknown_key_in_a_file_names_the_entry(tmp_path):
     path = tmp_path / "bad.yml"
-    path.write_text("default: {n_timesteps: 10}\nsimple_spread_v3: {lr: 0.1}\n")
-    with pytest.raises(ValueError, match=r"'lr'.*bad.yml\[simple_spread_v3\]"):
-        load_hyperparams("maddpgk", "simple_spread_v3", path=path)
+    path.write_text("default: {n_timesteps: 10}\nsimple_spread_v4: {lr: 0.1}\n")
+    with pytest.raises(ValueError, match=r"'lr'.*bad.yml\[simple_spread_v4\]"):
+        load_hyperparams("maddpgk", "simple_spread_v4", path=path)
 
 
 @pytest.mark.parametrize(
@@ -118,18 +118,18 @@ def test_unknown_key_in_a_file_names_the_entry(tmp_path):
         ("neighbor_search:octree", r"neighbor_search: expected one of \['auto', 'brute', 'kdtree', 'grid'\]"),
         ("replay_buffer_class:NoSuch", r"replay_buffer_class: expected a dotted import path"),
         ("env_kwargs:{N: 0}", r"N must be an integer >= 1, got 0"),
-        ("env_kwargs:{num_good: 2}", r"simple_spread_v3 takes no argument 'num_good'"),
+        ("env_kwargs:{num_good: 2}", r"simple_spread_v4 takes no argument 'num_good'"),
     ],
 )
 def test_bad_value_names_key_value_and_expectation(override, message):
     with pytest.raises(ValueError, match=message):
-        load_hyperparams("maddpgk", "simple_spread_v3", overrides=[override])
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=[override])
 
 
 def test_values_are_converted_for_the_algorithm():
     hyperparams = load_hyperparams(
         "maddpgk",
-        "simple_spread_v3",
+        "simple_spread_v4",
         overrides={
             "n_timesteps": 2.5e5,
             "train_freq": [1, "episode"],
@@ -152,7 +152,7 @@ def test_values_are_converted_for_the_algorithm():
 
 def test_precedence_default_env_variant_overrides(toy_file):
     def lr(**kwargs):
-        return load_hyperparams("maddpgk", "simple_spread_v3", path=toy_file, **kwargs)["learning_rate"]
+        return load_hyperparams("maddpgk", "simple_spread_v4", path=toy_file, **kwargs)["learning_rate"]
 
     assert lr() == 0.2
     assert lr(env_kwargs={"N": 5}) == 0.3
@@ -162,38 +162,38 @@ def test_precedence_default_env_variant_overrides(toy_file):
 
 def test_mappings_merge_key_by_key(toy_file):
     hyperparams = load_hyperparams(
-        "maddpgk", "simple_spread_v3", {"max_cycles": 40}, ["policy_kwargs:{net_arch: [32, 32]}"], toy_file
+        "maddpgk", "simple_spread_v4", {"max_cycles": 40}, ["policy_kwargs:{net_arch: [32, 32]}"], toy_file
     )
     assert hyperparams["policy_kwargs"] == {"net_arch": [32, 32], "activation_fn": th.nn.Tanh}
     assert hyperparams["env_kwargs"] == {"N": 3, "max_cycles": 40}
 
 
 def test_variant_is_chosen_by_env_kwargs_most_specific_first(toy_file):
-    _, used = merge_hyperparams("maddpgk", "simple_spread_v3", {"N": 5}, path=toy_file)
-    assert used == ["default", "simple_spread_v3", "simple_spread_v3_N5"]
-    _, used = merge_hyperparams("maddpgk", "simple_spread_v3", {"N": 5, "max_cycles": 50}, path=toy_file)
-    assert used[-1] == "simple_spread_v3_N5_max_cycles50"
-    _, used = merge_hyperparams("maddpgk", "simple_spread_v3", {"N": 7}, path=toy_file)
-    assert used == ["default", "simple_spread_v3"]
+    _, used = merge_hyperparams("maddpgk", "simple_spread_v4", {"N": 5}, path=toy_file)
+    assert used == ["default", "simple_spread_v4", "simple_spread_v4_N5"]
+    _, used = merge_hyperparams("maddpgk", "simple_spread_v4", {"N": 5, "max_cycles": 50}, path=toy_file)
+    assert used[-1] == "simple_spread_v4_N5_max_cycles50"
+    _, used = merge_hyperparams("maddpgk", "simple_spread_v4", {"N": 7}, path=toy_file)
+    assert used == ["default", "simple_spread_v4"]
     # the overrides' env_kwargs are the run's too
-    _, used = merge_hyperparams("maddpgk", "simple_spread_v3", overrides=["env_kwargs:{N: 5}"], path=toy_file)
-    assert used[-1] == "simple_spread_v3_N5"
+    _, used = merge_hyperparams("maddpgk", "simple_spread_v4", overrides=["env_kwargs:{N: 5}"], path=toy_file)
+    assert used[-1] == "simple_spread_v4_N5"
 
 
 def test_equally_specific_variants_are_ambiguous(tmp_path):
     path = tmp_path / "two.yml"
     path.write_text(
-        "simple_spread_v3_N5: {env_kwargs: {N: 5}}\nsimple_spread_v3_max_cycles50: {env_kwargs: {max_cycles: 50}}\n"
+        "simple_spread_v4_N5: {env_kwargs: {N: 5}}\nsimple_spread_v4_max_cycles50: {env_kwargs: {max_cycles: 50}}\n"
     )
     with pytest.raises(ValueError, match="match the variants"):
-        load_hyperparams("maddpgk", "simple_spread_v3", {"N": 5, "max_cycles": 50}, path=path)
+        load_hyperparams("maddpgk", "simple_spread_v4", {"N": 5, "max_cycles": 50}, path=path)
 
 
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("simple_spread_v3_big: {env_kwargs: {N: 5}}", r"must be named 'simple_spread_v3_N5'"),
-        ("simple_spread_v3_N5: {learning_rate: 0.1}", r"needs a non-empty env_kwargs"),
+        ("simple_spread_v4_big: {env_kwargs: {N: 5}}", r"must be named 'simple_spread_v4_N5'"),
+        ("simple_spread_v4_N5: {learning_rate: 0.1}", r"needs a non-empty env_kwargs"),
         ("simple_spraed_v3: {}", r"neither 'default', an environment id"),
         ("default: [1, 2]", r"must be a mapping"),
     ],
@@ -202,16 +202,55 @@ def test_entry_names_follow_the_rule(tmp_path, text, message):
     path = tmp_path / "names.yml"
     path.write_text(text)
     with pytest.raises(ValueError, match=message):
-        load_hyperparams("maddpgk", "simple_spread_v3", path=path)
+        load_hyperparams("maddpgk", "simple_spread_v4", path=path)
+
+
+def test_registry_ids_name_the_same_entries(tmp_path):
+    path = tmp_path / "registry.yml"
+    path.write_text(
+        "mpe/simple_spread-v4: {learning_rate: 0.2, env_kwargs: {N: 3}}\n"
+        "mpe/simple_spread-v4_N5: {learning_rate: 0.3, env_kwargs: {N: 5}}\n"
+    )
+    assert load_hyperparams("maddpgk", "simple_spread_v4", path=path)["learning_rate"] == 0.2
+    assert load_hyperparams("maddpgk", "mpe/simple_spread-v4", {"N": 5}, path=path)["learning_rate"] == 0.3
+    _, used = merge_hyperparams("maddpgk", "mpe/simple_spread_v4", {"N": 5}, path=path)
+    assert used == ["simple_spread_v4", "simple_spread_v4_N5"]
+    assert set(check_hyperparams_file("maddpgk", path)) == {"simple_spread_v4", "simple_spread_v4_N5"}
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (
+            "simple_spread_v3: {k: 2}",
+            r"entry 'simple_spread_v3': 'simple_spread_v3' is not in the installed mpe2 .*'simple_spread_v4'",
+        ),
+        (
+            "simple_tag_v3_num_good2: {env_kwargs: {num_good: 2}}",
+            r"entry 'simple_tag_v3_num_good2': 'simple_tag_v3' is not in",
+        ),
+        ("simple_spread_v4: {k: 1}\nmpe/simple_spread-v4: {k: 2}", r"both name 'simple_spread_v4'"),
+    ],
+)
+def test_retired_and_duplicate_entry_names_are_errors(tmp_path, text, message):
+    path = tmp_path / "retired.yml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", path=path)
+
+
+def test_the_zoo_names_environments_outside_mpe2_as_unsupported():
+    with pytest.raises(ValueError, match=r"the zoo runs mpe2 environments, not 'butterfly/pistonball-v6'.*position_fn"):
+        load_hyperparams("maddpgk", "butterfly/pistonball-v6")
 
 
 def test_unknown_algorithm_and_environment():
     with pytest.raises(ValueError, match=r"Unknown algorithm 'td3'; expected one of \['maddpgk'"):
-        load_hyperparams("td3", "simple_spread_v3")
+        load_hyperparams("td3", "simple_spread_v4")
     with pytest.raises(ValueError, match=r"Unknown environment 'simple_spraed_v3'"):
         load_hyperparams("maddpgk", "simple_spraed_v3")
     with pytest.raises(TypeError, match="env_kwargs must be a mapping"):
-        load_hyperparams("maddpgk", "simple_spread_v3", env_kwargs=["N:5"])
+        load_hyperparams("maddpgk", "simple_spread_v4", env_kwargs=["N:5"])
 
 
 def test_parse_kv_reads_values_as_yaml():
@@ -247,14 +286,14 @@ def test_saved_run_config_loads_back_to_the_same_hyperparameters(tmp_path):
         "replay_buffer_class": "sb3_maddpgk.common.buffers.NeighborReplayBuffer",
         "policy_kwargs": {"optimizer_class": "AdamW"},
     }
-    hyperparams = load_hyperparams("maddpgk", "simple_tag_v3", overrides=overrides)
-    save_run_config(tmp_path, "maddpgk", "simple_tag_v3", 3, {"num_good": 1}, hyperparams)
+    hyperparams = load_hyperparams("maddpgk", "simple_tag_v4", overrides=overrides)
+    save_run_config(tmp_path, "maddpgk", "simple_tag_v4", 3, {"num_good": 1}, hyperparams)
     config = load_run_config(tmp_path)
     assert (config["algo"], config["env"], config["seed"], config["env_kwargs"]) == (
         "maddpgk",
-        "simple_tag_v3",
+        "simple_tag_v4",
         3,
         {"num_good": 1},
     )
     assert config["hyperparams"]["policy_kwargs"]["activation_fn"] == "ReLU"
-    assert load_hyperparams("maddpgk", "simple_tag_v3", overrides=config["hyperparams"]) == hyperparams
+    assert load_hyperparams("maddpgk", "simple_tag_v4", overrides=config["hyperparams"]) == hyperparams

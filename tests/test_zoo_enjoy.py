@@ -10,7 +10,7 @@ from tests.zoo_fast import FAST_HYPERPARAMS
 from zoo import enjoy, train
 from zoo.utils import run_dir
 
-ENV = "simple_spread_v3"
+ENV = "simple_spread_v4"
 FRAME_SHAPE = (700, 700, 3)  # mpe2 draws 700 x 700 RGB frames
 STEPS_PER_EPISODE = 25  # simple_spread's max_cycles in zoo/hyperparams/maddpgk.yml
 
@@ -55,7 +55,7 @@ def test_evaluates_and_writes_a_gif_of_the_final_model(logs, capsys):
     assert enjoy.main(enjoy_argv(logs, "--n-episodes", "3", "--gif-episodes", "2", "--fps", "5")) == 0
     out = capsys.readouterr().out
     path = run_dir(logs, "maddpgk", ENV, "spread_s0")
-    assert f"Loaded {path / 'simple_spread_v3.zip'} (200 steps)" in out
+    assert f"Loaded {path / 'simple_spread_v4.zip'} (200 steps)" in out
     assert "3 episodes, deterministic actions, seed 0" in out
     assert re.search(r"^Team return: -?[0-9.]+ \+/- [0-9.]+$", out, re.M)
     assert f"Episode length: {STEPS_PER_EPISODE}.00 +/- 0.00" in out
@@ -65,7 +65,7 @@ def test_evaluates_and_writes_a_gif_of_the_final_model(logs, capsys):
     for metric in ("avg_distance", "collisions", "occupied_landmarks"):
         assert re.search(rf"^{metric}: [0-9.]+ \+/- [0-9.]+$", out, re.M), metric
 
-    gif = path / "videos" / "simple_spread_v3.gif"
+    gif = path / "videos" / "simple_spread_v4.gif"
     assert f"Saved {gif}: {2 * STEPS_PER_EPISODE} frames at 5 fps, 2 complete episodes" in out
     frames, total_ms = gif_frames_and_time(gif)
     # One frame per step, each shown for 1/5 s.
@@ -75,7 +75,7 @@ def test_evaluates_and_writes_a_gif_of_the_final_model(logs, capsys):
     assert len(np.unique(frames[0].reshape(-1, 3), axis=0)) > 2
     assert not (frames[0] == frames[-1]).all()
     # The atomic write leaves no temporary file.
-    assert [p.name for p in gif.parent.iterdir()] == ["simple_spread_v3.gif"]
+    assert [p.name for p in gif.parent.iterdir()] == ["simple_spread_v4.gif"]
 
 
 def test_the_gif_replays_the_first_evaluation_episode(logs, capsys):
@@ -111,7 +111,7 @@ def test_last_checkpoint_gets_a_gif_named_after_it(logs, capsys):
     out = capsys.readouterr().out
     path = run_dir(logs, "maddpgk", ENV, "spread_s0")
     assert f"Loaded {path / 'checkpoints' / 'rl_model_200_steps.zip'} (200 steps)" in out
-    gif = path / "videos" / "simple_spread_v3_rl_model_200_steps.gif"
+    gif = path / "videos" / "simple_spread_v4_rl_model_200_steps.gif"
     assert iio.improps(gif, index=None).shape == (STEPS_PER_EPISODE, *FRAME_SHAPE)
 
 
@@ -126,26 +126,26 @@ def test_exp_id_picks_the_latest_run_or_the_one_asked_for(logs, capsys):
     algo_path = logs / "maddpgk"
     shutil.copytree(algo_path / "spread_s0", algo_path / f"{ENV}_1")
     shutil.copytree(algo_path / "spread_s0", algo_path / f"{ENV}_3")
-    (algo_path / f"{ENV}_3" / "simple_spread_v3.zip").unlink()
+    (algo_path / f"{ENV}_3" / "simple_spread_v4.zip").unlink()
 
     with pytest.raises(SystemExit) as error:
         enjoy.main(enjoy_argv(logs, "--no-render", run_name=None))
     assert error.value.code == 2
     err = capsys.readouterr().err
-    # The latest run, simple_spread_v3_3, has no final model; the message lists its checkpoints.
-    assert f"no model {algo_path / f'{ENV}_3' / 'simple_spread_v3.zip'}: the run has not finished" in err
+    # The latest run, simple_spread_v4_3, has no final model; the message lists its checkpoints.
+    assert f"no model {algo_path / f'{ENV}_3' / 'simple_spread_v4.zip'}: the run has not finished" in err
     assert "rl_model_100_steps.zip (100 steps), rl_model_200_steps.zip (200 steps)" in err
 
     assert enjoy.main(enjoy_argv(logs, "--exp-id", "1", "--no-render", "--n-episodes", "1", run_name=None)) == 0
-    assert f"Loaded {algo_path / f'{ENV}_1' / 'simple_spread_v3.zip'}" in capsys.readouterr().out
+    assert f"Loaded {algo_path / f'{ENV}_1' / 'simple_spread_v4.zip'}" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
     ("extra", "run_name", "message"),
     [
         ([], "nope", "no run folder {algo}/nope; the runs in {algo} are ['spread_s0']"),
-        (["--exp-id", "4"], None, "no run folder {algo}/simple_spread_v3_4; the runs in {algo} are ['spread_s0']"),
-        ([], None, "no run simple_spread_v3_<N> in {algo}; the runs in {algo} are ['spread_s0']"),
+        (["--exp-id", "4"], None, "no run folder {algo}/simple_spread_v4_4; the runs in {algo} are ['spread_s0']"),
+        ([], None, "no run simple_spread_v4_<N> in {algo}; the runs in {algo} are ['spread_s0']"),
         (
             ["--load-checkpoint", "150"],
             "spread_s0",
@@ -184,10 +184,10 @@ def test_a_missing_algorithm_folder_names_what_the_log_folder_holds(logs, capsys
         (["--n-episodes", "2", "-n", "50"], "not allowed with argument"),
         (["--deterministic", "--stochastic"], "not allowed with argument"),
         (["--env-kwargs", "render_mode:human"], "--env-kwargs render_mode:human is not taken"),
-        (["--env-kwargs", "M:3"], "simple_spread_v3 takes no argument 'M'"),
+        (["--env-kwargs", "M:3"], "simple_spread_v4 takes no argument 'M'"),
         (["--env-kwargs", "N:4"], "Observation spaces do not match"),
         # --env given twice: argparse keeps the last one, and the run is of the first.
-        (["--env", "simple_tag_v3"], "holds a run of maddpgk on simple_spread_v3, not maddpgk on simple_tag_v3"),
+        (["--env", "simple_tag_v4"], "holds a run of maddpgk on simple_spread_v4, not maddpgk on simple_tag_v4"),
     ],
 )
 def test_bad_arguments_fail_with_a_clear_message(logs, capsys, extra, message):
@@ -199,7 +199,7 @@ def test_bad_arguments_fail_with_a_clear_message(logs, capsys, extra, message):
 
 
 def test_record_gif_stops_at_max_frames(trained, tmp_path):
-    model = MADDPGK.load(run_dir(trained, "maddpgk", ENV, "spread_s0") / "simple_spread_v3.zip")
+    model = MADDPGK.load(run_dir(trained, "maddpgk", ENV, "spread_s0") / "simple_spread_v4.zip")
     recording = enjoy.record_gif(model, ENV, {"N": 3}, tmp_path / "cut.gif", n_episodes=2, max_frames=10, seed=0)
     # The first episode is cut short, so no episode is complete; the env's own 10 fps is used.
     assert (recording.n_frames, recording.fps, len(recording.episodes)) == (10, 10.0, 0)
@@ -215,11 +215,11 @@ def test_record_gif_stops_at_max_frames(trained, tmp_path):
         ({"max_frames": 2.5}, "max_frames must be an integer >= 1, got 2.5"),
         ({"fps": -1}, "fps must be a number in (0, 50], got -1"),
         ({"env_kwargs": {"N": 3, "render_mode": "human"}}, "env_kwargs must not set render_mode (got 'human')"),
-        ({"env_kwargs": {"N": 0}}, "simple_spread_v3: N must be an integer >= 1, got 0"),
+        ({"env_kwargs": {"N": 0}}, "simple_spread_v4: N must be an integer >= 1, got 0"),
     ],
 )
 def test_record_gif_checks_its_arguments_first(trained, tmp_path, kwargs, message):
-    model = MADDPGK.load(run_dir(trained, "maddpgk", ENV, "spread_s0") / "simple_spread_v3.zip")
+    model = MADDPGK.load(run_dir(trained, "maddpgk", ENV, "spread_s0") / "simple_spread_v4.zip")
     arguments = {"env_kwargs": {"N": 3}, "path": "cut.gif", **kwargs}
     arguments["path"] = tmp_path / arguments["path"]
     with pytest.raises(ValueError) as error:

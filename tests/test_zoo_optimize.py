@@ -8,19 +8,19 @@ from zoo import optimize, train
 from zoo.config import ALGOS, check_hyperparams_file, load_hyperparams, read_hyperparams_file, validate_hyperparams
 from zoo.utils import load_yaml
 
-STUDY = "maddpgk_simple_spread_v3"
+STUDY = "maddpgk_simple_spread_v4"
 
 
 def argv(log_folder, *extra, n=300, tune=True):
     # Tiny budgets: a trial is a few seconds on one core.
     return [
-        "--algo", "maddpgk", "--env", "simple_spread_v3", "--seed", "0", "-f", str(log_folder), "-n", str(n),
+        "--algo", "maddpgk", "--env", "simple_spread_v4", "--seed", "0", "-f", str(log_folder), "-n", str(n),
         "--hyperparams", "learning_starts:50", "buffer_size:1000", "--eval-episodes", "1", "--verbose", "0",
         *(["--optimize", "--n-evaluations", "2"] if tune else []), *extra,
     ]  # fmt: skip
 
 
-def load_study(log_folder, name=STUDY, db="simple_spread_v3.db"):
+def load_study(log_folder, name=STUDY, db="simple_spread_v4.db"):
     storage = f"sqlite:///{log_folder / 'maddpgk' / 'optuna' / db}"
     return optuna.load_study(study_name=name, storage=storage)
 
@@ -60,14 +60,14 @@ def test_study_runs_resumes_and_writes_its_outputs(tmp_path, capsys):
     # best.yml is an entry of a hyperparameter file, checked as the shipped files are.
     best = study.best_trial
     entries = read_hyperparams_file(out / "best.yml")
-    assert list(entries) == ["simple_spread_v3"]
-    entry = entries["simple_spread_v3"]
+    assert list(entries) == ["simple_spread_v4"]
+    entry = entries["simple_spread_v4"]
     assert entry["learning_rate"] == best.params["learning_rate"] and entry["k"] == best.params["k"]
     assert entry["policy_kwargs"] == {"net_arch": optimize.NET_ARCHS[best.params["net_arch"]]}
     assert "n_timesteps" not in entry and "learning_starts" not in entry
-    checked = check_hyperparams_file("maddpgk", out / "best.yml")["simple_spread_v3"]
+    checked = check_hyperparams_file("maddpgk", out / "best.yml")["simple_spread_v4"]
     assert checked["batch_size"] == best.params["batch_size"]
-    shipped = load_hyperparams("maddpgk", "simple_spread_v3", overrides=entry)
+    shipped = load_hyperparams("maddpgk", "simple_spread_v4", overrides=entry)
     assert shipped["policy_kwargs"]["activation_fn"].__name__ == "ReLU"
     assert (out / "best.yml").read_text().startswith(f"# Best trial {best.number} of the study {STUDY}")
     assert not list(out.glob(".*"))
@@ -106,8 +106,8 @@ def test_sampled_hyperparams_always_validate(sampler, algo, n_agents):
         trial = study.ask()
         sample = optimize.SAMPLERS[algo](trial, n_agents)
         # The checks of a hyperparameter file, alone and merged over the shipped file's entries.
-        assert validate_hyperparams(algo, "simple_spread_v3", sample) == sample
-        load_hyperparams(algo, "simple_spread_v3", overrides=sample)
+        assert validate_hyperparams(algo, "simple_spread_v4", sample) == sample
+        load_hyperparams(algo, "simple_spread_v4", overrides=sample)
         assert 1e-4 <= sample["learning_rate"] <= 5e-2
         assert sample["policy_kwargs"]["net_arch"] in optimize.NET_ARCHS.values()
         if algo == "maddpgk":
@@ -126,8 +126,8 @@ def test_storage_passwords_are_masked():
     assert optimize.shown_url("postgresql://tuner:s3cret@db.example:5432/optuna") == (
         "postgresql://tuner:***@db.example:5432/optuna"
     )
-    assert optimize.shown_url("sqlite:///logs/maddpgk/optuna/simple_spread_v3.db") == (
-        "sqlite:///logs/maddpgk/optuna/simple_spread_v3.db"
+    assert optimize.shown_url("sqlite:///logs/maddpgk/optuna/simple_spread_v4.db") == (
+        "sqlite:///logs/maddpgk/optuna/simple_spread_v4.db"
     )
     with pytest.raises(ValueError) as error:
         optimize._open_storage("nosuchdb://tuner:s3cret@host/db")
@@ -246,18 +246,18 @@ def test_interrupted_study_keeps_its_trials_and_writes_its_outputs(tmp_path, mon
 
 def test_names_follow_the_env_kwargs(tmp_path):
     args, hyperparams = train.prepare(argv(tmp_path, "--env-kwargs", "N:5"))
-    assert optimize.default_study_name(args) == "maddpgk_simple_spread_v3_N5"
-    assert optimize.default_storage(args) == f"sqlite:///{tmp_path}/maddpgk/optuna/simple_spread_v3_N5.db"
+    assert optimize.default_study_name(args) == "maddpgk_simple_spread_v4_N5"
+    assert optimize.default_storage(args) == f"sqlite:///{tmp_path}/maddpgk/optuna/simple_spread_v4_N5.db"
     study = optuna.create_study(direction="maximize")
     trial = study.ask()
     sample = optimize.SAMPLERS["maddpgk"](trial, 5)
     study.tell(trial, 1.0)
     # A variant entry, named and matched by its env_kwargs.
     name, entry = optimize.best_entry(args, study.best_trial, 5)
-    assert name == "simple_spread_v3_N5" and entry == {"env_kwargs": {"N": 5}, **sample}
+    assert name == "simple_spread_v4_N5" and entry == {"env_kwargs": {"N": 5}, **sample}
     study.set_user_attr("settings", optimize.study_settings(args, hyperparams, 2))
     text = optimize.best_yaml(args, study, "sqlite:///x.db", 5)
-    assert load_yaml(text) == {"simple_spread_v3_N5": entry}
+    assert load_yaml(text) == {"simple_spread_v4_N5": entry}
     assert "Tuned with n_timesteps 300 and --hyperparams {learning_starts: 50, buffer_size: 1000}" in text
 
 
@@ -281,7 +281,7 @@ def test_names_follow_the_env_kwargs(tmp_path):
         (["--hyperparams", "policy_kwargs:{net_arch: [8]}"], "sets ['policy_kwargs.net_arch']"),
         (
             ["--hyperparams", "policy_kwargs:{share_parameters: {nobody: true}}"],
-            "maddpgk on simple_spread_v3: share_parameters names groups ['nobody']",
+            "maddpgk on simple_spread_v4: share_parameters names groups ['nobody']",
         ),
     ],
 )

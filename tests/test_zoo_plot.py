@@ -9,7 +9,7 @@ from stable_baselines3.common.monitor import LoadMonitorResultsError
 from zoo import plot
 from zoo.utils import load_monitor
 
-# 2 algorithms x 3 seeds on simple_spread_v3 N=3: 40 episodes of 25 steps (1000 steps), episode i
+# 2 algorithms x 3 seeds on simple_spread_v4 N=3: 40 episodes of 25 steps (1000 steps), episode i
 # returning -100 + slope * i + (seed - 1), slope 2 for maddpgk and 0.5 for maddpg. maddpgk's runs have a
 # config.yml (k=2); maddpg's are known by their names only.
 FIXTURES = Path(__file__).parent / "fixtures" / "monitor_logs"
@@ -27,12 +27,12 @@ def curves(runs):
 
 
 def write_monitor(path, rows, t_start=0.0):
-    lines = ["#" + json.dumps({"t_start": t_start, "env_id": "simple_spread_v3"}), "r,l,t"]
+    lines = ["#" + json.dumps({"t_start": t_start, "env_id": "simple_spread_v4"}), "r,l,t"]
     path.write_text("\n".join([*lines, *(",".join(map(str, row)) for row in rows)]) + "\n")
 
 
 def test_load_monitor_reads_the_sb3_format():
-    data = load_monitor(FIXTURES / "maddpgk" / "simple_spread_v3_N3_s0" / "monitor.csv")
+    data = load_monitor(FIXTURES / "maddpgk" / "simple_spread_v4_N3_s0" / "monitor.csv")
     assert set(data) == {"r", "l", "t"}
     assert data["r"][:3].tolist() == [-101.0, -99.0, -97.0]
     assert data["l"].sum() == 1000 and data["t"][0] == pytest.approx(0.1)
@@ -67,15 +67,15 @@ def test_load_monitor_rejects_what_is_not_a_monitor_file(tmp_path):
 
 def test_runs_are_known_by_config_or_name(runs):
     assert [(run.label, run.env_id, run.group, run.seed) for run in runs] == [
-        ("maddpgk (k=2)", "simple_spread_v3", "N3", 0),
-        ("maddpgk (k=2)", "simple_spread_v3", "N3", 1),
-        ("maddpgk (k=2)", "simple_spread_v3", "N3", 2),
-        ("maddpg", "simple_spread_v3", "N3", 0),
-        ("maddpg", "simple_spread_v3", "N3", 1),
-        ("maddpg", "simple_spread_v3", "N3", 2),
+        ("maddpgk (k=2)", "simple_spread_v4", "N3", 0),
+        ("maddpgk (k=2)", "simple_spread_v4", "N3", 1),
+        ("maddpgk (k=2)", "simple_spread_v4", "N3", 2),
+        ("maddpg", "simple_spread_v4", "N3", 0),
+        ("maddpg", "simple_spread_v4", "N3", 1),
+        ("maddpg", "simple_spread_v4", "N3", 2),
     ]
     assert runs[0].x[-1] == 1000
-    assert plot.find_runs(FIXTURES, ["maddpg"], envs=["simple_tag_v3"]) == []
+    assert plot.find_runs(FIXTURES, ["maddpg"], envs=["simple_tag_v4"]) == []
 
 
 def test_curve_is_the_seed_mean_on_the_grid_inside_its_interval(curves):
@@ -100,13 +100,13 @@ def test_final_table_by_hand(curves):
     assert rows["maddpgk"]["steps_to_threshold"] == 600.0
     assert rows["maddpg"]["steps_to_threshold"] is None
     table = plot.markdown_table(list(rows.values()))
-    assert "| simple_spread_v3 | N3 | maddpgk (k=2) | 3 | -25.00 [" in table
+    assert "| simple_spread_v4 | N3 | maddpgk (k=2) | 3 | -25.00 [" in table
     assert "steps to -60" in table and "not reached" in table
 
 
 def test_empty_bins_keep_the_last_mean_and_the_grid_ends_at_the_shortest_seed():
-    long = plot.RunCurve("maddpgk", "simple_spread_v3", "", 0, [10, 50, 100], [1.0, 2.0, 3.0])
-    short = plot.RunCurve("maddpgk", "simple_spread_v3", "", 1, [10, 80], [5.0, 7.0])
+    long = plot.RunCurve("maddpgk", "simple_spread_v4", "", 0, [10, 50, 100], [1.0, 2.0, 3.0])
+    short = plot.RunCurve("maddpgk", "simple_spread_v4", "", 1, [10, 80], [5.0, 7.0])
     (curve,) = plot.learning_curves([long, short], bins=8)
     assert curve.steps.tolist() == [10.0 * (b + 1) for b in range(8)]
     assert curve.per_seed[0].tolist() == [1, 1, 1, 1, 2, 2, 2, 2]
@@ -114,14 +114,14 @@ def test_empty_bins_keep_the_last_mean_and_the_grid_ends_at_the_shortest_seed():
 
 
 def test_one_seed_has_a_band_of_no_width():
-    run = plot.RunCurve("maddpg", "simple_spread_v3", "", 0, [25, 50], [-3.0, -1.0])
+    run = plot.RunCurve("maddpg", "simple_spread_v4", "", 0, [25, 50], [-3.0, -1.0])
     (curve,) = plot.learning_curves([run], bins=2)
     assert curve.low.tolist() == curve.mean.tolist() == curve.high.tolist() == [-3.0, -1.0]
 
 
 def test_cli_writes_png_and_csvs(tmp_path, capsys):
     out, csv_path = tmp_path / "results" / "spread.png", tmp_path / "results" / "spread.csv"
-    argv = ["-f", str(FIXTURES), "--algos", "maddpgk", "maddpg", "--envs", "simple_spread_v3", "--bins", "10"]
+    argv = ["-f", str(FIXTURES), "--algos", "maddpgk", "maddpg", "--envs", "simple_spread_v4", "--bins", "10"]
     argv += ["--out", str(out), "--csv", str(csv_path), "--threshold", "-60", "--n-resamples", "200"]
     assert plot.main(argv) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -137,30 +137,42 @@ def test_cli_writes_png_and_csvs(tmp_path, capsys):
     assert "not reached" in capsys.readouterr().out
 
 
+def test_runs_of_an_older_mpe2_still_plot(tmp_path):
+    # A run folder named by mpe2 1.1.1's id, without a config.yml: known by its name.
+    old = tmp_path / "maddpg" / "simple_spread_v3_N3_s0"
+    old.mkdir(parents=True)
+    write_monitor(old / "monitor.csv", [(-90.0 + i, 25, i) for i in range(8)])
+    (run,) = plot.find_runs(tmp_path, ["maddpg"], envs=[plot.env_filter("mpe/simple_spread-v3")])
+    assert (run.env_id, run.group, run.seed) == ("simple_spread_v3", "N3", 0)
+    assert plot.env_filter("mpe/simple_spread-v4") == "simple_spread_v4"
+    with pytest.raises(Exception, match="Unknown environment 'simple_nothing_v1'"):
+        plot.env_filter("simple_nothing_v1")
+
+
 def test_x_must_be_known():
     with pytest.raises(ValueError, match=r"x must be one of \['steps', 'episodes', 'time'\]"):
-        plot.load_run(FIXTURES / "maddpg" / "simple_spread_v3_N3_s0", "maddpg", x="updates")
+        plot.load_run(FIXTURES / "maddpg" / "simple_spread_v4_N3_s0", "maddpg", x="updates")
 
 
 def test_panels_come_in_the_order_asked_with_the_columns_asked():
     runs = [
-        plot.RunCurve("maddpgk", "simple_spread_v3", group, 0, [25, 50], [-3.0, -1.0])
+        plot.RunCurve("maddpgk", "simple_spread_v4", group, 0, [25, 50], [-3.0, -1.0])
         for group in ("N3", "N5", "N3 bounded obs", "N5 bounded obs")
     ]
     curves = plot.learning_curves(runs, bins=2)
-    order = [("simple_spread_v3", "N3"), ("simple_spread_v3", "N5"), ("simple_spread_v3", "N3 bounded obs")]
+    order = [("simple_spread_v4", "N3"), ("simple_spread_v4", "N5"), ("simple_spread_v4", "N3 bounded obs")]
     figure = plot.curves_figure(curves, panels=order, ncols=2)
     axes = [ax for ax in figure.axes if ax.get_visible()]
     assert [ax.get_title() for ax in axes] == [
-        "simple_spread_v3 N3",
-        "simple_spread_v3 N5",
-        "simple_spread_v3 N3 bounded obs",
-        "simple_spread_v3 N5 bounded obs",  # not asked for: after the others
+        "simple_spread_v4 N3",
+        "simple_spread_v4 N5",
+        "simple_spread_v4 N3 bounded obs",
+        "simple_spread_v4 N5 bounded obs",  # not asked for: after the others
     ]
     assert axes[1].get_subplotspec().colspan.start == 1 and axes[2].get_subplotspec().rowspan.start == 1
     assert [ax.get_title() for ax in plot.curves_figure(curves).axes[:2]] == [
-        "simple_spread_v3 N3",
-        "simple_spread_v3 N3 bounded obs",
+        "simple_spread_v4 N3",
+        "simple_spread_v4 N3 bounded obs",
     ]
     with pytest.raises(ValueError, match="ncols must be an integer >= 1 or None, got 0"):
         plot.curves_figure(curves, ncols=0)

@@ -24,7 +24,7 @@ FAKE = (sys.executable, "-c", FAKE_TRAIN)
 
 
 def fake_runs(log_folder, seeds=(0, 1, 2), **kwargs):
-    return sweep.expand(["maddpgk"], ["simple_spread_v3"], list(seeds), log_folder, prefix=FAKE, **kwargs)
+    return sweep.expand(["maddpgk"], ["simple_spread_v4"], list(seeds), log_folder, prefix=FAKE, **kwargs)
 
 
 def test_parse_grid_is_the_product_of_its_axes():
@@ -44,7 +44,7 @@ def test_parse_grid_is_the_product_of_its_axes():
 def test_expand_builds_every_run_with_its_command(tmp_path):
     runs = sweep.expand(
         ["maddpgk", "maddpg"],
-        ["simple_spread_v3", "simple_adversary_v3"],
+        ["simple_spread_v4", "simple_adversary_v3"],
         [0, 1],
         tmp_path,
         sweep.parse_grid(["N:3,5"]),
@@ -56,20 +56,28 @@ def test_expand_builds_every_run_with_its_command(tmp_path):
     first = runs[0]
     assert (first.algo, first.env_id, first.env_kwargs, first.seed) == (
         "maddpgk",
-        "simple_spread_v3",
+        "simple_spread_v4",
         {"max_cycles": 25, "N": 3},
         0,
     )
-    assert first.name == "simple_spread_v3_N3_max_cycles25_s0"
+    assert first.name == "simple_spread_v4_N3_max_cycles25_s0"
     assert first.path == tmp_path.resolve() / "maddpgk" / first.name
     assert first.command == [
         *sweep.TRAIN_COMMAND,
-        "--algo", "maddpgk", "--env", "simple_spread_v3", "--env-kwargs", "max_cycles:25", "N:3",
+        "--algo", "maddpgk", "--env", "simple_spread_v4", "--env-kwargs", "max_cycles:25", "N:3",
         "--seed", "0", "--log-folder", str(tmp_path.resolve()), "--run-name", first.name,
         "-n", "1000", "--hyperparams", "learning_rate:0.001", "--threads", "1",
     ]  # fmt: skip
     assert len({run.path for run in runs}) == len(runs)
-    assert sweep.run_name("simple_spread_v3", {}, 2) == "simple_spread_v3_s2"
+    assert sweep.run_name("simple_spread_v4", {}, 2) == "simple_spread_v4_s2"
+
+
+def test_expand_names_runs_by_canonical_ids_and_rejects_retired_ones(tmp_path):
+    (run,) = sweep.expand(["maddpgk"], ["mpe/simple_spread-v4"], [0], tmp_path, [{"N": 3}])
+    assert run.env_id == "simple_spread_v4" and run.name == "simple_spread_v4_N3_s0"
+    assert run.command[run.command.index("--env") + 1] == "simple_spread_v4"
+    with pytest.raises(ValueError, match="'simple_spread_v3' is not in the installed mpe2"):
+        sweep.expand(["maddpgk"], ["simple_spread_v3"], [0], tmp_path)
 
 
 def test_expand_rejects_duplicates_and_clashes(tmp_path):
@@ -91,9 +99,9 @@ def test_local_backend_reports_the_failed_run_and_finishes_the_others(tmp_path):
     assert failed.returncode == 1 and failed.error == "exit code 1"
     log = failed.log.read_text()
     assert failed.log == runs[1].path / "sweep.log"
-    assert "training simple_spread_v3_s1" in log and "diverged" in log and log.startswith("$ ")
+    assert "training simple_spread_v4_s1" in log and "diverged" in log and log.startswith("$ ")
     for run in (runs[0], runs[2]):
-        assert (run.path / model_name("simple_spread_v3")).is_file()
+        assert (run.path / model_name("simple_spread_v4")).is_file()
     csv_path = sweep.write_csv(tmp_path / "sweep.csv", results)
     with open(csv_path) as f:
         rows = list(csv.DictReader(f))
@@ -116,19 +124,19 @@ def test_timeout_stops_the_run_and_counts_it_failed(tmp_path):
 
 
 def test_a_run_that_writes_no_model_failed(tmp_path):
-    run = sweep.expand(["maddpgk"], ["simple_spread_v3"], [0], tmp_path, prefix=(sys.executable, "-c", "pass"))[0]
+    run = sweep.expand(["maddpgk"], ["simple_spread_v4"], [0], tmp_path, prefix=(sys.executable, "-c", "pass"))[0]
     result = sweep.run_one(run)
-    assert result.status == "failed" and result.error == "exit code 0 but no simple_spread_v3.zip"
+    assert result.status == "failed" and result.error == "exit code 0 but no simple_spread_v4.zip"
 
 
 def test_a_command_that_cannot_start_failed(tmp_path):
-    (run,) = sweep.expand(["maddpgk"], ["simple_spread_v3"], [0], tmp_path, prefix=(str(tmp_path / "no-such"),))
+    (run,) = sweep.expand(["maddpgk"], ["simple_spread_v4"], [0], tmp_path, prefix=(str(tmp_path / "no-such"),))
     result = sweep.run_one(run)
     assert result.status == "failed" and result.error.startswith("cannot start:")
 
 
 def test_main_runs_the_sweep_writes_csv_and_fails_if_a_run_failed(tmp_path, capsys):
-    argv = ["--envs", "simple_spread_v3", "--env-kwargs-grid", "N:3", "--seeds", "0", "1", "-f", str(tmp_path)]
+    argv = ["--envs", "simple_spread_v4", "--env-kwargs-grid", "N:3", "--seeds", "0", "1", "-f", str(tmp_path)]
     argv += ["--jobs", "2", "--train-command", shlex.join(FAKE)]
     assert sweep.main(argv) == 1
     out = capsys.readouterr().out
@@ -138,18 +146,18 @@ def test_main_runs_the_sweep_writes_csv_and_fails_if_a_run_failed(tmp_path, caps
 
 
 def test_dry_run_prints_the_commands_and_runs_nothing(tmp_path, capsys):
-    argv = ["--algos", "maddpgk", "maddpg", "--envs", "simple_spread_v3", "--env-kwargs-grid", "N:3,5"]
+    argv = ["--algos", "maddpgk", "maddpg", "--envs", "simple_spread_v4", "--env-kwargs-grid", "N:3,5"]
     argv += ["-f", str(tmp_path), "-n", "100", "--dry-run"]
     assert sweep.main(argv) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 4
-    assert "-m zoo.train --algo maddpgk --env simple_spread_v3 --env-kwargs N:3 --seed 0" in lines[0]
-    assert "--run-name simple_spread_v3_N5_s0 -n 100 --threads 1" in lines[1]
+    assert "-m zoo.train --algo maddpgk --env simple_spread_v4 --env-kwargs N:3 --seed 0" in lines[0]
+    assert "--run-name simple_spread_v4_N5_s0 -n 100 --threads 1" in lines[1]
     assert not any(tmp_path.iterdir())
 
 
 def test_evaluation_and_checkpoint_flags_reach_every_run(tmp_path, capsys):
-    argv = ["--envs", "simple_spread_v3", "--seeds", "0", "1", "-f", str(tmp_path), "--dry-run"]
+    argv = ["--envs", "simple_spread_v4", "--seeds", "0", "1", "-f", str(tmp_path), "--dry-run"]
     argv += ["--eval-freq", "500", "--eval-episodes", "3", "--save-freq", "1000"]
     assert sweep.main(argv) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -165,7 +173,7 @@ def test_evaluation_and_checkpoint_flags_reach_every_run(tmp_path, capsys):
 
 def test_main_checks_hyperparameters_before_running(tmp_path):
     with pytest.raises(ValueError, match="Unknown hyperparameter 'k' for maddpg"):
-        sweep.main(["--algos", "maddpg", "--envs", "simple_spread_v3", "-f", str(tmp_path), "--hyperparams", "k:1"])
+        sweep.main(["--algos", "maddpg", "--envs", "simple_spread_v4", "-f", str(tmp_path), "--hyperparams", "k:1"])
 
 
 @pytest.mark.slow
@@ -184,15 +192,15 @@ def test_ray_backend_runs_each_run_as_a_task(tmp_path):
 
 
 def test_run_dir_takes_the_next_free_id(tmp_path):
-    assert run_dir(tmp_path, "maddpgk", "simple_spread_v3") == tmp_path / "maddpgk" / "simple_spread_v3_1"
-    for name in ("simple_spread_v3_1", "simple_spread_v3_4", "simple_spread_v3_x", "simple_tag_v3_9"):
+    assert run_dir(tmp_path, "maddpgk", "simple_spread_v4") == tmp_path / "maddpgk" / "simple_spread_v4_1"
+    for name in ("simple_spread_v4_1", "simple_spread_v4_4", "simple_spread_v4_x", "simple_tag_v4_9"):
         (tmp_path / "maddpgk" / name).mkdir(parents=True)
-    assert get_latest_run_id(tmp_path / "maddpgk", "simple_spread_v3") == 4
-    created = run_dir(tmp_path, "maddpgk", "simple_spread_v3", create=True)
-    assert created == tmp_path / "maddpgk" / "simple_spread_v3_5" and created.is_dir()
-    assert run_dir(tmp_path, "maddpgk", "simple_spread_v3", "mine") == tmp_path / "maddpgk" / "mine"
+    assert get_latest_run_id(tmp_path / "maddpgk", "simple_spread_v4") == 4
+    created = run_dir(tmp_path, "maddpgk", "simple_spread_v4", create=True)
+    assert created == tmp_path / "maddpgk" / "simple_spread_v4_5" and created.is_dir()
+    assert run_dir(tmp_path, "maddpgk", "simple_spread_v4", "mine") == tmp_path / "maddpgk" / "mine"
     with pytest.raises(ValueError, match="must be one folder name"):
-        run_dir(tmp_path, "maddpgk", "simple_spread_v3", "../escape")
+        run_dir(tmp_path, "maddpgk", "simple_spread_v4", "../escape")
 
 
 def test_atomic_write_replaces_whole_and_leaves_no_temporary(tmp_path):

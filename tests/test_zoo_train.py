@@ -13,7 +13,7 @@ FAST = [*FAST_HYPERPARAMS, "--verbose", "0"]
 
 def argv(log_folder, *extra, n=200, name="spread_s0"):
     return [
-        "--algo", "maddpgk", "--env", "simple_spread_v3", "--env-kwargs", "N:3", "--seed", "0",
+        "--algo", "maddpgk", "--env", "simple_spread_v4", "--env-kwargs", "N:3", "--seed", "0",
         "-f", str(log_folder), "--run-name", name, "-n", str(n), "--eval-freq", "100", "--eval-episodes", "2",
         *FAST, *extra,
     ]  # fmt: skip
@@ -21,12 +21,12 @@ def argv(log_folder, *extra, n=200, name="spread_s0"):
 
 def test_smoke_run_writes_the_whole_layout(tmp_path):
     assert train.main(argv(tmp_path, "--save-freq", "100")) == 0
-    path = run_dir(tmp_path, "maddpgk", "simple_spread_v3", "spread_s0")
+    path = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "spread_s0")
 
     config = load_run_config(path)
     assert (config["algo"], config["env"], config["seed"], config["env_kwargs"]) == (
         "maddpgk",
-        "simple_spread_v3",
+        "simple_spread_v4",
         0,
         {"N": 3},
     )
@@ -37,7 +37,7 @@ def test_smoke_run_writes_the_whole_layout(tmp_path):
     assert "-m zoo.train --algo maddpgk" in (path / "command.txt").read_text()
 
     first = (path / "monitor.csv").read_text().splitlines()[:2]
-    assert json.loads(first[0][1:])["env_id"] == "simple_spread_v3"
+    assert json.loads(first[0][1:])["env_id"] == "simple_spread_v4"
     assert first[1] == "r,l,t,r_agent"
     episodes = load_monitor(path / "monitor.csv")
     # 200 steps of 25-step episodes.
@@ -54,7 +54,7 @@ def test_smoke_run_writes_the_whole_layout(tmp_path):
     # Only the newest periodic checkpoint keeps its (large) replay buffer.
     assert sorted(p.name for p in checkpoints.glob("*.pkl")) == ["rl_model_replay_buffer_200_steps.pkl"]
 
-    model = MADDPGK.load(path / "simple_spread_v3.zip")
+    model = MADDPGK.load(path / "simple_spread_v4.zip")
     assert model.num_timesteps == 200 and model.k == 2 and model.batch_size == 32
     # No temporary file of an atomic write is left behind.
     assert not [p for p in path.rglob(".*")]
@@ -71,15 +71,15 @@ def test_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch):
 
     monkeypatch.setattr(train.MonitorCallback, "_on_step", stop_at_100)
     assert train.main(argv(tmp_path)) == train.EXIT_INTERRUPTED
-    path = run_dir(tmp_path, "maddpgk", "simple_spread_v3", "spread_s0")
-    assert not (path / "simple_spread_v3.zip").exists()
+    path = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "spread_s0")
+    assert not (path / "simple_spread_v4.zip").exists()
     assert (path / "checkpoints" / "interrupted_replay_buffer.pkl").is_file()
     assert train.checkpoint_steps(path / "checkpoints" / "interrupted.zip") == 100
     assert len(load_monitor(path / "monitor.csv")["r"]) == 3  # episodes ending at 25, 50, 75
 
     monkeypatch.setattr(train.MonitorCallback, "_on_step", on_step)
     assert train.main(argv(tmp_path, "--resume")) == 0
-    model = MADDPGK.load(path / "simple_spread_v3.zip")
+    model = MADDPGK.load(path / "simple_spread_v4.zip")
     assert model.num_timesteps == 200
     lines = (path / "command.txt").read_text().splitlines()
     assert len(lines) == 2 and "--resume" not in lines[0] and lines[1].endswith("--resume")
@@ -154,7 +154,7 @@ def test_bad_config_fails_before_training(tmp_path, capsys, extra, message):
 
 def test_unknown_env_and_algo_fail_before_training(tmp_path, capsys):
     bad_env = argv(tmp_path)
-    bad_env[bad_env.index("simple_spread_v3")] = "simple_nothing_v0"
+    bad_env[bad_env.index("simple_spread_v4")] = "simple_nothing_v0"
     with pytest.raises(SystemExit):
         train.main(bad_env)
     assert "Unknown environment 'simple_nothing_v0'" in capsys.readouterr().err
@@ -163,6 +163,30 @@ def test_unknown_env_and_algo_fail_before_training(tmp_path, capsys):
     with pytest.raises(SystemExit):
         train.main(bad_algo)
     assert "invalid choice: 'ppo'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_registry_id_trains_under_the_canonical_name(tmp_path):
+    args = argv(tmp_path, name=None, n=100)
+    args[args.index("simple_spread_v4")] = "mpe/simple_spread-v4"
+    del args[args.index("--run-name") : args.index("--run-name") + 2]
+    assert train.main(args) == 0
+    path = tmp_path / "maddpgk" / "simple_spread_v4_1"
+    assert load_run_config(path)["env"] == "simple_spread_v4"
+    assert (path / "simple_spread_v4.zip").is_file()
+
+
+@pytest.mark.parametrize(
+    "retired, replacement", [("simple_spread_v3", "simple_spread_v4"), ("mpe/simple_tag-v3", "simple_tag_v4")]
+)
+def test_a_retired_id_fails_before_training_naming_its_replacement(tmp_path, capsys, retired, replacement):
+    args = argv(tmp_path)
+    args[args.index("simple_spread_v4")] = retired
+    with pytest.raises(SystemExit) as error:
+        train.main(args)
+    assert error.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument --env: '{retired}' is not in the installed mpe2" in err and f"it has '{replacement}'" in err
     assert not any(tmp_path.iterdir())
 
 

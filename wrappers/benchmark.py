@@ -9,7 +9,7 @@ with :meth:`EpisodeBenchmark.step`, and returns the episode's metrics, as floats
 
 Metrics by environment (a "step" is one step of the episode, the last one included):
 
-``simple_spread_v3`` (cooperative navigation, :class:`SpreadBenchmark`). Each agent reports
+``simple_spread_v4`` (cooperative navigation, :class:`SpreadBenchmark`). Each agent reports
 ``(reward, collisions, min_dists, occupied_landmarks)``, where ``min_dists`` and ``occupied_landmarks`` are
 the same for all agents and ``collisions`` counts the other agents that agent collides with.
 
@@ -20,7 +20,7 @@ the same for all agents and ``collisions`` counts the other agents that agent co
   is counted by both of its agents;
 - ``occupied_landmarks``: the number of landmarks with an agent closer than 0.1, at the last step.
 
-``simple_tag_v3`` (predator-prey, :class:`TagBenchmark`). An adversary reports how many good agents it
+``simple_tag_v4`` (predator-prey, :class:`TagBenchmark`). An adversary reports how many good agents it
 touches (closer than the sum of their sizes); a good agent reports 0.
 
 - ``touches``: adversary / good agent touches, summed over the adversaries and the episode's steps.
@@ -130,9 +130,9 @@ def _number(env_id: str, agent: str, value: Any) -> float:
 
 
 class SpreadBenchmark(EpisodeBenchmark):
-    """simple_spread_v3: ``avg_distance``, ``collisions``, ``occupied_landmarks``."""
+    """simple_spread_v4: ``avg_distance``, ``collisions``, ``occupied_landmarks``."""
 
-    env_id = "simple_spread_v3"
+    env_id = "simple_spread_v4"
     metrics = ("avg_distance", "collisions", "occupied_landmarks")
 
     def _reset(self) -> None:
@@ -157,9 +157,9 @@ class SpreadBenchmark(EpisodeBenchmark):
 
 
 class TagBenchmark(EpisodeBenchmark):
-    """simple_tag_v3: ``touches``."""
+    """simple_tag_v4: ``touches``."""
 
-    env_id = "simple_tag_v3"
+    env_id = "simple_tag_v4"
     metrics = ("touches",)
 
     def _reset(self) -> None:

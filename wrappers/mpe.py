@@ -3,28 +3,13 @@
 from __future__ import annotations
 
 import functools
-import importlib
-import inspect
+import math
 from collections.abc import Mapping
 from typing import Any
 
 from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, SubprocPettingZooVecEnv
-from wrappers.positions import AgentPositions
-
-MPE_ENVS: dict[str, str] = {
-    "simple_v3": "mpe2.simple_v3",
-    "simple_adversary_v3": "mpe2.simple_adversary_v3",
-    "simple_push_v3": "mpe2.simple_push_v3",
-    "simple_reference_v3": "mpe2.simple_reference_v3",
-    "simple_speaker_listener_v4": "mpe2.simple_speaker_listener_v4",
-    "simple_spread_v3": "mpe2.simple_spread_v3",
-    "simple_tag_v3": "mpe2.simple_tag_v3",
-    "simple_world_comm_v3": "mpe2.simple_world_comm_v3",
-    "simple_line_v1": "mpe2.simple_line_v1",
-    "simple_formation_v1": "mpe2.simple_formation_v1",
-    "collect_treasure_v1": "mpe2.collect_treasure_v1",
-}
-"""MPE environments where agent positions make sense (simple_crypto's agents do not move), by id."""
+from wrappers.positions import AgentPositions, has_mpe_world
+from wrappers.registry import resolve_env
 
 VEC_ENV_CLASSES: dict[str, type[MultiAgentVecEnv]] = {
     "dummy": PettingZooVecEnv,
@@ -47,54 +32,73 @@ _COUNT_KWARGS = {
 }
 """Integer arguments and their least valid value."""
 _BOOL_KWARGS = ("continuous_actions", "dynamic_rescaling", "benchmark_data", "curriculum", "terminate_on_success")
+_CHOICE_KWARGS = {"knn_mode": ("compact", "masked")}
 
 
-def _module(name: str):
-    if name not in MPE_ENVS:
-        raise ValueError(f"Unknown MPE environment {name!r}; expected one of {sorted(MPE_ENVS)}")
-    return importlib.import_module(MPE_ENVS[name])
+def env_kwargs_of(name: str) -> list[str] | None:
+    """The keyword arguments an environment accepts, None where its signature does not say.
+
+    :param name: an environment id (see :mod:`wrappers.registry`)
+    """
+    return resolve_env(name).arguments()
 
 
-def mpe_env_kwargs(name: str) -> list[str]:
-    """The keyword arguments an MPE environment accepts."""
-    return [p for p in inspect.signature(_module(name).raw_env).parameters if p != "self"]
-
-
-def check_mpe_kwargs(name: str, env_kwargs: Mapping[str, Any]) -> None:
+def check_env_kwargs(name: str, env_kwargs: Mapping[str, Any]) -> None:
     """Raise a clear error for a keyword the environment does not take or a value of the wrong kind.
 
+    :param name: an environment id (see :mod:`wrappers.registry`)
+    :raises UnknownEnvError: for an unknown or retired id
     :raises ValueError: naming the environment, the bad key or value and what was expected
     """
-    valid = mpe_env_kwargs(name)
+    env_id = resolve_env(name).id
+    if not isinstance(env_kwargs, Mapping):
+        raise ValueError(f"{env_id}: env_kwargs must be a mapping such as {{'N': 5}}, got {env_kwargs!r}")
+    valid = env_kwargs_of(env_id)
     for key, value in env_kwargs.items():
-        if key not in valid:
-            raise ValueError(f"{name} takes no argument {key!r}; valid arguments are {valid}")
+        if valid is not None and key not in valid:
+            raise ValueError(f"{env_id} takes no argument {key!r}; valid arguments are {valid}")
         if key in _COUNT_KWARGS and value is not None:
             least = _COUNT_KWARGS[key]
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise ValueError(f"{name}: {key} must be an integer >= {least}, got {value!r}")
+                raise ValueError(f"{env_id}: {key} must be an integer >= {least}, got {value!r}")
         if key in _BOOL_KWARGS and not isinstance(value, bool):
-            raise ValueError(f"{name}: {key} must be True or False, got {value!r}")
+            raise ValueError(f"{env_id}: {key} must be True or False, got {value!r}")
+        if key in _CHOICE_KWARGS and value not in _CHOICE_KWARGS[key]:
+            raise ValueError(f"{env_id}: {key} must be one of {list(_CHOICE_KWARGS[key])}, got {value!r}")
+        if key == "radius" and value is not None and not _positive_number(value):
+            raise ValueError(f"{env_id}: radius must be a positive finite number or None, got {value!r}")
+
+
+def _positive_number(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and value > 0
 
 
 def make_mpe_parallel_env(name: str, pad: bool = False, position_fn=None, **env_kwargs):
-    """One MPE ``ParallelEnv`` wrapped with :class:`AgentPositions` (and supersuit padding if ``pad``).
+    """One PettingZoo ``ParallelEnv`` wrapped with :class:`AgentPositions` (and supersuit padding if ``pad``).
 
-    :param name: environment id, e.g. ``"simple_spread_v3"`` (see :data:`MPE_ENVS`)
+    :param name: an environment id: an mpe2 module name (``"simple_spread_v4"``), a registry id
+        (``"mpe/simple_spread-v4"``), or the registry id of any PettingZoo parallel environment that reports
+        positions: an mpe2-style ``world``, a ``position_fn``, or a ``"position"`` entry in each agent's info;
+        see :mod:`wrappers.registry`
     :param pad: pad every agent's observation and action space to the largest
         (supersuit ``pad_observations_v0`` / ``pad_action_space_v0``)
     :param position_fn: optional ``position_fn(env) -> {agent: position}``; default: the simulator state
-    :param env_kwargs: the environment's own arguments (``N``, ``num_good``, ``max_cycles``, ...)
+    :param env_kwargs: the environment's own arguments (``N``, ``num_good``, ``max_cycles``, ``radius``, ...)
+    :raises UnknownEnvError: an unknown id, or one the installed mpe2 has only at another version
+    :raises ValueError: an argument the environment does not take, or a value it rejects
     """
-    check_mpe_kwargs(name, env_kwargs)
+    env_id = resolve_env(name)
+    check_env_kwargs(env_id.id, env_kwargs)
     try:
-        env = _module(name).parallel_env(**env_kwargs)
+        env = env_id.make(**env_kwargs)
     except AssertionError as error:
-        raise ValueError(f"{name} rejected {dict(env_kwargs)}: {error}") from error
+        raise ValueError(f"{env_id.id} rejected {dict(env_kwargs)}: {error}") from error
     if pad:
         import supersuit
 
         env = supersuit.pad_action_space_v0(supersuit.pad_observations_v0(env))
+    if position_fn is None and not has_mpe_world(env):
+        return env  # it must report positions in its infos itself (the vec env says so at reset otherwise)
     return AgentPositions(env, position_fn=position_fn)
 
 
@@ -106,22 +110,28 @@ def make_mpe_env(
     pad: bool = False,
     group_of: Mapping[str, str] | None = None,
     start_method: str | None = None,
+    position_fn=None,
     **env_kwargs,
 ) -> MultiAgentVecEnv:
-    """``n_envs`` copies of an MPE environment as a multi-agent vec env.
+    """``n_envs`` copies of an MPE (or any registered, position-reporting PettingZoo) environment as a
+    multi-agent vec env.
 
-    Example: ``make_mpe_env("simple_spread_v3", N=5, n_envs=4, num_agent_neighbors=3)``.
+    Example: ``make_mpe_env("simple_spread_v4", N=5, n_envs=4, num_agent_neighbors=3)``, or with PettingZoo's
+    registry id, ``make_mpe_env("mpe/simple_spread-v4", N=5)``.
 
-    :param name: environment id (see :data:`MPE_ENVS`)
+    :param name: an environment id (see :func:`make_mpe_parallel_env` and :mod:`wrappers.registry`)
     :param n_envs: number of copies
     :param vec: ``"dummy"`` (in this process) or ``"subproc"`` (one process per copy)
     :param seed: if given, copy ``i`` is seeded with ``seed + i`` at the first reset
     :param pad: supersuit padding of observation and action spaces
     :param group_of: optional agent -> group mapping (default: by name, ``adversary_0`` -> ``adversary``)
     :param start_method: multiprocessing start method for ``vec="subproc"``
+    :param position_fn: optional ``position_fn(env) -> {agent: position}`` (picklable for ``"subproc"``);
+        default: the mpe2 simulator state
     :param env_kwargs: the environment's arguments: ``N`` (simple_spread, simple_adversary),
         ``num_good``, ``num_adversaries``, ``num_obstacles`` (simple_tag), ``continuous_actions``,
-        ``max_cycles``, ``num_agent_neighbors``, ``num_landmark_neighbors`` (fixed-size observations)
+        ``max_cycles``, ``num_agent_neighbors``, ``num_landmark_neighbors``, ``radius``, ``knn_mode``
+        (partial observability; the first two make observations fixed-size)
     """
     if vec not in VEC_ENV_CLASSES:
         raise ValueError(f"Unknown vec {vec!r}; expected one of {sorted(VEC_ENV_CLASSES)}")
@@ -129,9 +139,9 @@ def make_mpe_env(
         raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
         raise ValueError(f"seed must be an integer or None, got {seed!r}")
-    _module(name)
-    check_mpe_kwargs(name, env_kwargs)
-    env_fn = functools.partial(make_mpe_parallel_env, name, pad=pad, **env_kwargs)
+    env_id = resolve_env(name).id
+    check_env_kwargs(env_id, env_kwargs)
+    env_fn = functools.partial(make_mpe_parallel_env, env_id, pad=pad, position_fn=position_fn, **env_kwargs)
     if vec == "subproc":
         env_fn().close()  # fail here, with the env's own message, rather than inside a worker
         venv: MultiAgentVecEnv = SubprocPettingZooVecEnv(

@@ -22,6 +22,12 @@ def mpe_positions(env) -> dict[str, np.ndarray]:
     return {agent.name: np.array(agent.state.p_pos, dtype=np.float64) for agent in world.agents}
 
 
+def has_mpe_world(env) -> bool:
+    """Whether ``env`` has an mpe2-style simulator world whose agents carry ``state.p_pos``."""
+    world = getattr(env.unwrapped, "world", None)
+    return world is not None and hasattr(world, "agents")
+
+
 class AgentPositions(BaseParallelWrapper):
     """Put each agent's position in its info under ``"position"``, at reset and at every step.
 
@@ -38,12 +44,12 @@ class AgentPositions(BaseParallelWrapper):
         super().__init__(env)
         self._world_agents = None
         if position_fn is None:
-            world = getattr(env.unwrapped, "world", None)
-            if world is None or not hasattr(world, "agents"):
+            if not has_mpe_world(env):
                 raise TypeError(
                     f"{type(env.unwrapped).__name__} has no mpe2 world to read positions from: "
                     "pass position_fn(env) -> {agent: position}"
                 )
+            world = env.unwrapped.world
             if [a.name for a in world.agents] == list(env.possible_agents):
                 # mpe2 keeps one world for the env's lifetime; holding its agents skips the wrapper chain
                 self._world_agents = list(world.agents)

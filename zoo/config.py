@@ -9,16 +9,16 @@ real YAML maps (no Python strings to evaluate):
       n_timesteps: 250000
       learning_rate: 0.01
       policy_kwargs: {net_arch: [64, 64], activation_fn: ReLU}
-    simple_spread_v3:            # an environment id (wrappers.mpe.MPE_ENVS)
+    simple_spread_v4:            # an environment id (wrappers.registry; or mpe/simple_spread-v4)
       k: 2
       env_kwargs: {N: 3}
-    simple_spread_v3_N5:         # a variant: <env id>_<kwargs_label(env_kwargs)>
+    simple_spread_v4_N5:         # a variant: <env id>_<kwargs_label(env_kwargs)>
       env_kwargs: {N: 5}
       n_timesteps: 500000
 
 A **variant** applies when the run's environment arguments contain all of its ``env_kwargs``; its name
 must be the environment id, ``_`` and :func:`zoo.utils.kwargs_label` of its ``env_kwargs`` (sorted
-keys, e.g. ``simple_tag_v3_num_adversaries4_num_good2``), the same label run names use. When several
+keys, e.g. ``simple_tag_v4_num_adversaries4_num_good2``), the same label run names use. When several
 variants apply, the one with the most ``env_kwargs`` wins.
 
 Precedence, lowest first: ``default`` <- environment entry <- variant <- the ``env_kwargs`` argument
@@ -30,7 +30,7 @@ Keys are the algorithm's constructor arguments (:data:`ALGO_KEYS`) and the zoo's
 
 - ``n_timesteps``: environment steps of training (all copies together);
 - ``n_envs``: copies of the environment stepped together;
-- ``env_kwargs``: the environment's arguments, checked by :func:`wrappers.mpe.check_mpe_kwargs`;
+- ``env_kwargs``: the environment's arguments, checked by :func:`wrappers.mpe.check_env_kwargs`;
 - ``policy``: the policy name, ``MlpPolicy``.
 
 Values the algorithm takes as Python objects are written as names: ``policy_kwargs.activation_fn``
@@ -44,8 +44,10 @@ YAML here reads ``1e-3`` and ``2.5e5`` as numbers (YAML 1.2), where PyYAML alone
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import math
+import re
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -55,7 +57,8 @@ import yaml
 
 from sb3_maddpgk.common.action_heads import ACTION_MODES
 from sb3_maddpgk.common.neighbors import STRATEGIES
-from wrappers.mpe import MPE_ENVS, check_mpe_kwargs
+from wrappers.mpe import check_env_kwargs
+from wrappers.registry import MPE_ENVS, RetiredEnvError, UnknownEnvError, resolve_env
 from zoo.utils import kwargs_label, load_yaml, to_yaml
 
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
@@ -358,9 +361,20 @@ def _check_algo(algo: str) -> tuple[str, ...]:
     return (*ZOO_KEYS, *ALGO_KEYS[algo])
 
 
-def _check_env(env_id: str) -> None:
-    if env_id not in MPE_ENVS:
-        raise ValueError(f"Unknown environment {env_id!r}; expected one of {sorted(MPE_ENVS)}")
+def zoo_env_id(name: str) -> str:
+    """The canonical id of an mpe2 environment, as the zoo's entries, run names and logs spell it: a module
+    name (``simple_spread_v4``) or a registry id (``mpe/simple_spread-v4``) both give ``simple_spread_v4``.
+
+    :raises UnknownEnvError: an unknown id, or one the installed mpe2 has only at another version
+    :raises ValueError: an environment outside mpe2 (the zoo cannot give it a ``position_fn``)
+    """
+    env_id = resolve_env(name)
+    if not env_id.is_mpe:
+        raise ValueError(
+            f"the zoo runs mpe2 environments, not {name!r}: build it with "
+            "wrappers.make_mpe_env(name, position_fn=...) and train it from Python"
+        )
+    return env_id.id
 
 
 def _check_keys(entry: Any, valid: Sequence[str], algo: str, source: str) -> dict[str, Any]:
@@ -406,13 +420,13 @@ def read_hyperparams_file(path: str | Path) -> dict[str, dict[str, Any]]:
         if entry is not None and not isinstance(entry, Mapping):
             raise ValueError(f"{path}: entry {name!r} must be a mapping of hyperparameters, got {entry!r}")
         entry = dict(entry or {})
+        if not isinstance(name, str):
+            raise ValueError(f"{path}: entry names must be strings, got {name!r}")
+        written, name = name, _entry_name(path, name)
+        if name in entries:
+            raise ValueError(f"{path}: entries {written!r} and another one both name {name!r}")
         if name != "default" and name not in MPE_ENVS:
             env_id = variant_env(name)
-            if env_id is None:
-                raise ValueError(
-                    f"{path}: entry {name!r} is neither 'default', an environment id ({sorted(MPE_ENVS)}) "
-                    "nor a variant '<env id>_<env_kwargs label>'"
-                )
             env_kwargs = entry.get("env_kwargs")
             if not isinstance(env_kwargs, Mapping) or not env_kwargs:
                 raise ValueError(f"{path}: variant {name!r} needs a non-empty env_kwargs mapping to match runs by")
@@ -423,8 +437,46 @@ def read_hyperparams_file(path: str | Path) -> dict[str, dict[str, Any]]:
     return entries
 
 
+def env_arg(value: str) -> str:
+    """``type=`` of the CLIs' ``--env``: the canonical id (:func:`zoo_env_id`), or its error as a usage error."""
+    try:
+        return zoo_env_id(value)
+    except (TypeError, ValueError) as error:
+        raise argparse.ArgumentTypeError(str(error)) from error
+
+
+_VERSIONED = re.compile(r"[-_]v\d+$")
+
+
+def _entry_name(path: Path, name: str) -> str:
+    """An entry's name with its environment id made canonical (``mpe/simple_spread-v4_N5`` ->
+    ``simple_spread_v4_N5``); a retired or unknown id raises an error naming the file and the entry."""
+    if name == "default":
+        return name
+    try:
+        return zoo_env_id(name)
+    except UnknownEnvError as error:
+        if isinstance(error, RetiredEnvError) or "_" not in name:
+            raise UnknownEnvError(f"{path}: entry {name!r}: {error}") from error
+    # a variant: the longest prefix that is an environment id, then '_<env_kwargs label>'
+    for cut in sorted((i for i, c in enumerate(name) if c == "_"), reverse=True):
+        if not _VERSIONED.search(name[:cut]):
+            continue
+        try:
+            env_id = zoo_env_id(name[:cut])
+        except RetiredEnvError as error:
+            raise UnknownEnvError(f"{path}: entry {name!r}: {error}") from error
+        except UnknownEnvError:
+            continue
+        return f"{env_id}{name[cut:]}"
+    raise ValueError(
+        f"{path}: entry {name!r} is neither 'default', an environment id ({sorted(MPE_ENVS)}, or a registry "
+        "id such as 'mpe/simple_spread-v4') nor a variant '<env id>_<env_kwargs label>'"
+    )
+
+
 def variant_env(name: str) -> str | None:
-    """The environment id a variant name starts with (``simple_spread_v3_N5`` -> ``simple_spread_v3``)."""
+    """The environment id a variant name starts with (``simple_spread_v4_N5`` -> ``simple_spread_v4``)."""
     matches = [env_id for env_id in MPE_ENVS if name.startswith(f"{env_id}_") and len(name) > len(env_id) + 1]
     return max(matches, key=len) if matches else None
 
@@ -453,10 +505,10 @@ def validate_hyperparams(algo: str, env_id: str, hyperparams: Mapping[str, Any])
 
     :raises ValueError: naming an unknown key (and the valid ones), or a key, its value and what was expected
     """
-    _check_env(env_id)
+    env_id = zoo_env_id(env_id)
     checked = _check_values(algo, hyperparams)
     if "env_kwargs" in checked:
-        check_mpe_kwargs(env_id, checked["env_kwargs"])
+        check_env_kwargs(env_id, checked["env_kwargs"])
     return checked
 
 
@@ -477,7 +529,7 @@ def merge_hyperparams(
     :return: the merged hyperparameters and the names of the entries used, lowest precedence first
     """
     valid = _check_algo(algo)
-    _check_env(env_id)
+    env_id = zoo_env_id(env_id)
     if env_kwargs is not None and not isinstance(env_kwargs, Mapping):
         raise TypeError(f"env_kwargs must be a mapping such as {{'N': 5}}, got {env_kwargs!r}")
     if overrides is None:
@@ -514,10 +566,11 @@ def load_hyperparams(
     """Hyperparameters of one run: ``default`` <- ``env_id``'s entry <- the matching variant <-
     ``env_kwargs`` <- ``overrides``, checked and ready for the algorithm (see the module's doc).
 
-    Example: ``load_hyperparams("maddpgk", "simple_spread_v3", {"N": 5}, ["learning_rate:0.001"])``.
+    Example: ``load_hyperparams("maddpgk", "simple_spread_v4", {"N": 5}, ["learning_rate:0.001"])``.
 
     :param algo: ``"maddpgk"``, ``"maddpg"`` or ``"iddpg"``
-    :param env_id: an MPE environment id (``wrappers.mpe.MPE_ENVS``); one without an entry uses ``default``
+    :param env_id: an mpe2 environment id (``simple_spread_v4`` or ``mpe/simple_spread-v4``); one without an
+        entry uses ``default``
     :param env_kwargs: the environment's arguments for this run (``--env-kwargs``); they pick the variant
     :param overrides: a mapping, or ``KEY:VALUE`` strings as for :func:`parse_kv` (``--hyperparams``)
     :param path: a hyperparameter file to use instead of ``zoo/hyperparams/<algo>.yml``

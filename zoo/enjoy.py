@@ -1,9 +1,9 @@
 """Evaluate a trained run and record it as a GIF (``python -m zoo.enjoy``).
 
-    python -m zoo.enjoy --algo maddpgk --env simple_spread_v3                  # the latest run, its final model
-    python -m zoo.enjoy --algo maddpgk --env simple_spread_v3 --exp-id 2 --n-episodes 20 --no-render
-    python -m zoo.enjoy --algo maddpg --env simple_tag_v3 --run-name tag_s0 --load-checkpoint 50000
-    python -m zoo.enjoy --algo maddpgk --env simple_spread_v3 --run-name spread_s0 --load-last-checkpoint \\
+    python -m zoo.enjoy --algo maddpgk --env simple_spread_v4                  # the latest run, its final model
+    python -m zoo.enjoy --algo maddpgk --env simple_spread_v4 --exp-id 2 --n-episodes 20 --no-render
+    python -m zoo.enjoy --algo maddpg --env simple_tag_v4 --run-name tag_s0 --load-checkpoint 50000
+    python -m zoo.enjoy --algo maddpgk --env simple_spread_v4 --run-name spread_s0 --load-last-checkpoint \\
         --gif spread.gif --gif-episodes 3 --fps 15
 
 The flags follow rl-baselines3-zoo's ``enjoy.py``. The run is ``<log folder>/<algo>/<run name>/`` as
@@ -37,8 +37,8 @@ import numpy as np
 import torch as th
 
 from wrappers.benchmark import EpisodeBenchmark, has_benchmark, make_benchmark
-from wrappers.mpe import check_mpe_kwargs, make_mpe_env, make_mpe_parallel_env
-from zoo.config import ALGOS, parse_kv
+from wrappers.mpe import check_env_kwargs, make_mpe_env, make_mpe_parallel_env
+from zoo.config import ALGOS, env_arg, parse_kv
 from zoo.train import ALGO_CLASSES, CHECKPOINT_DIR, INTERRUPTED, checkpoint_steps
 from zoo.utils import atomic_write_bytes, check_run_name, get_latest_run_id, load_run_config, model_name
 
@@ -343,7 +343,7 @@ def record_gif(
     env_kwargs = dict(env_kwargs or {})
     if "render_mode" in env_kwargs:
         raise ValueError(f"env_kwargs must not set render_mode (got {env_kwargs['render_mode']!r}): it is rgb_array")
-    check_mpe_kwargs(env_id, env_kwargs)
+    check_env_kwargs(env_id, env_kwargs)
     # No window is opened for rgb_array; a dummy video driver keeps SDL from looking for a display anyway.
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     import imageio.v3 as iio
@@ -391,7 +391,9 @@ def make_parser() -> argparse.ArgumentParser:
         prog="python -m zoo.enjoy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--algo", required=True, choices=ALGOS, help="algorithm")
-    parser.add_argument("--env", required=True, help="MPE environment id, e.g. simple_spread_v3")
+    parser.add_argument(
+        "--env", required=True, type=env_arg, help="mpe2 environment id: simple_spread_v4 or mpe/simple_spread-v4"
+    )
     parser.add_argument("--folder", "-f", default="logs", help="log folder")
     which = parser.add_mutually_exclusive_group()
     which.add_argument("--exp-id", type=int, default=0, help="run <env>_<N> (0: the latest)")
@@ -478,7 +480,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         model_path = model_in_run(run_path, args.env, args.load_checkpoint, args.load_last_checkpoint)
         env_kwargs = run_env_kwargs(config, overrides)
-        check_mpe_kwargs(args.env, env_kwargs)
+        check_env_kwargs(args.env, env_kwargs)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
     gif_path = None

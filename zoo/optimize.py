@@ -1,8 +1,8 @@
 """Hyperparameter tuning with Optuna (``python -m zoo.train ... --optimize``), as rl-baselines3-zoo's
 ``--optimize-hyperparameters``.
 
-    python -m zoo.train --algo maddpgk --env simple_spread_v3 --optimize --n-trials 20 --sampler tpe --pruner median
-    python -m zoo.train --algo maddpg --env simple_tag_v3 -n 50000 --optimize --max-total-trials 100 \\
+    python -m zoo.train --algo maddpgk --env simple_spread_v4 --optimize --n-trials 20 --sampler tpe --pruner median
+    python -m zoo.train --algo maddpg --env simple_tag_v4 -n 50000 --optimize --max-total-trials 100 \\
         --storage postgresql://user@host/optuna --study-name maddpg_tag
 
 Each trial takes the run's hyperparameters (``zoo/hyperparams/<algo>.yml`` with ``--env-kwargs``,

@@ -8,7 +8,7 @@ environment and environment arguments, one line per algorithm (and ``k``).
 
 Example::
 
-    python -m zoo.plot --log-folder logs --algos maddpgk maddpg --envs simple_spread_v3 \\
+    python -m zoo.plot --log-folder logs --algos maddpgk maddpg --envs simple_spread_v4 \\
         --out docs/results/spread.png --csv docs/results/spread.csv --threshold -60
 
 A run is ``<log folder>/<algo>/<run name>/`` with a ``monitor.csv``. Its environment, seed and group
@@ -34,7 +34,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
-from wrappers.mpe import MPE_ENVS
+from wrappers.registry import RetiredEnvError, module_style_id
+from zoo.config import zoo_env_id
 from zoo.utils import MONITOR_NAME, atomic_write_bytes, atomic_write_text, kwargs_label, load_monitor, load_run_config
 
 X_AXES = {"steps": "environment steps", "episodes": "episodes", "time": "seconds"}
@@ -101,9 +102,24 @@ def _seed_and_group(name: str, env_id: str) -> tuple[int | None, str | None]:
     return int(match["seed"]), match["group"] or ""
 
 
+_ENV_IN_NAME = re.compile(r"(?P<env>[A-Za-z][A-Za-z0-9_]*?_v\d+)(?:_.*)?")
+
+
 def _env_from_name(name: str) -> str | None:
-    matches = [env_id for env_id in MPE_ENVS if name == env_id or name.startswith(f"{env_id}_")]
-    return max(matches, key=len) if matches else None
+    """The environment id a run name starts with (``simple_spread_v4_N3_s0`` -> ``simple_spread_v4``); ids of
+    other mpe2 versions too, so that older runs still plot."""
+    match = _ENV_IN_NAME.fullmatch(name)
+    return match["env"] if match else None
+
+
+def env_filter(value: str) -> str:
+    """``type=`` of ``--envs``: the canonical id, or an id of another mpe2 version as written (older runs)."""
+    try:
+        return zoo_env_id(value)
+    except RetiredEnvError:
+        return module_style_id(value)
+    except (TypeError, ValueError) as error:
+        raise argparse.ArgumentTypeError(str(error)) from error
 
 
 def _k_label(k: Any) -> str:
@@ -449,8 +465,8 @@ def make_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-f", "--log-folder", default="logs")
     parser.add_argument("--algos", nargs="+", default=["maddpgk", "maddpg", "iddpg"])
-    parser.add_argument("--envs", nargs="+", default=None, help="environment ids (default: all found)")
-    parser.add_argument("--run-glob", default="*", help="run folders to take, e.g. 'simple_spread_v3_N5_*'")
+    parser.add_argument("--envs", nargs="+", default=None, type=env_filter, help="environment ids (default: all found)")
+    parser.add_argument("--run-glob", default="*", help="run folders to take, e.g. 'simple_spread_v4_N5_*'")
     parser.add_argument("--x", choices=list(X_AXES), default="steps")
     parser.add_argument("--bins", type=int, default=100, help="points of the common grid")
     parser.add_argument("--last", type=float, default=0.1, help="fraction of the grid that makes the final return")

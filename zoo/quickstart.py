@@ -39,19 +39,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--timesteps", type=int, default=50_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=50)
-    parser.add_argument("--out", default="logs/quickstart/simple_spread_v3_k2", help="model path (.zip added)")
+    parser.add_argument("--out", default="logs/quickstart/simple_spread_v4_k2", help="model path (.zip added)")
     parser.add_argument("--tensorboard-log", default=None)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on small networks)")
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
 
-    env = make_mpe_env("simple_spread_v3", N=args.N, seed=args.seed)
+    env = make_mpe_env("simple_spread_v4", N=args.N, seed=args.seed)
     eval_seed = 10_000 + args.seed
     random_mean, random_std = evaluate_policy(
-        RandomPolicy(env.action_space, args.seed), make_mpe_env("simple_spread_v3", N=args.N, seed=eval_seed),
+        RandomPolicy(env.action_space, args.seed), make_mpe_env("simple_spread_v4", N=args.N, seed=eval_seed),
         n_eval_episodes=args.eval_episodes,
     )
-    print(f"simple_spread_v3 N={args.N}: random policy team return {random_mean:.1f} +- {random_std:.1f}")
+    print(f"simple_spread_v4 N={args.N}: random policy team return {random_mean:.1f} +- {random_std:.1f}")
 
     model = MADDPGK("MlpPolicy", env, k=args.k, seed=args.seed, verbose=1, tensorboard_log=args.tensorboard_log)
     start = time.time()
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> None:
     model.save(args.out)
 
     mean, std = evaluate_policy(
-        model, make_mpe_env("simple_spread_v3", N=args.N, seed=eval_seed), n_eval_episodes=args.eval_episodes
+        model, make_mpe_env("simple_spread_v4", N=args.N, seed=eval_seed), n_eval_episodes=args.eval_episodes
     )
     print(
         f"MADDPG-K k={args.k} after {model.num_timesteps} steps ({elapsed:.0f} s): team return {mean:.1f} +- {std:.1f} "

@@ -7,8 +7,8 @@
 
 Figures (:data:`FIGURES`):
 
-- ``tag``: simple_tag_v3 (3 adversaries, 1 good agent, 2 obstacles), DDPG (``iddpg``), MADDPG and MADDPG-K;
-- ``spread``: simple_spread_v3, N in {3, 5, 7, 9}, MADDPG-K (k=2) against MADDPG;
+- ``tag``: simple_tag_v4 (3 adversaries, 1 good agent, 2 obstacles), DDPG (``iddpg``), MADDPG and MADDPG-K;
+- ``spread``: simple_spread_v4, N in {3, 5, 7, 9}, MADDPG-K (k=2) against MADDPG;
 - ``adversary``: simple_adversary_v3, N in {3, 5, 7, 9} good agents (and one adversary), k=2 against MADDPG;
 - ``runtime``: training time per 100 episodes against the number of agents (simple_spread), MADDPG-K
   against MADDPG with the same networks, and mpe2 stepping alone.
@@ -68,7 +68,7 @@ MAX_CYCLES = 25
 BOUNDED: dict[str, dict[str, int]] = {
     # Each agent observes its 2 nearest other agents (what a k=2 critic sees of the others) and the
     # 3 nearest landmarks (as many as N=3 has).
-    "simple_spread_v3": {"num_agent_neighbors": 2, "num_landmark_neighbors": 3},
+    "simple_spread_v4": {"num_agent_neighbors": 2, "num_landmark_neighbors": 3},
     # The goal's relative position stays in good agents' observations whatever the bound.
     "simple_adversary_v3": {"num_agent_neighbors": 2, "num_landmark_neighbors": 2},
 }
@@ -127,14 +127,14 @@ class Budget:
 
 
 FIGURES: dict[str, FigureSpec] = {
-    "tag": FigureSpec("tag", "simple_tag_v3", ("iddpg", "maddpg", "maddpgk"), "Simple Tag: DDPG, MADDPG and MADDPG-K"),
+    "tag": FigureSpec("tag", "simple_tag_v4", ("iddpg", "maddpg", "maddpgk"), "Simple Tag: DDPG, MADDPG and MADDPG-K"),
     "spread": FigureSpec(
         "spread",
-        "simple_spread_v3",
+        "simple_spread_v4",
         ("maddpgk", "maddpg"),
         "Simple Spread: MADDPG-K (k=2) and MADDPG",
         (3, 5, 7, 9),
-        BOUNDED["simple_spread_v3"],
+        BOUNDED["simple_spread_v4"],
     ),
     "adversary": FigureSpec(
         "adversary",
@@ -443,9 +443,9 @@ def _runtime_model(algo: str, n: int, seed: int = 0, overrides: Mapping[str, Any
     from zoo.config import load_hyperparams, split_hyperparams
     from zoo.train import ALGO_CLASSES
 
-    zoo_params, algo_kwargs = split_hyperparams(load_hyperparams(algo, "simple_spread_v3", {"N": n}, overrides))
+    zoo_params, algo_kwargs = split_hyperparams(load_hyperparams(algo, "simple_spread_v4", {"N": n}, overrides))
     env_kwargs = dict(zoo_params.get("env_kwargs") or {})
-    env = make_mpe_env("simple_spread_v3", seed=seed, **env_kwargs)
+    env = make_mpe_env("simple_spread_v4", seed=seed, **env_kwargs)
     # Warm up past one batch rather than the paper's 25 600 random steps: only the timed part counts.
     algo_kwargs["learning_starts"] = algo_kwargs["batch_size"]
     algo_kwargs.pop("action_noise", None)

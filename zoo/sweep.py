@@ -7,7 +7,7 @@ sweep ends with a table, writes ``sweep.csv`` and exits non-zero if any run fail
 
 Example, three sizes of simple_spread, two algorithms, three seeds, two at a time::
 
-    python -m zoo.sweep --algos maddpgk maddpg --envs simple_spread_v3 --env-kwargs-grid N:3,5,7 \\
+    python -m zoo.sweep --algos maddpgk maddpg --envs simple_spread_v4 --env-kwargs-grid N:3,5,7 \\
         --seeds 0 1 2 -n 250000 --jobs 2
 
 ``--backend ray`` sends each run to a Ray cluster as a task of ``--threads`` CPUs (``--address``
@@ -114,7 +114,7 @@ def parse_grid(specs: Sequence[str]) -> list[dict[str, Any]]:
 
 
 def run_name(env_id: str, env_kwargs: Mapping[str, Any], seed: int) -> str:
-    """``<env id>[_<kwargs label>]_s<seed>``, e.g. ``simple_spread_v3_N3_s0``."""
+    """``<env id>[_<kwargs label>]_s<seed>``, e.g. ``simple_spread_v4_N3_s0``."""
     label = kwargs_label(env_kwargs)
     return check_run_name(f"{env_id}_{label}_s{seed}" if label else f"{env_id}_s{seed}")
 
@@ -184,6 +184,9 @@ def expand(
         isinstance(n_timesteps, bool) or not isinstance(n_timesteps, int) or n_timesteps < 1
     ):
         raise ValueError(f"n_timesteps must be an integer >= 1 or None, got {n_timesteps!r}")
+    from zoo.config import zoo_env_id
+
+    envs = [zoo_env_id(env) for env in envs]  # run names use canonical ids, whichever spelling was given
     log_folder = Path(log_folder).resolve()
     fixed = dict(env_kwargs or {})
     runs: list[Run] = []
@@ -424,11 +427,13 @@ def check_hyperparams(runs: Sequence[Run], hyperparams: Sequence[str]) -> None:
 
 
 def make_parser() -> argparse.ArgumentParser:
+    from zoo.config import env_arg
+
     parser = argparse.ArgumentParser(
         prog="python -m zoo.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--algos", nargs="+", default=["maddpgk"], help="algorithms (zoo/hyperparams/<algo>.yml)")
-    parser.add_argument("--envs", nargs="+", required=True, help="environment ids, e.g. simple_spread_v3")
+    parser.add_argument("--envs", nargs="+", required=True, type=env_arg, help="environment ids, e.g. simple_spread_v4")
     parser.add_argument(
         "--env-kwargs-grid",
         nargs="+",

@@ -1,10 +1,10 @@
 """Train one MADDPG-K / MADDPG / IDDPG agent team on a PettingZoo MPE environment (``python -m zoo.train``).
 
-    python -m zoo.train --algo maddpgk --env simple_spread_v3 --env-kwargs N:5 --seed 0 -n 100000
-    python -m zoo.train --algo maddpg --env simple_tag_v3 --hyperparams learning_rate:0.001 batch_size:256
-    python -m zoo.train --algo maddpgk --env simple_spread_v3 --run-name spread_s0 --save-freq 10000
-    python -m zoo.train --algo maddpgk --env simple_spread_v3 --run-name spread_s0 --resume
-    python -m zoo.train --algo maddpgk --env simple_spread_v3 --optimize --n-trials 20 --pruner median
+    python -m zoo.train --algo maddpgk --env simple_spread_v4 --env-kwargs N:5 --seed 0 -n 100000
+    python -m zoo.train --algo maddpg --env simple_tag_v4 --hyperparams learning_rate:0.001 batch_size:256
+    python -m zoo.train --algo maddpgk --env simple_spread_v4 --run-name spread_s0 --save-freq 10000
+    python -m zoo.train --algo maddpgk --env simple_spread_v4 --run-name spread_s0 --resume
+    python -m zoo.train --algo maddpgk --env simple_spread_v4 --optimize --n-trials 20 --pruner median
 
 The flags follow rl-baselines3-zoo's ``train.py``. Hyperparameters come from ``zoo/hyperparams/<algo>.yml``
 (see :mod:`zoo.config`), overridden by ``--env-kwargs``, ``--hyperparams``, ``-n`` and ``--n-envs``;
@@ -21,7 +21,7 @@ A run lives in ``<log folder>/<algo>/<run name>/`` (``<env id>_<n>`` without ``-
   columns ``r`` (team return), ``l``, ``t`` and ``r_<group>`` (each group's return);
 - ``evaluations.npz``: ``timesteps [n_evals]``, ``results`` and ``ep_lengths [n_evals, n_eval_episodes]``
   of the evaluations every ``--eval-freq`` steps, as SB3's ``EvalCallback`` writes them; for an environment
-  with the MADDPG paper's benchmark metrics (simple_spread_v3, simple_tag_v3, simple_adversary_v3, see
+  with the MADDPG paper's benchmark metrics (simple_spread_v4, simple_tag_v4, simple_adversary_v3, see
   :mod:`wrappers.benchmark`), also one ``[n_evals, n_eval_episodes]`` array per metric, named after it
   (e.g. ``avg_distance``, ``collisions``, ``occupied_landmarks``), from an evaluation env made with
   ``benchmark_data=True`` (NaN for evaluations of a resumed run's earlier part that had no such array);
@@ -61,7 +61,7 @@ from sb3_maddpgk import IDDPG, MADDPG, MADDPGK
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers.benchmark import BenchmarkRecorder, benchmark_metrics, has_benchmark, reported_benchmark
 from wrappers.mpe import VEC_ENV_CLASSES, make_mpe_env
-from zoo.config import ALGOS, hyperparams_path, load_hyperparams, parse_kv, split_hyperparams
+from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv, split_hyperparams
 from zoo.utils import (
     MONITOR_NAME,
     atomic_save,
@@ -103,7 +103,9 @@ def make_parser() -> argparse.ArgumentParser:
         prog="python -m zoo.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--algo", required=True, choices=ALGOS, help="algorithm")
-    parser.add_argument("--env", required=True, help="MPE environment id, e.g. simple_spread_v3")
+    parser.add_argument(
+        "--env", required=True, type=env_arg, help="mpe2 environment id: simple_spread_v4 or mpe/simple_spread-v4"
+    )
     # "extend": a repeated flag adds to the earlier ones rather than silently replacing them.
     parser.add_argument(
         "--env-kwargs", nargs="+", action="extend", default=[], metavar="K:V", help="environment arguments, e.g. N:5"

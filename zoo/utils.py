@@ -145,7 +145,7 @@ def kwargs_label(env_kwargs: Mapping[str, Any]) -> str:
     """A short name for environment arguments, by sorted key: ``{"N": 5}`` -> ``"N5"``,
     ``{"num_good": 2, "num_adversaries": 4}`` -> ``"num_adversaries4_num_good2"``, ``{}`` -> ``""``.
 
-    Run names (``simple_spread_v3_N5_s0``) and hyperparameter variants (``simple_spread_v3_N5``) use it.
+    Run names (``simple_spread_v4_N5_s0``) and hyperparameter variants (``simple_spread_v4_N5``) use it.
     """
     if not isinstance(env_kwargs, Mapping):
         raise TypeError(f"env_kwargs must be a mapping, got {env_kwargs!r}")

@@ -21,9 +21,9 @@ GOALS = {3: 1.15, 24: 1.05}
 
 
 def bare_steps_per_second(n_agents: int, steps: int, seed: int = 0) -> float:
-    from mpe2 import simple_spread_v3
+    from mpe2 import simple_spread_v4
 
-    env = simple_spread_v3.parallel_env(N=n_agents)
+    env = simple_spread_v4.parallel_env(N=n_agents)
     env.reset(seed=seed)
     agents = env.possible_agents
     actions = np.random.default_rng(seed).integers(0, 5, size=(steps, n_agents)).tolist()
@@ -38,7 +38,7 @@ def bare_steps_per_second(n_agents: int, steps: int, seed: int = 0) -> float:
 def vec_steps_per_second(n_agents: int, steps: int, n_envs: int = 1, vec: str = "dummy", seed: int = 0) -> float:
     from wrappers import make_mpe_env
 
-    venv = make_mpe_env("simple_spread_v3", n_envs=n_envs, vec=vec, N=n_agents)
+    venv = make_mpe_env("simple_spread_v4", n_envs=n_envs, vec=vec, N=n_agents)
     venv.reset(seed=seed)
     actions = np.random.default_rng(seed).integers(0, 5, size=(steps, n_envs, n_agents))
     start = time.perf_counter()

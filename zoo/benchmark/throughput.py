@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> None:
     for n in args.agents:
         steps = max(300, 6000 // n)
         steps -= steps % 100  # whole update periods
-        model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v3", N=n, seed=0), k=args.k, seed=0)
+        model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=n, seed=0), k=args.k, seed=0)
         model.learn(model.learning_starts + 200)
 
         def timed_learn(model=model, steps=steps):

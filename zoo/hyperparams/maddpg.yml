@@ -1,7 +1,7 @@
 # MADDPG: the critic of each agent sees every agent (MADDPG-K with k=None).
 # The settings of the paper's MADDPG baseline (its appendix, "Configurations"), from MADDPG's paper.
 # Entries: `default`; one per environment id; variants `<env id>_<env_kwargs label>` (sorted keys,
-# e.g. simple_spread_v3_N5) that apply when a run's env_kwargs contain theirs. See zoo/config.py.
+# e.g. simple_spread_v4_N5) that apply when a run's env_kwargs contain theirs. See zoo/config.py.
 
 default:
   policy: MlpPolicy
@@ -22,18 +22,18 @@ default:
     net_arch: [64, 64]
     activation_fn: ReLU
 
-simple_spread_v3:
+simple_spread_v4:
   env_kwargs: {N: 3, max_cycles: 25}
 
 # The paper scales N from 3 to 9 with the settings of N=3; what one size needs of its own goes in its
 # variant.
-simple_spread_v3_N5:
+simple_spread_v4_N5:
   env_kwargs: {N: 5}
 
-simple_spread_v3_N7:
+simple_spread_v4_N7:
   env_kwargs: {N: 7}
 
-simple_spread_v3_N9:
+simple_spread_v4_N9:
   env_kwargs: {N: 9}
 
 simple_adversary_v3:
@@ -48,5 +48,5 @@ simple_adversary_v3_N7:
 simple_adversary_v3_N9:
   env_kwargs: {N: 9}
 
-simple_tag_v3:
+simple_tag_v4:
   env_kwargs: {num_good: 1, num_adversaries: 3, num_obstacles: 2, max_cycles: 25}

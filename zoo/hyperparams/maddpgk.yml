@@ -1,7 +1,7 @@
 # MADDPG-K: the critic of each agent sees the agent and its k nearest agents.
 # The settings of the paper (its appendix, "Configurations"), chosen there to match MADDPG's.
 # Entries: `default`; one per environment id; variants `<env id>_<env_kwargs label>` (sorted keys,
-# e.g. simple_spread_v3_N5) that apply when a run's env_kwargs contain theirs. See zoo/config.py.
+# e.g. simple_spread_v4_N5) that apply when a run's env_kwargs contain theirs. See zoo/config.py.
 
 default:
   policy: MlpPolicy
@@ -24,19 +24,19 @@ default:
   # Neighbours besides the agent itself (the paper's code counted the agent too: its K=3 is k=2).
   k: 2
 
-simple_spread_v3:
+simple_spread_v4:
   env_kwargs: {N: 3, max_cycles: 25}
   k: 2
 
 # The paper scales N from 3 to 9 (k=2) with the settings of N=3; what one size needs of its own goes
 # in its variant.
-simple_spread_v3_N5:
+simple_spread_v4_N5:
   env_kwargs: {N: 5}
 
-simple_spread_v3_N7:
+simple_spread_v4_N7:
   env_kwargs: {N: 7}
 
-simple_spread_v3_N9:
+simple_spread_v4_N9:
   env_kwargs: {N: 9}
 
 simple_adversary_v3:
@@ -52,7 +52,7 @@ simple_adversary_v3_N7:
 simple_adversary_v3_N9:
   env_kwargs: {N: 9}
 
-simple_tag_v3:
+simple_tag_v4:
   env_kwargs: {num_good: 1, num_adversaries: 3, num_obstacles: 2, max_cycles: 25}
   # Per group: the 2 nearest other adversaries and the nearest good agent (the paper's K=3 with
   # 3 adversaries and 1 good agent).
