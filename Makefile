@@ -1,4 +1,4 @@
-.PHONY: test test-fast lint format benchmark
+.PHONY: test test-fast lint format benchmark constraints check-latest
 
 test:
 	python -m pytest
@@ -15,3 +15,11 @@ format:
 benchmark:
 	python -m zoo.benchmark.adapter
 	python -m zoo.benchmark.neighbors
+
+# Re-resolve the newest versions setup.cfg allows (all extras) and pin them in constraints.txt.
+constraints:
+	.ci/constraints
+
+# Install the newest allowed versions (no constraints), report drift from constraints.txt, run the fast tests.
+check-latest:
+	.ci/check-latest
