@@ -56,7 +56,7 @@ class RandomModel:
         self.n_agents = n_agents
         self.rng = np.random.default_rng(seed)
 
-    def predict(self, obs, deterministic=True):
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
         return self.rng.integers(0, 5, size=(obs.shape[0], self.n_agents)), None
 
 
@@ -250,7 +250,8 @@ def test_evaluate_policy_callback_sees_every_counted_step():
 
     def callback(locals_, globals_):
         assert locals_["info"] is locals_["infos"][locals_["i"]]
-        assert "agent_infos" in locals_["info"] and locals_["rewards"].shape == (2, 3)
+        assert "agent_infos" in locals_["info"] and locals_["rewards"].shape == (2,)  # team rewards
+        np.testing.assert_allclose(locals_["rewards"][locals_["i"]], locals_["info"]["agent_rewards"].sum(), rtol=1e-6)
         calls.append((locals_["i"], locals_["done"], locals_["episode_counts"].tolist()))
         if locals_["done"]:
             ended.append(locals_["info"]["episode"]["r"])
@@ -260,7 +261,8 @@ def test_evaluate_policy_callback_sees_every_counted_step():
     )
     # Episodes are spread as [1, 2] over the copies; copy 0 is no longer reported once its episode is counted.
     assert [i for i, _, _ in calls] == [0, 1] * 4 + [1] * 4
-    assert [(i, counts) for i, done, counts in calls if done] == [(0, [0, 0]), (1, [0, 0]), (1, [1, 1])]
+    # As in SB3: the callback sees its own copy's count before this step's episode, earlier copies' after.
+    assert [(i, counts) for i, done, counts in calls if done] == [(0, [0, 0]), (1, [1, 0]), (1, [1, 1])]
     assert ended == returns and lengths == [4, 4, 4]
     with pytest.raises(TypeError, match="callback must be callable"):
         evaluate_policy(RandomModel(3), env, n_eval_episodes=1, callback=3)

@@ -39,7 +39,7 @@ def _step(buffer, value, terminated=False, truncated=False):
 
 def test_add_and_sample_shapes_dtypes_and_device():
     groups = _groups()
-    buffer = NeighborReplayBuffer(100, groups, device="cpu", n_envs=2, neighbor_width=3)
+    buffer = NeighborReplayBuffer(100, agent_groups=groups, device="cpu", n_envs=2, neighbor_width=3)
     assert buffer.storage["observations"].shape == (50, 2, 3, 4)
     assert buffer.storage["actions"].shape == (50, 2, 3, 5)
     assert buffer.storage["rewards"].shape == buffer.storage["dones"].shape == (50, 2, 3)
@@ -64,7 +64,7 @@ def test_add_and_sample_shapes_dtypes_and_device():
 
 
 def test_no_neighbour_storage_for_fixed_order():
-    buffer = NeighborReplayBuffer(10, _groups(), device="cpu")
+    buffer = NeighborReplayBuffer(10, agent_groups=_groups(), device="cpu")
     assert "neighbors" not in buffer.storage
     _step(buffer, 1)
     batch = buffer.sample(2)
@@ -81,7 +81,7 @@ def test_no_neighbour_storage_for_fixed_order():
 
 
 def test_wraps_around_overwriting_the_oldest():
-    buffer = NeighborReplayBuffer(3, _groups(), device="cpu", neighbor_width=2)
+    buffer = NeighborReplayBuffer(3, agent_groups=_groups(), device="cpu", neighbor_width=2)
     for value in range(5):
         _step(buffer, value)
     assert buffer.full and buffer.pos == 2 and buffer.size() == 3
@@ -97,7 +97,7 @@ def test_wraps_around_overwriting_the_oldest():
 
 @pytest.mark.parametrize("handle_timeout, expected", [(True, 0.0), (False, 1.0)])
 def test_truncation_is_not_termination_when_timeouts_are_handled(handle_timeout, expected):
-    buffer = NeighborReplayBuffer(4, _groups(), device="cpu", handle_timeout_termination=handle_timeout)
+    buffer = NeighborReplayBuffer(4, agent_groups=_groups(), device="cpu", handle_timeout_termination=handle_timeout)
     _step(buffer, 0, terminated=False, truncated=True)
     _step(buffer, 1, terminated=True, truncated=False)
     assert buffer.storage["dones"][0].tolist() == [[expected] * 3]
@@ -105,21 +105,21 @@ def test_truncation_is_not_termination_when_timeouts_are_handled(handle_timeout,
 
 
 def test_per_env_flags_broadcast_to_every_agent():
-    buffer = NeighborReplayBuffer(4, _groups(), device="cpu", n_envs=2)
+    buffer = NeighborReplayBuffer(4, agent_groups=_groups(), device="cpu", n_envs=2)
     obs = np.zeros((2, 3, 4))
     buffer.add(obs, obs, np.zeros((2, 3, 5)), np.zeros((2, 3)), np.array([True, False]), np.array([False, False]))
     assert buffer.storage["dones"][0].tolist() == [[1.0] * 3, [0.0] * 3]
 
 
 def test_integer_actions_are_stored_one_hot():
-    buffer = NeighborReplayBuffer(4, _groups(), device="cpu")
+    buffer = NeighborReplayBuffer(4, agent_groups=_groups(), device="cpu")
     obs = np.zeros((1, 3, 4))
     buffer.add(obs, obs, np.array([[4, 0, 2]]), np.zeros((1, 3)), [False], [False])
     assert buffer.storage["actions"][0, 0].tolist() == [[0, 0, 0, 0, 1], [1, 0, 0, 0, 0], [0, 0, 1, 0, 0]]
 
 
 def test_several_envs_fill_rows_and_sample_every_env():
-    buffer = NeighborReplayBuffer(8, _groups(), device="cpu", n_envs=4, neighbor_width=3)
+    buffer = NeighborReplayBuffer(8, agent_groups=_groups(), device="cpu", n_envs=4, neighbor_width=3)
     assert buffer.buffer_size == 2
     e, n = 4, 3
     obs = np.arange(e, dtype=np.float32)[:, None, None] * np.ones((e, n, 4), dtype=np.float32)
@@ -131,7 +131,7 @@ def test_several_envs_fill_rows_and_sample_every_env():
 
 
 def test_sampling_is_reproducible_under_sb3_seeding():
-    buffer = NeighborReplayBuffer(50, _groups(), device="cpu", neighbor_width=2)
+    buffer = NeighborReplayBuffer(50, agent_groups=_groups(), device="cpu", neighbor_width=2)
     for value in range(20):
         _step(buffer, value)
     set_random_seed(3)
@@ -141,7 +141,7 @@ def test_sampling_is_reproducible_under_sb3_seeding():
 
 
 def test_index_dtype_follows_the_number_of_agents():
-    buffer = NeighborReplayBuffer(2, _groups(n_adversaries=299), device="cpu", neighbor_width=4)
+    buffer = NeighborReplayBuffer(2, agent_groups=_groups(n_adversaries=299), device="cpu", neighbor_width=4)
     assert buffer.storage["neighbors"].dtype == np.uint16
     obs = np.zeros((1, 300, 4))
     rows = np.full((1, 300, 4), 299)
@@ -150,7 +150,7 @@ def test_index_dtype_follows_the_number_of_agents():
 
 
 def test_save_and_load_round_trip(tmp_path):
-    buffer = NeighborReplayBuffer(6, _groups(), device="cpu", n_envs=2, neighbor_width=2)
+    buffer = NeighborReplayBuffer(6, agent_groups=_groups(), device="cpu", n_envs=2, neighbor_width=2)
     for value in range(5):
         _step(buffer, value, truncated=value == 2)
     path = tmp_path / "buffer.pkl"
@@ -175,7 +175,7 @@ def test_save_and_load_round_trip(tmp_path):
 def test_nbytes_equals_the_formula():
     for n_adversaries, width in ((2, None), (2, 3), (299, 5)):
         groups = _groups(n_adversaries=n_adversaries)
-        buffer = NeighborReplayBuffer(10, groups, device="cpu", n_envs=2, neighbor_width=width)
+        buffer = NeighborReplayBuffer(10, agent_groups=groups, device="cpu", n_envs=2, neighbor_width=width)
         n, k = groups.n_agents, width or 0
         itemsize = 1 if n <= 256 else 2
         per = 4 * (2 * n * groups.obs_max + n * groups.action_max + 2 * n) + 2 * n * k * itemsize
@@ -186,16 +186,16 @@ def test_nbytes_equals_the_formula():
 
 def test_absurd_size_is_refused_before_allocating():
     with pytest.raises(MemoryError, match=r"buffer_size=10000000000000 .* needs \d+ bytes .* only \d+ bytes"):
-        NeighborReplayBuffer(10**13, _groups(), device="cpu", neighbor_width=3)
+        NeighborReplayBuffer(10**13, agent_groups=_groups(), device="cpu", neighbor_width=3)
 
 
 def test_bad_arguments_and_shapes_name_the_problem():
     groups = _groups()
-    with pytest.raises(ValueError, match="buffer_size must be a positive int, got 0"):
-        NeighborReplayBuffer(0, groups)
-    with pytest.raises(ValueError, match="neighbor_width must be a positive int or None, got True"):
-        NeighborReplayBuffer(4, groups, neighbor_width=True)
-    buffer = NeighborReplayBuffer(4, groups, device="cpu", neighbor_width=2)
+    with pytest.raises(ValueError, match="buffer_size must be a positive integer, got 0"):
+        NeighborReplayBuffer(0, agent_groups=groups)
+    with pytest.raises(ValueError, match="neighbor_width must be a positive integer or None, got True"):
+        NeighborReplayBuffer(4, agent_groups=groups, neighbor_width=True)
+    buffer = NeighborReplayBuffer(4, agent_groups=groups, device="cpu", neighbor_width=2)
     obs = np.zeros((1, 3, 4))
     rows = np.zeros((1, 3, 2), dtype=np.int64)
     args = (obs, obs, np.zeros((1, 3, 5)), np.zeros((1, 3)), [False], [False])
@@ -212,7 +212,7 @@ def test_bad_arguments_and_shapes_name_the_problem():
 
 
 def test_rejected_add_leaves_the_oldest_transition_intact():
-    buffer = NeighborReplayBuffer(2, _groups(), device="cpu", neighbor_width=2)
+    buffer = NeighborReplayBuffer(2, agent_groups=_groups(), device="cpu", neighbor_width=2)
     _step(buffer, 1)
     _step(buffer, 2)
     before = {name: array[buffer.pos].copy() for name, array in buffer.storage.items()}

@@ -63,7 +63,7 @@ def test_positions_are_the_simulator_state(name, kwargs):
             np.testing.assert_array_equal(venv.positions()[e], expected)
 
 
-def test_auto_reset_returns_final_observation_and_flags_truncation():
+def test_auto_reset_returns_terminal_observation_and_flags_truncation():
     venv = make_mpe_env("simple_spread_v4", n_envs=1, N=3, max_cycles=4)
     venv.reset(seed=0)
     rng = np.random.default_rng(0)
@@ -76,7 +76,8 @@ def test_auto_reset_returns_final_observation_and_flags_truncation():
     info = infos[0]
     assert dones[0]
     assert info["truncated"].all() and not info["terminated"].any()
-    final = info["final_observation"]
+    assert info["TimeLimit.truncated"] is True  # SB3's key for a time limit
+    final = info["terminal_observation"]
     assert not np.allclose(final, obs[0])  # obs is the first one of the next episode
     # the final observation holds the agent's own position at columns 2:4 in simple_spread
     np.testing.assert_allclose(final[:, 2:4], info["final_positions"], rtol=1e-6)
@@ -93,6 +94,7 @@ def test_termination_is_not_truncation():
     venv.step(np.ones((1, 2), dtype=np.int64))
     _, _, dones, infos = venv.step(np.ones((1, 2), dtype=np.int64))
     assert dones[0] and infos[0]["terminated"].all() and not infos[0]["truncated"].any()
+    assert infos[0]["TimeLimit.truncated"] is False
 
 
 def test_episode_statistics_sum_rewards():

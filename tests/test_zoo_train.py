@@ -139,7 +139,7 @@ def test_resume_refuses_other_hyperparameters(tmp_path, monkeypatch, capsys):
         (["--hyperparams", "batch_size:many"], "batch_size: expected an integer >= 1, got 'many'"),
         (["--hyperparams", "batch_size"], "expected KEY:VALUE"),
         (["--env-kwargs", "M:3"], "takes no argument 'M'"),
-        (["--hyperparams", "train_freq:[1, episode]"], "train_freq"),
+        (["--hyperparams", "train_freq:[1, month]"], "train_freq: expected an integer >= 1 or [n, step | episode]"),
         (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
         (["--hyperparams", "k:{adversary: 1}"], "adversary"),
     ],
@@ -188,6 +188,15 @@ def test_a_retired_id_fails_before_training_naming_its_replacement(tmp_path, cap
     err = capsys.readouterr().err
     assert f"argument --env: '{retired}' is not in the installed mpe2" in err and f"it has '{replacement}'" in err
     assert not any(tmp_path.iterdir())
+
+
+def test_sb3_train_freq_forms_run(tmp_path):
+    args = argv(tmp_path, "--hyperparams", "train_freq:[1, episode]", "gradient_steps:-1", n=100)
+    assert train.main(args) == 0
+    model = MADDPGK.load(run_dir(tmp_path, "maddpgk", "simple_spread_v4", "spread_s0") / "simple_spread_v4.zip")
+    assert (model.train_freq.frequency, model.train_freq.unit.value, model.gradient_steps) == (1, "episode", -1)
+    # learning starts after 50 steps: the episodes ending at 75 and 100 each bring 25 gradient steps
+    assert model._n_updates == 50
 
 
 def test_action_noise_has_the_stacked_action_shape():

@@ -340,7 +340,7 @@ VALIDATORS: dict[str, Validator] = {
     "tau": _float(0.0, 1.0),
     "gamma": _float(0.0, 1.0),
     "train_freq": _train_freq,
-    "gradient_steps": _int(1, also=(-1,)),
+    "gradient_steps": _int(-1),
     "action_noise": _action_noise,
     "replay_buffer_class": _import_class,
     "replay_buffer_kwargs": _optional(_mapping),

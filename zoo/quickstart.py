@@ -28,7 +28,7 @@ class RandomPolicy:
         self.action_space = action_space
         self.action_space.seed(seed)
 
-    def predict(self, obs, deterministic=False):
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
         return np.stack([self.action_space.sample() for _ in range(len(obs))]), None
 
 

@@ -250,16 +250,6 @@ def _check_args(args: argparse.Namespace) -> None:
                 ) from None
 
 
-def _train_freq(value: Any) -> int:
-    # The algorithm updates every n vec env steps; "episode" units would need a rollout loop it lacks.
-    if isinstance(value, (tuple, list)):
-        n, unit = value
-        if unit != "step":
-            raise ValueError(f"train_freq: {value!r} is not supported, use an integer number of steps")
-        return n
-    return value
-
-
 def make_action_noise(spec: Mapping[str, Any] | None, n_agents: int, action_max: int):
     """The SB3 noise ``spec`` names (``{type: normal, sigma: 0.1}``), of shape ``(n_agents, action_max)``."""
     if spec is None:
@@ -544,8 +534,6 @@ def prepare(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, Any]]:
     hyperparams = load_hyperparams(
         args.algo, args.env, env_kwargs, overrides, hyperparams_path(args.algo, args.conf_file)
     )
-    if "train_freq" in hyperparams:
-        hyperparams["train_freq"] = _train_freq(hyperparams["train_freq"])
     if args.seed is None:
         args.seed = int(np.random.randint(2**31 - 1))
     args.env_kwargs_parsed = env_kwargs

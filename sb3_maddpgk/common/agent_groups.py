@@ -255,3 +255,23 @@ class AgentGroups:
             and _same_space(a.action_space, b.action_space)
             for a, b in zip(self.groups, other.groups)
         )
+
+
+def stacked_spaces(groups: AgentGroups) -> tuple[spaces.Space, spaces.Space]:
+    """The multi-agent vec env's spaces: observations ``Box [n_agents, obs_max]``; actions ``MultiDiscrete`` over
+    agents when every agent is ``Discrete``, else ``Box [n_agents, action_max]``."""
+    n, obs_max = groups.n_agents, groups.obs_max
+    observation_space = spaces.Box(-np.inf, np.inf, shape=(n, obs_max), dtype=np.float32)
+    if groups.all_discrete:
+        action_space: spaces.Space = spaces.MultiDiscrete([groups.groups[g].action_space.n for g in groups.group_index])
+        return observation_space, action_space
+    low = np.zeros((n, groups.action_max), dtype=np.float32)
+    high = np.zeros((n, groups.action_max), dtype=np.float32)
+    for group in groups:
+        width = group.action_dim
+        if group.discrete:
+            low[group.indices, 0], high[group.indices, 0] = 0, group.action_space.n - 1
+        else:
+            low[group.indices, :width] = group.action_space.low
+            high[group.indices, :width] = group.action_space.high
+    return observation_space, spaces.Box(low, high, dtype=np.float32)

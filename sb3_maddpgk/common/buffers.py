@@ -13,9 +13,11 @@ from typing import NamedTuple
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.utils import get_device
+from gymnasium import spaces
+from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 
-from sb3_maddpgk.common.agent_groups import AgentGroups
+from sb3_maddpgk.common.agent_groups import AgentGroups, stacked_spaces
+from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.neighbors import index_dtype
 
 
@@ -65,24 +67,31 @@ def _format_bytes(n: float) -> str:
     raise AssertionError("unreachable")
 
 
-class NeighborReplayBuffer:
+class NeighborReplayBuffer(ReplayBuffer):
     """Circular replay buffer of multi-agent transitions and their neighbour index sets.
 
+    An SB3 ``ReplayBuffer`` in its arguments and its bookkeeping (``buffer_size`` counts transitions,
+    ``rows = max(buffer_size // n_envs, 1)``, ``pos``, ``full``, ``size()``, ``reset()``), so that SB3's
+    ``OffPolicyAlgorithm`` builds, saves and loads it; its storage and its samples are multi-agent.
     Storage is one preallocated array per field (``self.storage``), ``[rows, n_envs, ...]``:
     ``observations``, ``next_observations`` ``[.., n, obs_max]`` float32, ``actions``
     ``[.., n, action_max]`` float32 (as the critic consumes them: one-hot for ``Discrete``),
     ``rewards``, ``dones`` ``[.., n]`` float32, and, when ``neighbor_width`` is set,
     ``neighbors``, ``next_neighbors`` ``[.., n, K]`` in :func:`~sb3_maddpgk.common.neighbors.index_dtype`.
-    Like SB3's ``ReplayBuffer``, ``buffer_size`` counts transitions and ``rows = max(buffer_size //
-    n_envs, 1)``; sampling draws rows and envs with ``np.random`` so SB3's ``set_random_seed``
-    makes it reproducible. It pickles, so SB3's ``save_to_pkl``/``load_from_pkl`` save and load it.
+    Sampling draws rows and envs with ``np.random`` so SB3's ``set_random_seed`` makes it reproducible.
+    It pickles, so SB3's ``save_to_pkl``/``load_from_pkl`` save and load it.
 
     :param buffer_size: maximum number of transitions kept
-    :param agent_groups: the agents, their groups and stacked widths
+    :param observation_space: the multi-agent vec env's stacked observation space (``None``: derived from
+        ``agent_groups``)
+    :param action_space: its stacked action space (``None``: derived from ``agent_groups``)
     :param device: where sampled tensors go (``"auto"``: CUDA if available)
     :param n_envs: number of parallel environments added at once
+    :param optimize_memory_usage: not supported (next observations are stored, as multi-agent episodes
+        end with a true final observation); must be False
     :param handle_timeout_termination: if True, ``dones`` is ``terminated`` only, so truncated
         episodes bootstrap; if False, ``terminated | truncated``
+    :param agent_groups: the agents, their groups and stacked widths (required)
     :param neighbor_width: ``K``, the columns of the stored index sets; ``None`` stores none
         (MADDPG's fixed agent order)
     :raises MemoryError: if the arrays would not fit the available RAM
@@ -91,25 +100,37 @@ class NeighborReplayBuffer:
     def __init__(
         self,
         buffer_size: int,
-        agent_groups: AgentGroups,
+        observation_space: spaces.Space | None = None,
+        action_space: spaces.Space | None = None,
         device: th.device | str = "auto",
         n_envs: int = 1,
+        optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
+        *,
+        agent_groups: AgentGroups,
         neighbor_width: int | None = None,
     ):
         if not isinstance(agent_groups, AgentGroups):
             raise TypeError(f"agent_groups must be an AgentGroups, got {type(agent_groups).__name__}")
-        for name, value in (("buffer_size", buffer_size), ("n_envs", n_envs)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if neighbor_width is not None and (
-            isinstance(neighbor_width, bool) or not isinstance(neighbor_width, (int, np.integer)) or neighbor_width < 1
+        check_int("buffer_size", buffer_size)
+        check_int("n_envs", n_envs)
+        check_int("neighbor_width", neighbor_width, allow_none=True)
+        if optimize_memory_usage:
+            raise ValueError(
+                "NeighborReplayBuffer does not support optimize_memory_usage=True: it stores each transition's "
+                "next observation (the true final one where an episode ended); use optimize_memory_usage=False"
+            )
+        expected = stacked_spaces(agent_groups)
+        for name, given, wanted in zip(
+            ("observation_space", "action_space"), (observation_space, action_space), expected
         ):
-            raise ValueError(f"neighbor_width must be a positive int or None, got {neighbor_width!r}")
-        self.agent_groups = agent_groups
-        self.n_envs = int(n_envs)
+            if given is not None and given != wanted:
+                raise ValueError(f"{name} {given} is not the agents' stacked space {wanted}")
+        # SB3's bookkeeping (buffer_size in rows, pos, full, device, n_envs); the storage below is our own.
+        BaseBuffer.__init__(self, int(buffer_size), *expected, device=device, n_envs=int(n_envs))
         self.buffer_size = max(int(buffer_size) // self.n_envs, 1)
-        self.device = get_device(device)
+        self.optimize_memory_usage = False
+        self.agent_groups = agent_groups
         self.handle_timeout_termination = handle_timeout_termination
         self.neighbor_width = None if neighbor_width is None else int(neighbor_width)
         n = agent_groups.n_agents
@@ -172,15 +193,6 @@ class NeighborReplayBuffer:
         for name, array in self.storage.items():
             lines.append(f"  {name}: {array.dtype.name} {list(array.shape)}, {_format_bytes(array.nbytes)}")
         return "\n".join(lines)
-
-    def size(self) -> int:
-        """Number of rows filled (each holding ``n_envs`` transitions)."""
-        return self.buffer_size if self.full else self.pos
-
-    def reset(self) -> None:
-        """Forget every transition (the arrays keep their memory)."""
-        self.pos = 0
-        self.full = False
 
     def _check(self, name: str, array, shape: tuple[int, ...]) -> np.ndarray:
         array = np.asarray(array)
@@ -272,11 +284,14 @@ class NeighborReplayBuffer:
             )
         return flags
 
-    def sample(self, batch_size: int) -> NeighborReplayBufferSamples:
+    def sample(self, batch_size: int, env=None) -> NeighborReplayBufferSamples:  # type: ignore[override]
         """Draw ``batch_size`` transitions uniformly (row, then env), as SB3's ``ReplayBuffer`` does.
 
         :param batch_size: number of transitions
+        :param env: SB3's ``VecNormalize`` argument; must be None (observations are stored as they are)
         """
+        if env is not None:
+            raise ValueError("NeighborReplayBuffer.sample takes no VecNormalize env")
         upper_bound = self.buffer_size if self.full else self.pos
         if upper_bound == 0:
             raise ValueError("Cannot sample from an empty NeighborReplayBuffer")
@@ -284,7 +299,9 @@ class NeighborReplayBuffer:
         env_inds = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         return self._get_samples(batch_inds, env_inds)
 
-    def _get_samples(self, batch_inds: np.ndarray, env_inds: np.ndarray) -> NeighborReplayBufferSamples:
+    def _get_samples(  # type: ignore[override]
+        self, batch_inds: np.ndarray, env_inds: np.ndarray, env=None
+    ) -> NeighborReplayBufferSamples:
         take = {name: array[batch_inds, env_inds] for name, array in self.storage.items()}
         neighbors = next_neighbors = None
         if self.neighbor_width is not None:
@@ -300,6 +317,6 @@ class NeighborReplayBuffer:
             next_neighbors=next_neighbors,
         )
 
-    def to_torch(self, array: np.ndarray) -> th.Tensor:
+    def to_torch(self, array: np.ndarray, copy: bool = False) -> th.Tensor:
         """A fresh numpy array (fancy indexing copies) as a tensor on the buffer's device."""
-        return th.as_tensor(array, device=self.device)
+        return th.tensor(array, device=self.device) if copy else th.as_tensor(array, device=self.device)

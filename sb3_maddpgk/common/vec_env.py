@@ -14,8 +14,10 @@ Every array puts environments on axis 0 and agents on axis 1, in the environment
 
 ``step`` returns SB3's ``obs, rewards, dones, infos`` where ``infos[e]`` holds ``terminated`` and
 ``truncated`` (``[n_agents]`` bools), ``agent_infos`` (the environment's own per-agent infos) and,
-when the episode of env ``e`` ended and it was reset: ``final_observation`` (the true last
-observation, ``[n_agents, obs_max]``), ``final_positions`` and ``episode`` statistics
+when the episode of env ``e`` ended and it was reset, SB3's ``terminal_observation`` (the true last
+observation, ``[n_agents, obs_max]``) and ``TimeLimit.truncated`` (a time limit ended the episode, no
+agent reached a terminal state), and ``final_positions`` (the agents' positions at that last state) and
+``episode`` statistics
 (``r``: team return, the sum over agents; ``l``: length; ``t``: seconds since the vec env started;
 ``agent_returns``: ``[n_agents]``; ``group_returns``: group name -> the sum of its agents' returns).
 Truncation (a time limit such as MPE's ``max_cycles``) is reported as truncation, never as termination.
@@ -30,10 +32,10 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
-from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper, VecEnv, VecEnvIndices
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper, VecEnv, VecEnvIndices, VecEnvWrapper
 
-from sb3_maddpgk.common.agent_groups import AgentGroups
+from sb3_maddpgk.common.agent_groups import AgentGroups, stacked_spaces
 
 POSITION_KEY = "position"
 """Key of an agent's position in its per-step info (set by ``wrappers.AgentPositions``)."""
@@ -144,7 +146,9 @@ class ParallelEnvAdapter:
                 "the episode ends: wrap the env with supersuit.black_death_v3."
             )
         if done:
-            info["final_observation"] = stacked
+            # SB3's keys: the true last observation, and whether a time limit (not a terminal state) ended it
+            info["terminal_observation"] = stacked
+            info["TimeLimit.truncated"] = bool(truncated.any() and not terminated.any())
             info["final_positions"] = self.positions
             info["episode"] = {
                 "r": float(self._episode_returns.sum()),
@@ -161,24 +165,6 @@ class ParallelEnvAdapter:
         self.env.close()
 
 
-def _stacked_spaces(groups: AgentGroups) -> tuple[spaces.Space, spaces.Space]:
-    n, obs_max = groups.n_agents, groups.obs_max
-    observation_space = spaces.Box(-np.inf, np.inf, shape=(n, obs_max), dtype=np.float32)
-    if groups.all_discrete:
-        action_space: spaces.Space = spaces.MultiDiscrete([groups.groups[g].action_space.n for g in groups.group_index])
-        return observation_space, action_space
-    low = np.zeros((n, groups.action_max), dtype=np.float32)
-    high = np.zeros((n, groups.action_max), dtype=np.float32)
-    for group in groups:
-        width = group.action_dim
-        if group.discrete:
-            low[group.indices, 0], high[group.indices, 0] = 0, group.action_space.n - 1
-        else:
-            low[group.indices, :width] = group.action_space.low
-            high[group.indices, :width] = group.action_space.high
-    return observation_space, spaces.Box(low, high, dtype=np.float32)
-
-
 class MultiAgentVecEnv(VecEnv):
     """SB3's ``VecEnv`` for many agents: stacked arrays with the agent axis second (see the module doc).
 
@@ -190,7 +176,7 @@ class MultiAgentVecEnv(VecEnv):
 
     def __init__(self, num_envs: int, agent_groups: AgentGroups):
         self.agent_groups = agent_groups
-        observation_space, action_space = _stacked_spaces(agent_groups)
+        observation_space, action_space = stacked_spaces(agent_groups)
         super().__init__(num_envs, observation_space, action_space)
         self.has_positions = False
 
@@ -497,3 +483,42 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
 
     def get_images(self):
         return self._call_all("render", None)
+
+
+class TeamReward(VecEnvWrapper):
+    """A multi-agent vec env with one reward per env copy, the sum over its agents (the team reward), so that
+    SB3's ``evaluate_policy``, ``EvalCallback`` and the callbacks after it run on it unchanged.
+
+    Observations, actions, episode ends (one per copy) and infos are the wrapped env's; each info also holds
+    the per-agent rewards under ``"agent_rewards"``, and ``info["episode"]`` keeps the per-agent and per-group
+    returns. Positions and the agent groups are the wrapped env's too.
+
+    Example: ``EvalCallback(TeamReward(make_mpe_env("simple_spread_v4", seed=1000)), eval_freq=5000)``.
+
+    :param venv: a :class:`MultiAgentVecEnv`
+    """
+
+    def __init__(self, venv: MultiAgentVecEnv):
+        if not isinstance(venv, MultiAgentVecEnv):
+            raise TypeError(f"TeamReward wraps a sb3_maddpgk MultiAgentVecEnv, got {type(venv).__name__}")
+        super().__init__(venv)
+        self.agent_groups = venv.agent_groups
+
+    def reset(self) -> np.ndarray:
+        return self.venv.reset()
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for info, agent_rewards in zip(infos, rewards):
+            info["agent_rewards"] = agent_rewards
+        return obs, rewards.sum(axis=1, dtype=np.float32), dones, infos
+
+    def positions(self) -> np.ndarray:
+        return self.venv.positions()
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        # The multi-agent vec env records Monitor's episode info itself ("r": the team return, "l", "t"), so
+        # evaluate_policy reads returns from it, as from a Monitor-wrapped env.
+        if wrapper_class is Monitor:
+            return [True] * len(self.venv._get_indices(indices))
+        return self.venv.env_is_wrapped(wrapper_class, indices)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-import time
 import warnings
 from collections.abc import Mapping
 from typing import Any, ClassVar, TypeVar
@@ -12,29 +10,25 @@ import numpy as np
 import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
-from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback, EventCallback
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
 
 from sb3_maddpgk import __version__
 from sb3_maddpgk.common.agent_groups import AgentGroups
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
+from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.critic_inputs import critic_input_dim, critic_layout, gather_critic_input
 from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
 from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
-from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv
+from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, TeamReward
 from sb3_maddpgk.maddpgk.policies import MADDPGKPolicy
 
 SelfMADDPGK = TypeVar("SelfMADDPGK", bound="MADDPGK")
-
-
-def _check_positive_int(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
 def _check_fraction(name: str, value: Any, low_open: bool = False) -> None:
@@ -44,6 +38,15 @@ def _check_fraction(name: str, value: Any, low_open: bool = False) -> None:
         raise ValueError(f"{name} must be in (0, 1], got {value!r}")
 
 
+def _check_train_freq(train_freq: Any) -> int | tuple[int, str]:
+    """SB3's forms: ``n`` (steps) or ``(n, "step" | "episode")`` (a list too, as YAML writes it)."""
+    if isinstance(train_freq, (tuple, list)):
+        if len(train_freq) != 2 or train_freq[1] not in ("step", "episode"):
+            raise ValueError(f'train_freq must be an int or (n, "step" | "episode"), got {train_freq!r}')
+        return check_int("train_freq[0]", train_freq[0]), train_freq[1]
+    return check_int("train_freq", train_freq)
+
+
 def as_multi_agent_vec_env(env: Any) -> MultiAgentVecEnv:
     """The multi-agent vec env for ``env``: itself, or a PettingZoo ``ParallelEnv`` wrapped in-process.
 
@@ -51,6 +54,11 @@ def as_multi_agent_vec_env(env: Any) -> MultiAgentVecEnv:
     """
     if isinstance(env, MultiAgentVecEnv):
         return env
+    if isinstance(env, TeamReward):
+        raise TypeError(
+            "TeamReward sums the agents' rewards for SB3's evaluation; train on the multi-agent vec env it wraps "
+            "(env.venv), which keeps one reward per agent"
+        )
     if isinstance(env, str):
         raise TypeError(f"env={env!r}: pass an environment, not its name; for MPE use wrappers.make_mpe_env({env!r})")
     if hasattr(env, "possible_agents") and callable(getattr(env, "observation_space", None)):
@@ -60,7 +68,44 @@ def as_multi_agent_vec_env(env: Any) -> MultiAgentVecEnv:
     raise TypeError(f"env must be a sb3_maddpgk MultiAgentVecEnv or a PettingZoo ParallelEnv, got {type(env).__name__}")
 
 
-class MADDPGK(BaseAlgorithm):
+def _callbacks(callback: MaybeCallback):
+    """Every callback in ``callback``: lists, ``CallbackList`` members and ``EventCallback`` children."""
+    if callback is None:
+        return
+    if isinstance(callback, (list, tuple)):
+        for member in callback:
+            yield from _callbacks(member)
+        return
+    yield callback
+    if isinstance(callback, CallbackList):
+        yield from _callbacks(callback.callbacks)
+    if isinstance(callback, EventCallback):
+        yield from _callbacks(callback.callback)
+    if isinstance(callback, EvalCallback):
+        yield from _callbacks(callback.callback_on_new_best)
+
+
+def _check_eval_envs(callback: MaybeCallback, training_env: MultiAgentVecEnv) -> bool:
+    """An ``EvalCallback`` on a multi-agent vec env would fail at its first evaluation on the per-agent rewards:
+    say what to do now instead.
+
+    :return: whether every ``EvalCallback`` evaluates on ``TeamReward`` over the training env's own type (then
+        SB3's warning that the two envs differ in type is a false alarm)
+    """
+    same_type = True
+    for member in _callbacks(callback):
+        if isinstance(member, EvalCallback):
+            if isinstance(member.eval_env, MultiAgentVecEnv):
+                raise ValueError(
+                    "EvalCallback's eval_env reports one reward per agent, and SB3's evaluation needs one per env: "
+                    "wrap it, EvalCallback(TeamReward(eval_env), ...) (from sb3_maddpgk import TeamReward)"
+                )
+            eval_env = member.eval_env
+            same_type &= isinstance(eval_env, TeamReward) and isinstance(training_env, type(eval_env.venv))
+    return same_type
+
+
+class MADDPGK(OffPolicyAlgorithm):
     """MADDPG-K: each agent's centralised critic sees only the agent and its ``k`` nearest agents.
 
     Paper: "Scalable Neighborhood-Based Multi-Agent Actor-Critic" (Jensen & Goppelsroeder), built on
@@ -92,8 +137,9 @@ class MADDPGK(BaseAlgorithm):
     :param tau: soft update coefficient of the target networks
     :param gamma: discount factor
     :param train_freq: update every ``train_freq`` steps of the vec env (an update every 100 env steps
-        in the paper)
-    :param gradient_steps: gradient steps per update (each one updates every agent once)
+        in the paper), or SB3's ``(n, "step")`` / ``(n, "episode")`` (episodes need ``n_envs=1``)
+    :param gradient_steps: gradient steps per update (each one updates every agent once); ``-1``: as many
+        as env steps were collected since the last update, ``0``: none
     :param action_noise: exploration noise added to the actions of ``tanh`` groups, in ``[-1, 1]`` units,
         shape ``(n_agents, action_max)``; ``None`` gives ``NormalActionNoise(0, 0.1)`` where ``tanh``
         groups exist. Discrete and ``softmax`` groups explore through their Gumbel sampling.
@@ -130,7 +176,7 @@ class MADDPGK(BaseAlgorithm):
         batch_size: int = 1024,
         tau: float = 0.01,
         gamma: float = 0.95,
-        train_freq: int = 100,
+        train_freq: int | tuple[int, str] = 100,
         gradient_steps: int = 1,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[NeighborReplayBuffer] | None = None,
@@ -150,19 +196,11 @@ class MADDPGK(BaseAlgorithm):
     ):
         if env is not None:
             env = as_multi_agent_vec_env(env)
-        for name, value in (
-            ("buffer_size", buffer_size),
-            ("batch_size", batch_size),
-            ("train_freq", train_freq),
-            ("gradient_steps", gradient_steps),
-        ):
-            _check_positive_int(name, value)
-        if (
-            isinstance(learning_starts, bool)
-            or not isinstance(learning_starts, (int, np.integer))
-            or learning_starts < 0
-        ):
-            raise ValueError(f"learning_starts must be a non-negative integer, got {learning_starts!r}")
+        check_int("buffer_size", buffer_size)
+        check_int("batch_size", batch_size)
+        check_int("learning_starts", learning_starts, minimum=0)
+        check_int("gradient_steps", gradient_steps, minimum=-1)
+        train_freq = _check_train_freq(train_freq)
         _check_fraction("tau", tau, low_open=True)
         _check_fraction("gamma", gamma)
         if max_grad_norm is not None and (not isinstance(max_grad_norm, (int, float)) or max_grad_norm <= 0):
@@ -173,7 +211,7 @@ class MADDPGK(BaseAlgorithm):
             raise TypeError(f"action_noise must be an SB3 ActionNoise or None, got {type(action_noise).__name__}")
         if replay_buffer_class is not None and not (
             isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, NeighborReplayBuffer)
-        ):
+        ):  # SB3's ReplayBuffer stores one reward per env and no neighbour sets
             raise TypeError(
                 f"replay_buffer_class must be NeighborReplayBuffer or a subclass, got {replay_buffer_class!r}"
             )
@@ -182,6 +220,16 @@ class MADDPGK(BaseAlgorithm):
             policy,
             env,
             learning_rate,
+            buffer_size=int(buffer_size),
+            learning_starts=int(learning_starts),
+            batch_size=int(batch_size),
+            tau=float(tau),
+            gamma=float(gamma),
+            train_freq=train_freq,
+            gradient_steps=int(gradient_steps),
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class or NeighborReplayBuffer,
+            replay_buffer_kwargs=replay_buffer_kwargs,
             policy_kwargs=policy_kwargs,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
@@ -190,18 +238,9 @@ class MADDPGK(BaseAlgorithm):
             support_multi_env=True,
             monitor_wrapper=False,
             seed=seed,
+            sde_support=False,
             supported_action_spaces=(spaces.MultiDiscrete, spaces.Box),
         )
-        self.buffer_size = int(buffer_size)
-        self.learning_starts = int(learning_starts)
-        self.batch_size = int(batch_size)
-        self.tau = float(tau)
-        self.gamma = float(gamma)
-        self.train_freq = int(train_freq)
-        self.gradient_steps = int(gradient_steps)
-        self.action_noise = action_noise
-        self.replay_buffer_class = replay_buffer_class or NeighborReplayBuffer
-        self.replay_buffer_kwargs = replay_buffer_kwargs or {}
         self.k = k
         self.neighbor_search = neighbor_search
         self.metric = metric
@@ -209,7 +248,6 @@ class MADDPGK(BaseAlgorithm):
         self.actor_regularization = float(actor_regularization)
         self.sb3_maddpgk_version = __version__
         self.agent_groups: AgentGroups | None = env.agent_groups if env is not None else None
-        self.replay_buffer: NeighborReplayBuffer | None = None  # type: ignore[assignment]
         self._last_neighbors: np.ndarray | None = None
         if self.agent_groups is not None:
             self._check_k()
@@ -240,6 +278,7 @@ class MADDPGK(BaseAlgorithm):
         return env.has_positions
 
     def _setup_model(self) -> None:
+        # OffPolicyAlgorithm's builds the buffer and the policy from the spaces alone; both need the agent groups.
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         groups = self.agent_groups
@@ -256,14 +295,16 @@ class MADDPGK(BaseAlgorithm):
         else:
             self._static_neighbors = th.arange(groups.n_agents, device=self.device)[None, :, None]
         self._dynamic_neighbors = dynamic
-        self.replay_buffer = self.replay_buffer_class(
-            self.buffer_size,
-            groups,
-            device=self.device,
-            n_envs=self.n_envs,
-            neighbor_width=self.search.width if dynamic else None,
-            **self.replay_buffer_kwargs,
-        )
+        if self.replay_buffer is None:
+            self.replay_buffer = self.replay_buffer_class(
+                self.buffer_size,
+                self.observation_space,
+                self.action_space,
+                device=self.device,
+                n_envs=self.n_envs,
+                **{"agent_groups": groups, "neighbor_width": self.search.width if dynamic else None},
+                **self.replay_buffer_kwargs,
+            )
         policy_kwargs = dict(self.policy_kwargs)
         policy_kwargs.setdefault("agent_groups", groups)
         policy_kwargs.setdefault(
@@ -278,6 +319,7 @@ class MADDPGK(BaseAlgorithm):
                 self._tanh_mask[group.indices, : group.action_dim] = 1.0
         if self.action_noise is None and self._tanh_mask.any():
             self.action_noise = NormalActionNoise(np.zeros(self._tanh_mask.shape), 0.1 * np.ones(self._tanh_mask.shape))
+        self._convert_train_freq()
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "replay_buffer", "search", "_static_neighbors", "_last_neighbors"]
@@ -298,89 +340,79 @@ class MADDPGK(BaseAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
+        team_reward_evals = _check_eval_envs(callback, self.env)
         reset = reset_num_timesteps or self._last_obs is None
-        total_timesteps, callback = super()._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
-        )
+        with warnings.catch_warnings():
+            if team_reward_evals:
+                warnings.filterwarnings("ignore", "Training and eval env are not of the same type", UserWarning)
+            total_timesteps, callback = super()._setup_learn(
+                total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+            )
         if reset or self._last_neighbors is None:
             self._last_neighbors = self._neighbors(self.env.positions()) if self._dynamic_neighbors else None
         return total_timesteps, callback
 
-    def _sample_actions(self) -> tuple[np.ndarray, np.ndarray]:
-        """Env actions and the same actions as critics consume them (the buffer stores the latter)."""
-        if self.num_timesteps < self.learning_starts:
-            env_actions = np.stack([self.action_space.sample() for _ in range(self.n_envs)])
+    def _sample_action(
+        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Env actions, and the same actions as critics consume them (the buffer stores the latter).
+
+        Before ``learning_starts``, uniform random actions; then the actors' exploring actions, with
+        ``action_noise`` on ``tanh`` groups only, clamped to [-1, 1].
+        """
+        if self.num_timesteps < learning_starts:
+            env_actions = np.stack([self.action_space.sample() for _ in range(n_envs)])
             with th.no_grad():
                 critic_actions = self.policy.to_critic_form(th.as_tensor(env_actions, device=self.device))
             return env_actions, critic_actions.cpu().numpy()
         with th.no_grad():
             obs = th.as_tensor(self._last_obs, device=self.device)
             critic_actions = self.policy.critic_actions(obs, target=False, explore=True)
-            if self.action_noise is not None and self._tanh_mask.any():
-                noise = np.stack([self.action_noise() for _ in range(self.n_envs)]) * self._tanh_mask
+            if action_noise is not None and self._tanh_mask.any():
+                # SB3 vectorizes the noise over envs when there are several; one env's comes unbatched
+                noise = np.asarray(action_noise()).reshape(n_envs, *self._tanh_mask.shape) * self._tanh_mask
                 critic_actions = (critic_actions + th.as_tensor(noise, dtype=th.float32, device=self.device)).clamp(
                     -1.0, 1.0
                 )
             env_actions = self.policy.to_env_form(critic_actions)
         return env_actions.cpu().numpy(), critic_actions.cpu().numpy()
 
-    def collect_rollouts(self, callback: BaseCallback, n_steps: int, log_interval: int | None) -> bool:
-        """Step every env copy ``n_steps`` times and store the transitions with their neighbour sets.
-
-        :return: whether training should go on (a callback may stop it)
-        """
-        self.policy.set_training_mode(False)
-        callback.on_rollout_start()
-        n_agents = self.agent_groups.n_agents
-        for _ in range(n_steps):
-            env_actions, critic_actions = self._sample_actions()
-            new_obs, rewards, dones, infos = self.env.step(env_actions)
-            self.num_timesteps += self.n_envs
-            callback.update_locals(locals())
-            if not callback.on_step():
-                return False
-            self._update_info_buffer(infos, dones)
-
-            next_obs = new_obs
-            terminated = np.zeros((self.n_envs, n_agents), dtype=bool)
-            truncated = np.zeros((self.n_envs, n_agents), dtype=bool)
-            positions = self.env.positions() if self._dynamic_neighbors else None
-            next_positions = positions
-            done_envs = np.flatnonzero(dones)
-            if len(done_envs):
-                # The next state of a finished episode is its true last state, not the reset one.
-                next_obs = new_obs.copy()
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray,
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """Store the step with the neighbour sets of the current and the next state; where an episode ended,
+        the next state is its true last one (``terminal_observation``, ``final_positions``), not the reset one,
+        and only termination (not truncation) is stored as done."""
+        n_envs, n_agents = self.n_envs, self.agent_groups.n_agents
+        next_obs = new_obs
+        terminated = np.zeros((n_envs, n_agents), dtype=bool)
+        truncated = np.zeros((n_envs, n_agents), dtype=bool)
+        positions = self.env.positions() if self._dynamic_neighbors else None
+        next_positions = positions
+        done_envs = np.flatnonzero(dones)
+        if len(done_envs):
+            next_obs = new_obs.copy()
+            if positions is not None:
+                next_positions = positions.copy()
+            for e in done_envs:
+                next_obs[e] = infos[e]["terminal_observation"]
                 if positions is not None:
-                    next_positions = positions.copy()
-                for e in done_envs:
-                    next_obs[e] = infos[e]["final_observation"]
-                    if positions is not None:
-                        next_positions[e] = infos[e]["final_positions"]
-                    terminated[e] = infos[e]["terminated"]
-                    truncated[e] = infos[e]["truncated"]
-            next_neighbors = self._neighbors(next_positions) if self._dynamic_neighbors else None
-            self.replay_buffer.add(
-                self._last_obs,
-                next_obs,
-                critic_actions,
-                rewards,
-                terminated,
-                truncated,
-                self._last_neighbors,
-                next_neighbors,
-            )
-            self._last_obs = new_obs
-            if self._dynamic_neighbors:
-                self._last_neighbors = next_neighbors if not len(done_envs) else self._neighbors(positions)
-            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-            for _ in done_envs:
-                self._episode_num += 1
-                if self.action_noise is not None:
-                    self.action_noise.reset()
-                if log_interval is not None and self._episode_num % log_interval == 0:
-                    self._dump_logs()
-        callback.on_rollout_end()
-        return True
+                    next_positions[e] = infos[e]["final_positions"]
+                terminated[e] = infos[e]["terminated"]
+                truncated[e] = infos[e]["truncated"]
+        next_neighbors = self._neighbors(next_positions)
+        replay_buffer.add(  # type: ignore[call-arg]
+            self._last_obs, next_obs, buffer_action, reward, terminated, truncated, self._last_neighbors, next_neighbors
+        )
+        self._last_obs = new_obs
+        if self._dynamic_neighbors:
+            self._last_neighbors = next_neighbors if not len(done_envs) else self._neighbors(positions)
 
     # training ----------------------------------------------------------------------------------------
 
@@ -470,7 +502,7 @@ class MADDPGK(BaseAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfMADDPGK:
-        """Collect and train for ``total_timesteps`` timesteps.
+        """SB3's off-policy ``learn``: collect ``train_freq``, then ``gradient_steps`` updates of every agent.
 
         :param total_timesteps: timesteps to train for (env steps of all copies together)
         :param callback: SB3 callback(s) called at every step
@@ -479,40 +511,21 @@ class MADDPGK(BaseAlgorithm):
         :param reset_num_timesteps: start counting from zero (``False`` continues a previous ``learn``)
         :param progress_bar: show a progress bar (tqdm and rich)
         """
-        _check_positive_int("total_timesteps", total_timesteps)
+        check_int("total_timesteps", total_timesteps)
         if self.env is None:
             raise ValueError("No env to learn from: pass env to MADDPGK(...) or to MADDPGK.load(path, env=env)")
-        total_timesteps, callback = self._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
-        )
-        callback.on_training_start(locals(), globals())
-        while self.num_timesteps < total_timesteps:
-            if not self.collect_rollouts(callback, self.train_freq, log_interval):
-                break
-            if self.num_timesteps >= self.learning_starts and self.replay_buffer.size() > 0:
-                self.train(self.gradient_steps, self.batch_size)
-        callback.on_training_end()
-        return self
+        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     # logging -----------------------------------------------------------------------------------------
 
-    def _dump_logs(self) -> None:
-        """Rollout and time statistics, under SB3's keys, plus per-group returns."""
-        time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
-        fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
-        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
-        if len(self.ep_info_buffer) > 0:
-            episodes = list(self.ep_info_buffer)
-            self.logger.record("rollout/ep_rew_mean", safe_mean([ep["r"] for ep in episodes]))
-            self.logger.record("rollout/ep_len_mean", safe_mean([ep["l"] for ep in episodes]))
-            for name in self.agent_groups.names:
-                values = [ep["group_returns"][name] for ep in episodes if "group_returns" in ep]
-                if values:
-                    self.logger.record(f"rollout/ep_rew_mean_{name}", safe_mean(values))
-        self.logger.record("time/fps", fps)
-        self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.dump(step=self.num_timesteps)
+    def dump_logs(self) -> None:
+        """SB3's rollout and time statistics, plus each group's mean episode return."""
+        episodes = list(self.ep_info_buffer or [])
+        for name in self.agent_groups.names:
+            values = [ep["group_returns"][name] for ep in episodes if "group_returns" in ep]
+            if values:
+                self.logger.record(f"rollout/ep_rew_mean_{name}", safe_mean(values))
+        super().dump_logs()
 
     # persistence -------------------------------------------------------------------------------------
 
@@ -581,21 +594,22 @@ class MADDPGK(BaseAlgorithm):
             warnings.warn(f"{path!r} was saved by sb3-maddpgk {saved}, this is {__version__}", stacklevel=2)
         return model
 
-    def save_replay_buffer(self, path) -> None:
-        """Save the replay buffer (pickle, as SB3 does)."""
-        if self.replay_buffer is None:
-            raise ValueError("There is no replay buffer to save")
-        save_to_pkl(path, self.replay_buffer, self.verbose)
+    def load_replay_buffer(self, path, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer``, which also checks that the buffer holds this model's agents.
 
-    def load_replay_buffer(self, path, truncate_last_traj: bool = False) -> None:
-        """Load a replay buffer saved with :meth:`save_replay_buffer`.
-
-        :raises ValueError: if it is not a :class:`NeighborReplayBuffer` of the model's agents
+        :raises ValueError: if it is not a :class:`NeighborReplayBuffer` of the model's agents (the model's
+            own buffer is kept)
         """
-        buffer = load_from_pkl(path, self.verbose)
+        previous = self.replay_buffer
+        try:
+            super().load_replay_buffer(path, truncate_last_traj)
+        except AssertionError as error:
+            self.replay_buffer = previous
+            raise ValueError(f"{path!r} holds no NeighborReplayBuffer: {error}") from error
+        buffer = self.replay_buffer
         if not isinstance(buffer, NeighborReplayBuffer):
+            self.replay_buffer = previous
             raise ValueError(f"{path!r} holds a {type(buffer).__name__}, not a NeighborReplayBuffer")
         if not buffer.agent_groups.same_layout(self.agent_groups):
+            self.replay_buffer = previous
             raise ValueError(f"The replay buffer in {path!r} was made for other agents or spaces")
-        buffer.device = self.device
-        self.replay_buffer = buffer

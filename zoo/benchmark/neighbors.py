@@ -158,7 +158,7 @@ def bench_memory() -> list[dict]:
     for n, k in [(3, 2), (24, 2), (48, 2), (48, 8), (48, None), (300, 8)]:
         groups = _groups(n, 18, 5)
         width = None if k is None else NeighborSearch(k).width_for(n)
-        buffer = NeighborReplayBuffer(1000, groups, device="cpu", neighbor_width=width)
+        buffer = NeighborReplayBuffer(1000, agent_groups=groups, device="cpu", neighbor_width=width)
         measured = buffer.nbytes / 1000
         formula = NeighborReplayBuffer.bytes_per_transition(groups, width)
         out.append(

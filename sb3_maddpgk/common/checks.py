@@ -1,0 +1,20 @@
+"""Argument checks shared by the library: one rule per kind of value, one wording per error."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def check_int(name: str, value: Any, minimum: int = 1, *, allow_none: bool = False) -> int | None:
+    """``value`` as an ``int`` if it is an integer (not a bool) ``>= minimum`` (or None where allowed).
+
+    :raises ValueError: naming ``name``, the value and what was expected
+    """
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        expected = {1: "a positive integer", 0: "a non-negative integer"}.get(minimum, f"an integer >= {minimum}")
+        raise ValueError(f"{name} must be {expected}{' or None' if allow_none else ''}, got {value!r}")
+    return int(value)
