@@ -7,6 +7,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, SubprocPettingZooVecEnv
 from wrappers.positions import AgentPositions, has_mpe_world
 from wrappers.registry import resolve_env
@@ -135,8 +136,7 @@ def make_mpe_env(
     """
     if vec not in VEC_ENV_CLASSES:
         raise ValueError(f"Unknown vec {vec!r}; expected one of {sorted(VEC_ENV_CLASSES)}")
-    if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
-        raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+    check_int("n_envs", n_envs)
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
         raise ValueError(f"seed must be an integer or None, got {seed!r}")
     env_id = resolve_env(name).id

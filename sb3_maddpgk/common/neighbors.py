@@ -400,33 +400,44 @@ def _sq_dists_to(queries: np.ndarray, points: np.ndarray, idx: np.ndarray) -> np
     return total
 
 
-def _select(dist: np.ndarray, count: int) -> np.ndarray:
-    """Column indices of the ``count`` smallest entries of each row, ordered by (value, column)."""
-    m = dist.shape[-1]
-    if count >= m or m <= 16:
-        return np.argsort(dist, axis=-1, kind="stable")[..., :count]
-    part = np.argpartition(dist, count, axis=-1)
-    cols = part[..., :count]
-    vals = np.take_along_axis(dist, part[..., : count + 1], axis=-1)
-    # argpartition is not stable: where a value ties across the cut, which columns it kept is
-    # arbitrary, so those rows keep the lowest tied columns instead.
-    crowded = vals[..., :count].max(axis=-1) >= vals[..., count]
-    vals = vals[..., :count]
-    if crowded.any():
-        cols[crowded] = _lowest_ties(dist[crowded], count)
-        vals[crowded] = np.take_along_axis(dist[crowded], cols[crowded], axis=-1)
-    order = np.lexsort((cols, vals), axis=-1)
-    return np.take_along_axis(cols, order, axis=-1)
-
-
-def _lowest_ties(dist: np.ndarray, count: int) -> np.ndarray:
-    """``[rows, count]`` columns of the ``count`` smallest values, the lowest columns among ties."""
-    kth = np.partition(dist, count - 1, axis=-1)[:, count - 1 : count]
-    below = dist < kth
-    tied = dist == kth
-    room = count - below.sum(axis=-1, keepdims=True)
-    keep = below | (tied & (np.cumsum(tied, axis=-1) <= room))
-    return np.nonzero(keep)[1].reshape(len(dist), count)
+def _smallest(dist: np.ndarray, count: int, labels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of ``dist [..., w]``: the labels of its ``count`` smallest entries, ordered by (value, label),
+    and the ``count``-th smallest value. ``labels`` (the shape of ``dist``) default to the column indices;
+    ties go to the lower label, across the cut too.
+    """
+    lead, w = dist.shape[:-1], dist.shape[-1]
+    dist = dist.reshape(-1, w)
+    labels = np.broadcast_to(np.arange(w), dist.shape) if labels is None else labels.reshape(-1, w)
+    rows = len(dist)
+    ranked = np.empty((rows, count), dtype=labels.dtype)
+    kth = np.empty(rows, dtype=dist.dtype)
+    whole = np.ones(rows, dtype=bool)  # rows that need a sort of every entry
+    if count < w and w > 16:
+        part = np.argpartition(dist, count, axis=1)
+        cols = part[:, :count]
+        values = np.take_along_axis(dist, cols, axis=1)
+        edge = np.take_along_axis(dist, part[:, count : count + 1], axis=1)[:, 0]
+        # argpartition is not stable: where a value ties across the cut, which of the tied entries it kept is
+        # arbitrary, so those rows are sorted whole.
+        whole = values.max(axis=1) >= edge
+        cut = ~whole
+        if cut.any():
+            ids = np.take_along_axis(labels[cut], cols[cut], axis=1)
+            order = np.lexsort((ids, values[cut]), axis=-1)
+            ranked[cut] = np.take_along_axis(ids, order, axis=1)
+            kth[cut] = np.take_along_axis(values[cut], order[:, -1:], axis=1)[:, 0]
+    elif w <= 16:
+        # Candidates often come in distance order already (the KD-tree's): strictly increasing rows are ranked.
+        with np.errstate(invalid="ignore"):
+            in_order = (np.diff(dist, axis=1) > 0).all(axis=1)
+        ranked[in_order] = labels[in_order, :count]
+        kth[in_order] = dist[in_order, count - 1]
+        whole = ~in_order
+    if whole.any():
+        order = np.lexsort((labels[whole], dist[whole]), axis=-1)[:, :count]
+        ranked[whole] = np.take_along_axis(labels[whole], order, axis=1)
+        kth[whole] = np.take_along_axis(dist[whole], order[:, -1:], axis=1)[:, 0]
+    return ranked.reshape(*lead, count), kth.reshape(lead)
 
 
 def _knn_brute(points, queries, count, own, distance=None) -> np.ndarray:
@@ -444,7 +455,7 @@ def _knn_brute(points, queries, count, own, distance=None) -> np.ndarray:
             dist = _sq_dists(a, b) if distance is None else _call_distance(distance, a, b, (e1 - e0, r1 - r0, m))
             if own is not None:
                 dist[:, np.arange(r1 - r0), own[r0:r1]] = -np.inf
-            out[e0:e1, r0:r1] = _select(dist, count)
+            out[e0:e1, r0:r1] = _smallest(dist, count)[0]
     return out
 
 
@@ -471,33 +482,25 @@ def _brute_rows(points, queries, count, own, env_of, row_of) -> np.ndarray:
         dist = _sq_dists(queries[env, row][:, None, :], points[env])
         if own is not None:
             dist[np.arange(len(env)), own[row]] = -np.inf
-        out[s : s + step] = _select(dist, count)
+        out[s : s + step] = _smallest(dist, count)[0]
     return out
 
 
 def _rank(cand: np.ndarray, dist: np.ndarray, count: int, own_of_row: np.ndarray | None):
-    """Order candidates by (distance, index), self first; return the first ``count`` and the last distance.
+    """Order candidates by (distance, index), self first; return the first ``count`` and the ``count``-th distance.
 
     :param cand: ``[rows, c]`` candidate point indices (``c >= count``)
     :param dist: ``[rows, c]`` their exact squared distances, ``inf`` in empty slots; overwritten
     :param own_of_row: each row's own point index, or ``None``
     :return: ``ranked [rows, count]``, the ``count``-th distance ``[rows]`` (``nan`` where the
-        row's own point was not among its candidates, so that it is never taken as proven)
+        row's own point was not among its candidates, so that the row is never taken as complete)
     """
     if own_of_row is not None:
         dist[cand == own_of_row[:, None]] = -np.inf
-    # The KD-tree hands candidates over in its own distance order: rows that are strictly
-    # increasing under the exact distances are ranked already, and have no ties to break.
-    with np.errstate(invalid="ignore"):
-        messy = ~(np.diff(dist, axis=1) > 0).all(axis=1)
-    if messy.any():
-        order = np.lexsort((cand[messy], dist[messy]), axis=-1)
-        cand[messy] = np.take_along_axis(cand[messy], order, axis=-1)
-        dist[messy] = np.take_along_axis(dist[messy], order, axis=-1)
-    last = dist[:, count - 1].copy()
+    ranked, last = _smallest(dist, count, labels=cand)
     if own_of_row is not None:
-        last[cand[:, 0] != own_of_row] = np.nan
-    return cand[:, :count], last
+        last[ranked[:, 0] != own_of_row] = np.nan
+    return ranked, last
 
 
 def _flat_rows(n_envs: int, q: int) -> tuple[np.ndarray, np.ndarray]:
@@ -590,16 +593,16 @@ def _knn_kdtree(points, queries, count, own, rows: np.ndarray | None = None) -> 
         if own_of_row is not None:
             clean &= found[:, 0] == own_of_row
         out[pending[clean]] = found[clean, :count]
-        messy = ~clean & ~short
+        unranked = ~clean & ~short
         retry = [pending[short]]
-        if messy.any():
-            rows_m, found_m = pending[messy], found[messy]
-            dist = _sq_dists_to(flat_q[rows_m], flat_p, found_m + (env_of[rows_m] * m)[:, None])
-            ranked, last = _rank(found_m, dist, count, None if own is None else own_of_row[messy])
+        if unranked.any():
+            rows_u, found_u = pending[unranked], found[unranked]
+            dist = _sq_dists_to(flat_q[rows_u], flat_p, found_u + (env_of[rows_u] * m)[:, None])
+            ranked, last = _rank(found_u, dist, count, None if own is None else own_of_row[unranked])
             # A point the tree did not return lies at least as far as its farthest answer.
-            proven = np.isfinite(last) if fetch == m else last < radius[messy, -1] ** 2 * (1.0 - _SLACK)
-            out[rows_m[proven]] = ranked[proven]
-            retry.append(rows_m[~proven])
+            complete = np.isfinite(last) if fetch == m else last < radius[unranked, -1] ** 2 * (1.0 - _SLACK)
+            out[rows_u[complete]] = ranked[complete]
+            retry.append(rows_u[~complete])
         pending = np.sort(np.concatenate(retry))
         if not len(pending) or (fetch == m and not bounded):
             break
@@ -627,17 +630,17 @@ def _knn_grid(points, queries, count, own) -> np.ndarray:
     cell = (2.0 * count * np.prod(extent, axis=1) / (m * _UNIT_BALL[d])) ** (1.0 / d)
     cell = np.maximum(cell, np.finfo(np.float64).tiny)
     # +1 keeps a free ring of cells around each env, so neighbour cells never reach the next env.
-    cp = np.floor((points - lo[:, None]) / cell[:, None, None]).astype(np.int64) + 1
-    cq = np.floor((queries - lo[:, None]) / cell[:, None, None]).astype(np.int64) + 1
-    dims = np.maximum(cp.max(axis=(0, 1)), cq.max(axis=(0, 1))) + 2
+    point_cells = np.floor((points - lo[:, None]) / cell[:, None, None]).astype(np.int64) + 1
+    query_cells = np.floor((queries - lo[:, None]) / cell[:, None, None]).astype(np.int64) + 1
+    dims = np.maximum(point_cells.max(axis=(0, 1)), query_cells.max(axis=(0, 1))) + 2
     if float(np.prod(dims.astype(np.float64))) * n_envs >= 2.0**62:
         return _knn_kdtree(points, queries, count, own)
     strides = np.ones(d, dtype=np.int64)
     for c in range(d - 2, -1, -1):
         strides[c] = strides[c + 1] * dims[c + 1]
     per_env = int(strides[0] * dims[0])
-    key_p = (cp @ strides + (np.arange(n_envs) * per_env)[:, None]).ravel()
-    key_q = (cq @ strides + (np.arange(n_envs) * per_env)[:, None]).ravel()
+    key_p = (point_cells @ strides + (np.arange(n_envs) * per_env)[:, None]).ravel()
+    key_q = (query_cells @ strides + (np.arange(n_envs) * per_env)[:, None]).ravel()
     order = np.argsort(key_p, kind="stable")
     sorted_keys = key_p[order]
     sorted_points = points.reshape(-1, d)[order]
@@ -663,36 +666,10 @@ def _knn_grid(points, queries, count, own) -> np.ndarray:
     cand[empty] = -1
     if own is not None:
         dist[cand == own[row_of][:, None]] = -np.inf
-    ranked, last = _top(cand, dist, count, None if own is None else own[row_of])
+    ranked, last = _rank(cand, dist, count, None if own is None else own[row_of])
     # Every point within `cell` of a query (in each coordinate) lies in the 3^d cells around it.
-    proven = last < np.repeat(cell * (1.0 - 1e-6), q) ** 2
-    if not proven.all():
-        bad = np.flatnonzero(~proven)
-        ranked[bad] = _knn_kdtree(points, queries, count, own, rows=bad)
+    complete = last < np.repeat(cell * (1.0 - 1e-6), q) ** 2
+    if not complete.all():
+        incomplete = np.flatnonzero(~complete)
+        ranked[incomplete] = _knn_kdtree(points, queries, count, own, rows=incomplete)
     return ranked.reshape(n_envs, q, count)
-
-
-def _top(cand: np.ndarray, dist: np.ndarray, count: int, own_of_row: np.ndarray | None):
-    """The ``count`` best candidates of each row by (distance, index), and the ``count``-th distance.
-
-    Like :func:`_rank`, for wide rows in no particular order (self already at ``-inf``).
-    """
-    width = dist.shape[1]
-    if count >= width:
-        return _rank(cand, dist, count, None)
-    part = np.argpartition(dist, count, axis=1)
-    cols = part[:, :count]
-    top = np.take_along_axis(dist, cols, axis=1)
-    edge = np.take_along_axis(dist, part[:, count : count + 1], axis=1)[:, 0]
-    crowded = top.max(axis=1) >= edge
-    ids = np.take_along_axis(cand, cols, axis=1)
-    order = np.lexsort((ids, top), axis=-1)
-    ranked = np.take_along_axis(ids, order, axis=1)
-    last = np.take_along_axis(top, order[:, -1:], axis=1)[:, 0]
-    if crowded.any():
-        # A tie across the cut: argpartition kept arbitrary ones of the tied candidates.
-        sub_ids, sub_last = _rank(cand[crowded], dist[crowded], count, None)
-        ranked[crowded], last[crowded] = sub_ids, sub_last
-    if own_of_row is not None:
-        last[ranked[:, 0] != own_of_row] = np.nan
-    return ranked, last

@@ -21,6 +21,8 @@ from collections.abc import Iterable
 import torch as th
 from torch import nn
 
+from sb3_maddpgk.common.checks import check_int
+
 
 class BatchedLinear(nn.Module):
     """m independent affine layers ``y_j = x_j W_j + b_j`` evaluated with one ``th.baddbmm``.
@@ -42,8 +44,7 @@ class BatchedLinear(nn.Module):
             ("in_features", in_features),
             ("out_features", out_features),
         ):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+            check_int(name, value)
         self.n_members = n_members
         self.in_features = in_features
         self.out_features = out_features
@@ -114,8 +115,7 @@ class BatchedMLP(nn.Module):
         agent_id: bool = False,
     ):
         super().__init__()
-        if not isinstance(n_members, int) or isinstance(n_members, bool) or n_members < 1:
-            raise ValueError(f"n_members must be a positive int, got {n_members!r}")
+        check_int("n_members", n_members)
         if isinstance(net_arch, (str, bytes)) or not all(
             isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in net_arch
         ):

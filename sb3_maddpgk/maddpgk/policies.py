@@ -16,6 +16,7 @@ from torch import nn
 
 from sb3_maddpgk.common.action_heads import ActionHead, make_action_head
 from sb3_maddpgk.common.agent_groups import AgentGroup, AgentGroups
+from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.torch_layers import BatchedMLP
 
 DEFAULT_NET_ARCH = [64, 64]
@@ -224,8 +225,7 @@ class MADDPGKPolicy(BasePolicy):
                 f"got {critic_input_dims!r}"
             )
         for name, dim in critic_input_dims.items():
-            if not isinstance(dim, (int, np.integer)) or isinstance(dim, bool) or dim < 1:
-                raise ValueError(f"critic_input_dims[{name!r}] must be a positive int, got {dim!r}")
+            check_int(f"critic_input_dims[{name!r}]", dim)
 
         self.agent_groups = agent_groups
         self.critic_input_dims = {name: int(critic_input_dims[name]) for name in names}
