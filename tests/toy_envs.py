@@ -65,3 +65,90 @@ class LineWorld(ParallelEnv):
         infos = self._infos()
         self.agents = [a for a in self.agents if not (terms[a] or truncs[a])]
         return obs, rewards, terms, truncs, infos
+
+
+class TeamLineWorld(ParallelEnv):
+    """Teams of agents on a line, with widths, rewards and episode ends that differ by team.
+
+    ``teams`` lists ``(name, size, obs_dim, action_dim)`` in agent order; the agents are named
+    ``{name}_{i}``, so each team is one agent group. Agent positions are float32 values drawn
+    uniformly from [-3, 3] at reset. An agent of team number ``g`` at ``x``:
+
+    - observes ``x * [1, 2, ..., obs_dim]`` (so the position is the first column);
+    - with ``continuous=True`` acts in ``Box(-1, 1, (action_dim,))`` and moves by its first
+      column; otherwise in ``Discrete(max(3, action_dim))`` and moves by ``action - 1`` for actions
+      0, 1, 2 (any higher action stays put);
+    - receives ``-(g + 1) * |x| + 10 * g`` after the move.
+
+    At step ``terminate_at`` the agents of the teams in ``terminating`` (default: every team)
+    terminate and all others are truncated; at ``max_cycles`` every agent is truncated.
+    """
+
+    metadata = {"name": "team_line_world_v0", "render_modes": []}
+
+    def __init__(
+        self,
+        teams=(("agent", 3, 1, 1),),
+        continuous=True,
+        max_cycles=5,
+        terminate_at=None,
+        terminating=None,
+    ):
+        self.teams = tuple(tuple(team) for team in teams)
+        self.possible_agents = [f"{name}_{i}" for name, size, _, _ in self.teams for i in range(size)]
+        self.team_number = np.array([g for g, (_, size, _, _) in enumerate(self.teams) for _ in range(size)])
+        self.continuous = continuous
+        self.max_cycles = max_cycles
+        self.terminate_at = terminate_at
+        self.terminating = {name for name, *_ in self.teams} if terminating is None else set(terminating)
+        self.render_mode = None
+        self._rng = np.random.default_rng()
+        self._obs_spaces, self._act_spaces = {}, {}
+        for agent, g in zip(self.possible_agents, self.team_number):
+            _, _, obs_dim, action_dim = self.teams[g]
+            self._obs_spaces[agent] = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+            self._act_spaces[agent] = (
+                spaces.Box(-1.0, 1.0, (action_dim,), np.float32) if continuous else spaces.Discrete(max(3, action_dim))
+            )
+
+    def observation_space(self, agent):
+        return self._obs_spaces[agent]
+
+    def action_space(self, agent):
+        return self._act_spaces[agent]
+
+    def _obs(self):
+        return {
+            a: self.x[i] * np.arange(1, self._obs_spaces[a].shape[0] + 1, dtype=np.float32)
+            for i, a in enumerate(self.possible_agents)
+        }
+
+    def _infos(self):
+        return {a: {"position": np.array([self.x[i]], dtype=np.float64)} for i, a in enumerate(self.possible_agents)}
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self.agents = self.possible_agents[:]
+        self.x = self._rng.uniform(-3.0, 3.0, size=len(self.possible_agents)).astype(np.float32)
+        self.t = 0
+        return self._obs(), self._infos()
+
+    def step(self, actions):
+        for i, a in enumerate(self.possible_agents):
+            if self.continuous:
+                self.x[i] += np.float32(np.asarray(actions[a], dtype=np.float32)[0])
+            elif int(actions[a]) < 3:
+                self.x[i] += np.float32(int(actions[a]) - 1)
+        self.t += 1
+        obs = self._obs()
+        rewards = {
+            a: float(-(g + 1) * abs(float(self.x[i])) + 10 * g)
+            for i, (a, g) in enumerate(zip(self.possible_agents, self.team_number))
+        }
+        ends = self.terminate_at is not None and self.t == self.terminate_at
+        terms = {a: bool(ends and self.teams[g][0] in self.terminating) for a, g in zip(self.agents, self.team_number)}
+        truncs = {a: bool((ends and not terms[a]) or self.t >= self.max_cycles) for a in self.agents}
+        infos = self._infos()
+        self.agents = [a for a in self.agents if not (terms[a] or truncs[a])]
+        return obs, rewards, terms, truncs, infos
