@@ -199,3 +199,50 @@ def test_gather_rejects_mismatched_shapes():
         gather_critic_input(obs[:, :3], act[:, :3], rows, group, groups, layout)
     with pytest.raises(ValueError, match="all 4 agents in order"):
         gather_critic_input(obs, act, None, group, groups, layout)
+
+
+def test_three_groups_dict_k_blocks_and_values_of_groups_that_are_not_first():
+    # Agents 0 lead_0 (obs 2, Discrete(2)); 1-3 adversary_0..2 (obs 3, Discrete(3)); 4-5 agent_0..1
+    # (obs 1, Discrete(2)), on a line.
+    groups = _groups([("lead", 1, 2, 2), ("adversary", 3, 3, 3), ("agent", 2, 1, 2)])
+    k = {"lead": 1, "adversary": 2, "agent": 1}
+    positions = np.array([[[0.0], [10.0], [4.0], [7.0], [9.0], [1.0]]])
+    layout = critic_layout(groups, k)
+    # Own group first (the agent at its head), then the other groups in environment order.
+    assert layout == {
+        "lead": (SlotBlock(0, 1), SlotBlock(1, 2), SlotBlock(2, 1)),
+        "adversary": (SlotBlock(1, 3), SlotBlock(0, 1), SlotBlock(2, 1)),
+        "agent": (SlotBlock(2, 2), SlotBlock(0, 1), SlotBlock(1, 2)),
+    }
+    search = NeighborSearch(k, groups)
+    rows = search(positions)[0]
+    assert rows[0, :4].tolist() == [0, 2, 3, 5]
+    # adversary_2 (at 7) has adversary_0 (10) and adversary_1 (4) both 3 away: the lower index first.
+    assert rows[1:4].tolist() == [[1, 3, 2, 0, 4], [2, 3, 1, 0, 5], [3, 1, 2, 0, 4]]
+    assert rows[4:].tolist() == [[4, 5, 0, 1, 3], [5, 4, 0, 2, 3]]
+    obs, act = _batch(groups, 1)
+    adversary = groups["adversary"]
+    got = gather_critic_input(
+        obs, act, _neighbors(search, positions, adversary), adversary, groups, layout["adversary"]
+    )
+    assert got.shape == (3, 1, 3 * (3 + 3) + (2 + 2) + (1 + 2))
+    # adversary_1: itself, adversary_2, adversary_0 [obs 3, one-hot of (b + i) % 3], the lead
+    # [obs 2, one-hot of i % 2], agent_1 [obs 1, one-hot of i % 2].
+    assert got[1, 0].tolist() == [
+        *[21, 22, 23, 0, 0, 1],
+        *[31, 32, 33, 1, 0, 0],
+        *[11, 12, 13, 0, 1, 0],
+        *[1, 2, 1, 0],
+        *[51, 0, 1],
+    ]
+    agent = groups["agent"]
+    got = gather_critic_input(obs, act, _neighbors(search, positions, agent), agent, groups, layout["agent"])
+    assert got.shape == (2, 1, 2 * (1 + 2) + (2 + 2) + 2 * (3 + 3))
+    # agent_0: itself, agent_1, the lead, adversary_0 (1 away), adversary_2 (2 away).
+    assert got[0, 0].tolist() == [
+        *[41, 1, 0],
+        *[51, 0, 1],
+        *[1, 2, 1, 0],
+        *[11, 12, 13, 0, 1, 0],
+        *[31, 32, 33, 1, 0, 0],
+    ]
