@@ -1,16 +1,22 @@
-"""One training step, checked against the same step written out by hand (:mod:`tests.by_hand`).
+"""What training does, pinned from outside the training loop.
 
-The buffer is filled by real collection on two copies of a toy env, one whose episodes end by
+First, one training step against the same step written out by hand (:mod:`tests.by_hand`): the
+buffer is filled by real collection on two copies of a toy env, one whose episodes end by
 termination and one whose episodes end by truncation, so every batch holds both kinds of end, and
 neighbour sets that change between the current and the next state. The optimiser is plain SGD
-without gradient clipping, so that one step of each network is predictable exactly.
+without gradient clipping, so that one step of each network is predictable exactly. Then the
+target networks' polyak averaging, gradient steps and learning-rate schedules.
 """
 
+import numpy as np
 import pytest
+import torch as th
 
-from tests.by_hand import check_one_train_step, collect, perturb_targets
+from sb3_maddpgk import MADDPGK
+from tests.by_hand import check_one_train_step, collect, perturb_targets, two_copies
 
 ONE_TEAM = (("agent", 4, 2, 1),)
+TWO_TEAMS = (("red", 2, 3, 1), ("blue", 2, 2, 2))
 
 
 @pytest.mark.parametrize("k", [2, 1, 0, None])
@@ -18,3 +24,98 @@ def test_one_train_step_equals_the_step_by_hand(k):
     model = collect(ONE_TEAM, k)
     perturb_targets(model)
     check_one_train_step(model, ONE_TEAM, k)
+
+
+def _parameters(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+@pytest.mark.parametrize("tau", [0.3, 1.0])
+def test_targets_follow_the_online_networks_by_polyak_averaging(tau):
+    model = collect(TWO_TEAMS, {"red": 1, "blue": 1}, tau=tau)
+    perturb_targets(model)
+    policy = model.policy
+    old = {kind: _parameters(getattr(policy, kind)) for kind in ("actor_targets", "critic_targets")}
+    model.train(gradient_steps=1, batch_size=8)
+    for online, kind in (("actors", "actor_targets"), ("critics", "critic_targets")):
+        new_online = _parameters(getattr(policy, online))
+        new_target = _parameters(getattr(policy, kind))
+        assert len(new_target) == len(old[kind]) == len(new_online) > 0
+        for target, before, theirs in zip(new_target, old[kind], new_online, strict=True):
+            th.testing.assert_close(target, tau * theirs + (1 - tau) * before)
+            assert not th.equal(target, before)
+
+
+def test_gradient_steps_are_that_many_single_steps():
+    models = [collect(ONE_TEAM, 2) for _ in range(3)]
+    for model in models:
+        assert model._n_updates == 0
+    np.random.seed(5)
+    models[0].train(gradient_steps=3, batch_size=8)
+    np.random.seed(5)
+    for _ in range(3):
+        models[1].train(gradient_steps=1, batch_size=8)
+    np.random.seed(5)
+    models[2].train(gradient_steps=1, batch_size=8)
+    assert [m._n_updates for m in models] == [3, 3, 1]
+    three, singles, one = (_parameters(m.policy) for m in models)
+    for a, b in zip(three, singles, strict=True):
+        th.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not all(th.equal(a, c) for a, c in zip(three, one, strict=True))
+
+
+def test_learn_runs_gradient_steps_per_update():
+    # 2 copies x train_freq 4 = 8 timesteps per rollout: 3 rollouts, each followed by 3 gradient steps.
+    model = MADDPGK(
+        "MlpPolicy",
+        two_copies(TWO_TEAMS),
+        k=1,
+        seed=0,
+        learning_starts=0,
+        train_freq=4,
+        gradient_steps=3,
+        batch_size=8,
+        buffer_size=100,
+        policy_kwargs=dict(net_arch=[8]),
+    )
+    model.learn(24)
+    assert model.num_timesteps == 24
+    assert model._n_updates == 9
+    for optimizer in model.policy.optimizers:
+        steps = {float(state["step"]) for state in optimizer.state.values()}
+        assert steps == {9.0}, "every Adam must have taken one step per gradient step"
+
+
+def test_learning_rate_schedule_sets_every_optimizer_from_the_progress(monkeypatch):
+    def schedule(progress_remaining):
+        return 1e-3 * (1.0 + progress_remaining)
+
+    model = MADDPGK(
+        "MlpPolicy",
+        two_copies(TWO_TEAMS),
+        k=1,
+        seed=0,
+        learning_rate=schedule,
+        learning_starts=0,
+        train_freq=4,
+        batch_size=8,
+        buffer_size=100,
+        policy_kwargs=dict(net_arch=[8]),
+    )
+    optimizers = model.policy.optimizers
+    assert len(optimizers) == 4
+    assert [o.param_groups[0]["lr"] for o in optimizers] == [schedule(1.0)] * 4
+    seen = {i: [] for i in range(len(optimizers))}
+    for i, optimizer in enumerate(optimizers):
+        step = optimizer.step
+
+        def recording_step(*args, i=i, optimizer=optimizer, step=step, **kwargs):
+            seen[i].append([group["lr"] for group in optimizer.param_groups])
+            return step(*args, **kwargs)
+
+        monkeypatch.setattr(optimizer, "step", recording_step)
+    model.learn(24)
+    # Updates after 8, 16 and 24 of 24 timesteps: 2/3, 1/3 and 0 of the progress remain.
+    expected = [schedule(2 / 3), schedule(1 / 3), schedule(0.0)]
+    for i in seen:
+        assert [lrs[0] for lrs in seen[i]] == pytest.approx(expected, rel=1e-12, abs=0)
