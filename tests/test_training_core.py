@@ -5,15 +5,18 @@ buffer is filled by real collection on two copies of a toy env, one whose episod
 termination and one whose episodes end by truncation, so every batch holds both kinds of end, and
 neighbour sets that change between the current and the next state. The optimiser is plain SGD
 without gradient clipping, so that one step of each network is predictable exactly. Then the
-target networks' polyak averaging, gradient steps and learning-rate schedules.
+target networks' polyak averaging, gradient steps, learning-rate schedules, and the default
+exploration noise.
 """
 
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_maddpgk import MADDPGK
 from tests.by_hand import check_one_train_step, collect, perturb_targets, two_copies
+from wrappers import make_mpe_env
 
 ONE_TEAM = (("agent", 4, 2, 1),)
 TWO_TEAMS = (("red", 2, 3, 1), ("blue", 2, 2, 2))
@@ -119,3 +122,71 @@ def test_learning_rate_schedule_sets_every_optimizer_from_the_progress(monkeypat
     expected = [schedule(2 / 3), schedule(1 / 3), schedule(0.0)]
     for i in seen:
         assert [lrs[0] for lrs in seen[i]] == pytest.approx(expected, rel=1e-12, abs=0)
+
+
+def _constant_actor(actor, bias):
+    """Make every agent of a group actor output ``bias`` (raw, before its action head)."""
+    last = actor.mlp.net[-1]
+    with th.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(th.as_tensor(bias, dtype=th.float32).expand_as(last.bias))
+
+
+def _tag(**kwargs):
+    return make_mpe_env("simple_tag_v4", n_envs=2, seed=0, max_cycles=25, **kwargs)
+
+
+def test_default_noise_is_gaussian_on_tanh_groups_only_and_actions_are_clamped():
+    # simple_tag with Box(0, 1, (5,)) actions: the adversaries relaxed-softmax, the agent tanh.
+    model = MADDPGK(
+        "MlpPolicy",
+        _tag(continuous_actions=True),
+        k=1,
+        seed=0,
+        learning_starts=0,
+        train_freq=100,
+        buffer_size=1000,
+        batch_size=8,
+        policy_kwargs=dict(net_arch=[8], action_mode={"adversary": "softmax"}),
+    )
+    assert isinstance(model.action_noise, NormalActionNoise)
+    assert model.action_noise().shape == (4, 5)
+    # The agent's tanh output: 0 in columns 0-1 (noise alone), +-1 - 0.005 in columns 2-3 (noise
+    # crosses the bounds about half the time), so clamping shows.
+    _constant_actor(model.policy.actors["agent"], [0.0, 0.0, 3.0, -3.0, 0.0])
+    model.learn(200)  # one rollout of 100 steps per copy, then the first update
+    actions = model.replay_buffer.storage["actions"][:100].reshape(-1, 4, 5)
+    softmax, tanh = actions[:, :3], actions[:, 3]
+    # No Gaussian noise on the softmax group: its actions stay probability vectors.
+    np.testing.assert_allclose(softmax.sum(-1), 1.0, rtol=0, atol=1e-5)
+    assert softmax.min() >= 0.0
+    # Gaussian noise of scale 0.1 on the tanh group, then clamped to [-1, 1].
+    assert abs(tanh[:, :2].mean()) < 0.02 and 0.08 < tanh[:, :2].std() < 0.12
+    assert tanh.max() == 1.0 and tanh.min() == -1.0
+    assert 0.3 < (tanh[:, 2] == 1.0).mean() < 0.7 and 0.3 < (tanh[:, 3] == -1.0).mean() < 0.7
+    assert (tanh[:, 2] < 1.0).any() and (tanh[:, 3] > -1.0).any()
+
+
+@pytest.mark.parametrize(
+    "env_kwargs, policy_kwargs",
+    [({}, {}), ({"continuous_actions": True}, {"action_mode": "softmax"})],
+    ids=["discrete", "softmax"],
+)
+def test_no_default_gaussian_noise_without_tanh_groups(env_kwargs, policy_kwargs):
+    model = MADDPGK(
+        "MlpPolicy",
+        _tag(**env_kwargs),
+        k=1,
+        seed=0,
+        learning_starts=0,
+        train_freq=20,
+        buffer_size=100,
+        batch_size=8,
+        policy_kwargs=dict(net_arch=[8], **policy_kwargs),
+    )
+    assert model.action_noise is None
+    model.learn(40)
+    actions = model.replay_buffer.storage["actions"][:20]
+    # One-hot (Discrete) or probability vectors (softmax): nothing was added to them.
+    np.testing.assert_allclose(actions.sum(-1), 1.0, rtol=0, atol=1e-5)
+    assert actions.min() >= 0.0
