@@ -5,8 +5,8 @@ buffer is filled by real collection on two copies of a toy env, one whose episod
 termination and one whose episodes end by truncation, so every batch holds both kinds of end, and
 neighbour sets that change between the current and the next state. The optimiser is plain SGD
 without gradient clipping, so that one step of each network is predictable exactly. Then the
-target networks' polyak averaging, gradient steps, learning-rate schedules, and the default
-exploration noise.
+target networks' polyak averaging, gradient steps, learning-rate schedules, the default
+exploration noise, and training on the subprocess vec env.
 """
 
 import numpy as np
@@ -190,3 +190,35 @@ def test_no_default_gaussian_noise_without_tanh_groups(env_kwargs, policy_kwargs
     # One-hot (Discrete) or probability vectors (softmax): nothing was added to them.
     np.testing.assert_allclose(actions.sum(-1), 1.0, rtol=0, atol=1e-5)
     assert actions.min() >= 0.0
+
+
+@pytest.mark.slow
+def test_learn_on_the_subprocess_env_equals_learn_in_process():
+    # Rollouts of 2 x 10 timesteps; updates after those ending at 40, 60 and 80 (past learning_starts).
+    models = []
+    for vec in ("dummy", "subproc"):
+        env = make_mpe_env("simple_spread_v4", N=3, n_envs=2, vec=vec, max_cycles=10)
+        try:
+            model = MADDPGK(
+                "MlpPolicy",
+                env,
+                k=1,
+                seed=7,
+                learning_starts=30,
+                train_freq=10,
+                batch_size=16,
+                buffer_size=200,
+                policy_kwargs=dict(net_arch=[8]),
+            )
+            model.learn(80)
+        finally:
+            env.close()
+        models.append(model)
+    dummy, subproc = models
+    assert subproc.num_timesteps == 80 and subproc.replay_buffer.size() == 40
+    assert subproc._n_updates == dummy._n_updates == 3
+    for name, stored in dummy.replay_buffer.storage.items():
+        np.testing.assert_array_equal(subproc.replay_buffer.storage[name], stored, err_msg=name)
+    assert subproc.replay_buffer.storage["dones"].sum() == 0  # simple_spread only truncates
+    for a, b in zip(_parameters(dummy.policy), _parameters(subproc.policy), strict=True):
+        th.testing.assert_close(a, b, rtol=0, atol=0)

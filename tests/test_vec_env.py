@@ -135,6 +135,31 @@ def test_subprocess_equals_in_process():
         dummy.close()
 
 
+@pytest.mark.slow
+def test_subprocess_seed_argument_seeds_like_in_process():
+    """``make_mpe_env(..., vec="subproc", seed=s)``: the first reset, given no seed, uses ``s + i``."""
+    subproc = make_mpe_env("simple_tag_v4", n_envs=2, vec="subproc", seed=3)
+    try:
+        firsts = {}
+        for seed in (3, 4):
+            if seed != 3:
+                subproc.seed(seed)
+            dummy = make_mpe_env("simple_tag_v4", n_envs=2, seed=seed)
+            firsts[seed] = subproc.reset()
+            np.testing.assert_array_equal(firsts[seed], dummy.reset())
+            np.testing.assert_array_equal(subproc.positions(), dummy.positions())
+            rng = np.random.default_rng(0)
+            for _ in range(5):
+                actions = _random_actions(dummy, rng)
+                for x, y in zip(subproc.step(actions)[:3], dummy.step(actions)[:3]):
+                    np.testing.assert_array_equal(x, y)
+    finally:
+        subproc.close()
+    assert not np.array_equal(firsts[3], firsts[4])
+    assert not np.array_equal(firsts[3][0], firsts[3][1])  # copy i gets seed + i
+    np.testing.assert_array_equal(firsts[4][0], firsts[3][1])
+
+
 def test_subprocess_worker_error_is_raised_in_parent():
     venv = SubprocPettingZooVecEnv([lambda: LineWorld(n_agents=2, leave_at=1)])
     try:
