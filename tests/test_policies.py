@@ -316,6 +316,32 @@ def test_gumbel_head_critic_action_is_one_hot_with_straight_through_gradient():
     assert th.equal(greedy.argmax(-1), logits.argmax(-1))
 
 
+@pytest.mark.parametrize("explore", [True, False])
+@pytest.mark.parametrize("temperature", [1.0, 0.5])
+def test_straight_through_value_is_one_hot_and_gradient_is_the_soft_samples(explore, temperature):
+    hard_head = make_action_head(spaces.Discrete(5), hard=True, temperature=temperature)
+    soft_head = make_action_head(spaces.Discrete(5), hard=False, temperature=temperature)
+    logits = th.randn(3, 4, 5)
+    weights = th.randn(3, 4, 5)
+    samples, grads = {}, {}
+    for name, head in (("hard", hard_head), ("soft", soft_head)):
+        x = logits.clone().requires_grad_(True)
+        th.manual_seed(7)  # the same Gumbel noise for both
+        samples[name] = head.critic_action(x, explore=explore)
+        (samples[name] * weights).sum().backward()
+        grads[name] = x.grad
+    soft = samples["soft"].detach()
+    assert ((soft > 0) & (soft < 1)).all()
+    # Forward: exactly the one-hot of the soft sample's argmax; backward: exactly the soft sample's.
+    assert th.equal(samples["hard"].detach(), th.nn.functional.one_hot(soft.argmax(-1), 5).float())
+    th.testing.assert_close(grads["hard"], grads["soft"])
+    # The soft sample's own gradient: softmax's Jacobian at that sample, over the temperature.
+    expected = soft * (weights - (soft * weights).sum(-1, keepdim=True)) / temperature
+    th.testing.assert_close(grads["soft"], expected)
+    if not explore:
+        th.testing.assert_close(soft, th.softmax(logits / temperature, -1))
+
+
 def test_gumbel_head_soft_option_and_temperature():
     head = make_action_head(spaces.Discrete(4), "gumbel", hard=False, temperature=0.5)
     logits = th.randn(6, 4)
