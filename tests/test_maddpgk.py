@@ -33,7 +33,7 @@ def test_learn_runs_everywhere(name, continuous, k):
     for p in model.policy.parameters():
         assert th.isfinite(p).all()
     actions, _ = model.predict(env.reset(), deterministic=True)
-    assert actions.shape == env.action_space.shape or actions.shape == (2, *env.action_space.shape)
+    assert actions.shape == (2, *env.action_space.shape)
 
 
 def _line_env(**kwargs):
@@ -85,7 +85,7 @@ def test_targets_bootstrap_unless_terminated(monkeypatch, k):
         last.bias.fill_(4.0)
     data = model.replay_buffer.sample(64)
     assert 0 < data.dones.mean() < 1
-    monkeypatch.setattr(model.replay_buffer, "sample", lambda batch_size: data)
+    monkeypatch.setattr(model.replay_buffer, "sample", lambda *args, **kwargs: data)
     captured = []
     real_mse = maddpgk_module.F.mse_loss
     monkeypatch.setattr(
@@ -179,8 +179,13 @@ def test_maddpg_and_iddpg_fix_k():
 
 def test_maddpg_and_iddpg_need_no_positions():
     env = _line_env(report_positions=False)
-    MADDPG("MlpPolicy", env, **TINY).learn(50)
-    IDDPG("MlpPolicy", env, **TINY).learn(50)
+    # LineWorld: observation 1, Discrete(3); MADDPG's critic sees all 3 agents, IDDPG's the agent alone.
+    for cls, width in ((MADDPG, 3 * (1 + 3)), (IDDPG, 1 + 3)):
+        model = cls("MlpPolicy", env, **TINY).learn(60)
+        assert model.policy.critic_input_dims == {"agent": width}
+        assert model.replay_buffer.neighbor_width is None and "neighbors" not in model.replay_buffer.storage
+        assert model.replay_buffer.size() == 60
+        assert model._n_updates > 0
 
 
 @pytest.mark.parametrize(
@@ -215,7 +220,7 @@ def test_mismatched_env_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="differ"):
         model.set_env(make_mpe_env("simple_spread_v4", N=4))
     model.save(tmp_path / "m")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
         MADDPGK.load(tmp_path / "m", env=make_mpe_env("simple_spread_v4", N=4))
 
 

@@ -420,5 +420,5 @@ def test_make_action_head_rejects_mismatched_modes():
         make_action_head(spaces.Box(-1.0, 0.5, (2,)), "softmax")
     with pytest.raises(TypeError, match="Unsupported action space"):
         make_action_head(spaces.MultiBinary(3))
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="unexpected keyword argument 'hard'"):
         make_action_head(spaces.Box(-1.0, 1.0, (2,)), "tanh", hard=True)

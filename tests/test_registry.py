@@ -87,7 +87,7 @@ def test_a_retired_id_names_the_installed_mpe2_and_its_replacement(old, new):
 
 
 def test_a_retired_id_is_a_value_error_not_a_module_not_found_error():
-    with pytest.raises(ValueError) as info:
+    with pytest.raises(ValueError, match="'simple_spread_v3' is not in the installed mpe2") as info:
         make_mpe_env("simple_spread_v3", N=3)
     assert not isinstance(info.value, ImportError)
 

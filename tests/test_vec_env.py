@@ -67,10 +67,12 @@ def test_auto_reset_returns_final_observation_and_flags_truncation():
     venv = make_mpe_env("simple_spread_v4", n_envs=1, N=3, max_cycles=4)
     venv.reset(seed=0)
     rng = np.random.default_rng(0)
+    total = np.zeros(3)
     for t in range(4):
         actions = _random_actions(venv, rng)
-        before = [a.state.p_pos.copy() for a in venv.envs[0].unwrapped.world.agents]
+        before = venv.positions()[0].copy()
         obs, rewards, dones, infos = venv.step(actions)
+        total += rewards[0]
         if t < 3:
             assert not dones[0] and not infos[0]["truncated"].any()
     info = infos[0]
@@ -81,10 +83,11 @@ def test_auto_reset_returns_final_observation_and_flags_truncation():
     # the final observation holds the agent's own position at columns 2:4 in simple_spread
     np.testing.assert_allclose(final[:, 2:4], info["final_positions"], rtol=1e-6)
     assert not np.allclose(info["final_positions"], venv.positions()[0])
+    assert not np.allclose(info["final_positions"], before)  # after the last step, not before it
     assert info["episode"]["l"] == 4
-    assert info["episode"]["r"] == pytest.approx(info["episode"]["agent_returns"].sum())
-    assert set(info["episode"]["group_returns"]) == {"agent"}
-    del before
+    np.testing.assert_allclose(info["episode"]["agent_returns"], total, rtol=1e-6)
+    assert info["episode"]["r"] == pytest.approx(total.sum())
+    assert info["episode"]["group_returns"] == {"agent": pytest.approx(total.sum())}
 
 
 def test_termination_is_not_truncation():
