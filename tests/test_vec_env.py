@@ -67,10 +67,12 @@ def test_auto_reset_returns_terminal_observation_and_flags_truncation():
     venv = make_mpe_env("simple_spread_v4", n_envs=1, N=3, max_cycles=4)
     venv.reset(seed=0)
     rng = np.random.default_rng(0)
+    total = np.zeros(3)
     for t in range(4):
         actions = _random_actions(venv, rng)
-        before = [a.state.p_pos.copy() for a in venv.envs[0].unwrapped.world.agents]
+        before = venv.positions()[0].copy()
         obs, rewards, dones, infos = venv.step(actions)
+        total += rewards[0]
         if t < 3:
             assert not dones[0] and not infos[0]["truncated"].any()
     info = infos[0]
@@ -82,10 +84,11 @@ def test_auto_reset_returns_terminal_observation_and_flags_truncation():
     # the final observation holds the agent's own position at columns 2:4 in simple_spread
     np.testing.assert_allclose(final[:, 2:4], info["final_positions"], rtol=1e-6)
     assert not np.allclose(info["final_positions"], venv.positions()[0])
+    assert not np.allclose(info["final_positions"], before)  # after the last step, not before it
     assert info["episode"]["l"] == 4
-    assert info["episode"]["r"] == pytest.approx(info["episode"]["agent_returns"].sum())
-    assert set(info["episode"]["group_returns"]) == {"agent"}
-    del before
+    np.testing.assert_allclose(info["episode"]["agent_returns"], total, rtol=1e-6)
+    assert info["episode"]["r"] == pytest.approx(total.sum())
+    assert info["episode"]["group_returns"] == {"agent": pytest.approx(total.sum())}
 
 
 def test_termination_is_not_truncation():
@@ -135,6 +138,31 @@ def test_subprocess_equals_in_process():
     finally:
         subproc.close()
         dummy.close()
+
+
+@pytest.mark.slow
+def test_subprocess_seed_argument_seeds_like_in_process():
+    """``make_mpe_env(..., vec="subproc", seed=s)``: the first reset, given no seed, uses ``s + i``."""
+    subproc = make_mpe_env("simple_tag_v4", n_envs=2, vec="subproc", seed=3)
+    try:
+        firsts = {}
+        for seed in (3, 4):
+            if seed != 3:
+                subproc.seed(seed)
+            dummy = make_mpe_env("simple_tag_v4", n_envs=2, seed=seed)
+            firsts[seed] = subproc.reset()
+            np.testing.assert_array_equal(firsts[seed], dummy.reset())
+            np.testing.assert_array_equal(subproc.positions(), dummy.positions())
+            rng = np.random.default_rng(0)
+            for _ in range(5):
+                actions = _random_actions(dummy, rng)
+                for x, y in zip(subproc.step(actions)[:3], dummy.step(actions)[:3]):
+                    np.testing.assert_array_equal(x, y)
+    finally:
+        subproc.close()
+    assert not np.array_equal(firsts[3], firsts[4])
+    assert not np.array_equal(firsts[3][0], firsts[3][1])  # copy i gets seed + i
+    np.testing.assert_array_equal(firsts[4][0], firsts[3][1])
 
 
 def test_subprocess_worker_error_is_raised_in_parent():
