@@ -400,44 +400,34 @@ def _sq_dists_to(queries: np.ndarray, points: np.ndarray, idx: np.ndarray) -> np
     return total
 
 
-def _smallest(dist: np.ndarray, count: int, labels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per row of ``dist [..., w]``: the labels of its ``count`` smallest entries, ordered by (value, label),
-    and the ``count``-th smallest value. ``labels`` (the shape of ``dist``) default to the column indices;
-    ties go to the lower label, across the cut too.
+def _smallest(dist: np.ndarray, count: int, labels: np.ndarray | None = None) -> np.ndarray:
+    """Column positions of each row's ``count`` smallest entries of ``dist [..., w]``, ordered by (value, label).
+
+    ``labels`` (the shape of ``dist``) default to the positions themselves; ties go to the lower label, across
+    the cut too.
     """
-    lead, w = dist.shape[:-1], dist.shape[-1]
-    dist = dist.reshape(-1, w)
-    labels = np.broadcast_to(np.arange(w), dist.shape) if labels is None else labels.reshape(-1, w)
-    rows = len(dist)
-    ranked = np.empty((rows, count), dtype=labels.dtype)
-    kth = np.empty(rows, dtype=dist.dtype)
-    whole = np.ones(rows, dtype=bool)  # rows that need a sort of every entry
-    if count < w and w > 16:
-        part = np.argpartition(dist, count, axis=1)
-        cols = part[:, :count]
-        values = np.take_along_axis(dist, cols, axis=1)
-        edge = np.take_along_axis(dist, part[:, count : count + 1], axis=1)[:, 0]
-        # argpartition is not stable: where a value ties across the cut, which of the tied entries it kept is
-        # arbitrary, so those rows are sorted whole.
-        whole = values.max(axis=1) >= edge
-        cut = ~whole
-        if cut.any():
-            ids = np.take_along_axis(labels[cut], cols[cut], axis=1)
-            order = np.lexsort((ids, values[cut]), axis=-1)
-            ranked[cut] = np.take_along_axis(ids, order, axis=1)
-            kth[cut] = np.take_along_axis(values[cut], order[:, -1:], axis=1)[:, 0]
-    elif w <= 16:
-        # Candidates often come in distance order already (the KD-tree's): strictly increasing rows are ranked.
-        with np.errstate(invalid="ignore"):
-            in_order = (np.diff(dist, axis=1) > 0).all(axis=1)
-        ranked[in_order] = labels[in_order, :count]
-        kth[in_order] = dist[in_order, count - 1]
-        whole = ~in_order
+    w = dist.shape[-1]
+    if count >= w or w <= 16:
+        return _sorted(dist, labels)[..., :count]
+    part = np.argpartition(dist, count, axis=-1)
+    cols = part[..., :count]
+    values = np.take_along_axis(dist, cols, axis=-1)
+    edge = np.take_along_axis(dist, part[..., count : count + 1], axis=-1)[..., 0]
+    keys = cols if labels is None else np.take_along_axis(labels, cols, axis=-1)
+    cols = np.take_along_axis(cols, np.lexsort((keys, values), axis=-1), axis=-1)
+    # argpartition is not stable: where a value ties across the cut, which of the tied entries it kept is
+    # arbitrary, so those rows are sorted whole.
+    whole = values.max(axis=-1) >= edge
     if whole.any():
-        order = np.lexsort((labels[whole], dist[whole]), axis=-1)[:, :count]
-        ranked[whole] = np.take_along_axis(labels[whole], order, axis=1)
-        kth[whole] = np.take_along_axis(dist[whole], order[:, -1:], axis=1)[:, 0]
-    return ranked.reshape(*lead, count), kth.reshape(lead)
+        cols[whole] = _sorted(dist[whole], None if labels is None else labels[whole])[..., :count]
+    return cols
+
+
+def _sorted(dist: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
+    """Column positions of each row sorted by (value, label); a stable sort when the labels are the positions."""
+    if labels is None:
+        return np.argsort(dist, axis=-1, kind="stable")
+    return np.lexsort((labels, dist), axis=-1)
 
 
 def _knn_brute(points, queries, count, own, distance=None) -> np.ndarray:
@@ -455,7 +445,7 @@ def _knn_brute(points, queries, count, own, distance=None) -> np.ndarray:
             dist = _sq_dists(a, b) if distance is None else _call_distance(distance, a, b, (e1 - e0, r1 - r0, m))
             if own is not None:
                 dist[:, np.arange(r1 - r0), own[r0:r1]] = -np.inf
-            out[e0:e1, r0:r1] = _smallest(dist, count)[0]
+            out[e0:e1, r0:r1] = _smallest(dist, count)
     return out
 
 
@@ -482,7 +472,7 @@ def _brute_rows(points, queries, count, own, env_of, row_of) -> np.ndarray:
         dist = _sq_dists(queries[env, row][:, None, :], points[env])
         if own is not None:
             dist[np.arange(len(env)), own[row]] = -np.inf
-        out[s : s + step] = _smallest(dist, count)[0]
+        out[s : s + step] = _smallest(dist, count)
     return out
 
 
@@ -497,7 +487,9 @@ def _rank(cand: np.ndarray, dist: np.ndarray, count: int, own_of_row: np.ndarray
     """
     if own_of_row is not None:
         dist[cand == own_of_row[:, None]] = -np.inf
-    ranked, last = _smallest(dist, count, labels=cand)
+    cols = _smallest(dist, count, labels=cand)
+    ranked = np.take_along_axis(cand, cols, axis=1)
+    last = np.take_along_axis(dist, cols[:, -1:], axis=1)[:, 0]
     if own_of_row is not None:
         last[ranked[:, 0] != own_of_row] = np.nan
     return ranked, last
