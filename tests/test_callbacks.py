@@ -117,6 +117,7 @@ def test_log_every_n_timesteps_dumps_sb3s_and_per_group_keys(tmp_path):
     model = MADDPGK("MlpPolicy", make_mpe_env("simple_tag_v4", seed=0), seed=0, k={"adversary": 2, "agent": 0}, **FAST)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(200, callback=LogEveryNTimesteps(n_steps=50), log_interval=None)
+    model.logger.close()
     lines = (tmp_path / "progress.csv").read_text().splitlines()
     header = lines[0].split(",")
     assert {"rollout/ep_rew_mean", "rollout/ep_rew_mean_adversary", "rollout/ep_rew_mean_agent", "time/fps"} <= set(
