@@ -139,7 +139,7 @@ def test_k_choices_fit_the_environment():
     assert optimize.k_choices(3) == [1, 2]
     assert optimize.k_choices(9) == [1, 2, 3, 4, 6, 8]
     assert optimize.k_choices(None) == list(optimize.K_CHOICES)
-    with pytest.raises(ValueError, match="n_agents: expected an integer >= 1, got 0"):
+    with pytest.raises(ValueError, match="n_agents must be an integer >= 1, got 0"):
         optimize.k_choices(0)
 
 

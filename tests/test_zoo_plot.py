@@ -99,7 +99,7 @@ def test_final_table_by_hand(curves):
     # -97 + 8b >= -60 first at b = 5, whose bin ends at step 600; maddpg tops out at -81.25
     assert rows["maddpgk"]["steps_to_threshold"] == 600.0
     assert rows["maddpg"]["steps_to_threshold"] is None
-    table = plot.markdown_table(list(rows.values()))
+    table = plot.final_markdown(list(rows.values()))
     assert "| simple_spread_v4 | N3 | maddpgk (k=2) | 3 | -25.00 [" in table
     assert "steps to -60" in table and "not reached" in table
 

@@ -81,8 +81,10 @@ def test_expand_names_runs_by_canonical_ids_and_rejects_retired_ones(tmp_path):
 
 
 def test_expand_rejects_duplicates_and_clashes(tmp_path):
-    with pytest.raises(ValueError, match="twice"):
+    with pytest.raises(ValueError, match=r"seeds repeats a value: \[0, 0\]"):
         fake_runs(tmp_path, seeds=(0, 0))
+    with pytest.raises(ValueError, match="the sweep has the run maddpgk/simple_spread_v4_s0 twice"):
+        sweep.expand(["maddpgk", "maddpgk"], ["simple_spread_v4"], [0], tmp_path)
     with pytest.raises(ValueError, match=r"\['N'\] are both fixed"):
         fake_runs(tmp_path, env_kwargs_grid=[{"N": 3}], env_kwargs={"N": 5})
     with pytest.raises(ValueError, match="seeds must be integers >= 0"):

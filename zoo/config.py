@@ -388,7 +388,9 @@ def _check_keys(entry: Any, valid: Sequence[str], algo: str, source: str) -> dic
     return dict(entry)
 
 
-def _merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+def merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``update``, the mappings of :data:`MERGED_KEYS` (``policy_kwargs``, ...) key by key
+    and every other value replaced whole, as a hyperparameter file's entries are merged."""
     merged = dict(base)
     for key, value in update.items():
         if key in MERGED_KEYS and isinstance(merged.get(key), Mapping) and isinstance(value, Mapping):
@@ -541,7 +543,7 @@ def merge_hyperparams(
     used = [name for name in ("default", env_id) if name in entries]
     merged: dict[str, Any] = {}
     for name in used:
-        merged = _merge(merged, _check_keys(entries[name], valid, algo, f"{file.name}[{name}]"))
+        merged = merge(merged, _check_keys(entries[name], valid, algo, f"{file.name}[{name}]"))
     overrides = _check_keys(overrides, valid, algo, "the overrides")
     for source, value in (("env_kwargs", env_kwargs), ("the overrides' env_kwargs", overrides.get("env_kwargs"))):
         if value is not None and not isinstance(value, Mapping):
@@ -549,11 +551,11 @@ def merge_hyperparams(
     target_kwargs = {**(merged.get("env_kwargs") or {}), **(env_kwargs or {}), **(overrides.get("env_kwargs") or {})}
     variant = _matching_variant(entries, env_id, target_kwargs)
     if variant is not None:
-        merged = _merge(merged, _check_keys(entries[variant], valid, algo, f"{file.name}[{variant}]"))
+        merged = merge(merged, _check_keys(entries[variant], valid, algo, f"{file.name}[{variant}]"))
         used.append(variant)
     if env_kwargs:
-        merged = _merge(merged, {"env_kwargs": dict(env_kwargs)})
-    return _merge(merged, overrides), used
+        merged = merge(merged, {"env_kwargs": dict(env_kwargs)})
+    return merge(merged, overrides), used
 
 
 def load_hyperparams(

@@ -40,7 +40,7 @@ from wrappers.benchmark import EpisodeBenchmark, has_benchmark, make_benchmark
 from wrappers.mpe import check_env_kwargs, make_mpe_env, make_mpe_parallel_env
 from zoo.config import ALGOS, env_arg, parse_kv
 from zoo.train import ALGO_CLASSES, CHECKPOINT_DIR, INTERRUPTED, checkpoint_steps
-from zoo.utils import atomic_write_bytes, check_run_name, get_latest_run_id, load_run_config, model_name
+from zoo.utils import atomic_write_bytes, check_int, check_run_name, get_latest_run_id, load_run_config, model_name
 
 VIDEO_DIR = "videos"
 """Folder of a run's GIFs."""
@@ -118,12 +118,6 @@ def _count(n: int, what: str) -> str:
     return f"{n} {what}" if n == 1 else f"{n} {what}s"
 
 
-def _positive_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
-
-
 def _check_fps(fps: Any) -> float:
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps <= MAX_FPS:
         raise ValueError(
@@ -154,8 +148,7 @@ def find_run(log_folder: str | Path, algo: str, env_id: str, run_name: str | Non
 
     :raises RunNotFoundError: naming the folder looked for and the runs there are
     """
-    if isinstance(exp_id, bool) or not isinstance(exp_id, int) or exp_id < 0:
-        raise ValueError(f"exp_id must be an integer >= 0, got {exp_id!r}")
+    check_int("exp_id", exp_id, 0)
     algo_path = Path(log_folder) / algo
     if not algo_path.is_dir():
         where = Path(log_folder)
@@ -215,8 +208,7 @@ def find_model(
 def _check_checkpoint(checkpoint: int | None, last_checkpoint: bool) -> None:
     if checkpoint is not None and last_checkpoint:
         raise ValueError("give a checkpoint's steps or last_checkpoint, not both")
-    if checkpoint is not None and (isinstance(checkpoint, bool) or not isinstance(checkpoint, int) or checkpoint < 0):
-        raise ValueError(f"checkpoint must be a number of steps >= 0, got {checkpoint!r}")
+    check_int("checkpoint", checkpoint, 0, allow_none=True)
 
 
 def model_in_run(
@@ -290,9 +282,9 @@ def evaluate(
     if (n_episodes is None) == (n_timesteps is None):
         raise ValueError(f"give n_episodes or n_timesteps, got {n_episodes!r} and {n_timesteps!r}")
     if n_episodes is not None:
-        _positive_int("n_episodes", n_episodes)
+        check_int("n_episodes", n_episodes)
     else:
-        _positive_int("n_timesteps", n_timesteps)
+        check_int("n_timesteps", n_timesteps)
     episodes = Episodes()
     steps = 0
     obs = env.reset()
@@ -336,8 +328,8 @@ def record_gif(
     :return: the path, the number of frames recorded, the frame rate and the complete episodes
     """
     path = _check_gif_path(path)
-    n_episodes = _positive_int("n_episodes", n_episodes)
-    max_frames = _positive_int("max_frames", max_frames)
+    n_episodes = check_int("n_episodes", n_episodes)
+    max_frames = check_int("max_frames", max_frames)
     if fps is not None:
         fps = _check_fps(fps)
     env_kwargs = dict(env_kwargs or {})

@@ -36,8 +36,6 @@ Exit status: 0, 1 when no trial completed, 130 when stopped by Ctrl-C or SIGTERM
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import re
 import sys
 import warnings
@@ -56,10 +54,12 @@ from zoo.config import (
     MERGED_KEYS,
     hyperparams_path,
     load_hyperparams,
+    merge,
     parse_kv,
     split_hyperparams,
     validate_hyperparams,
 )
+from zoo.tables import write_csv
 from zoo.train import (
     ALGO_CLASSES,
     EVAL_SEED_OFFSET,
@@ -68,7 +68,7 @@ from zoo.train import (
     make_action_noise,
     make_parser,
 )
-from zoo.utils import atomic_write_text, kwargs_label, load_yaml, sigterm_as_keyboard_interrupt, to_yaml
+from zoo.utils import atomic_write_text, check_int, kwargs_label, load_yaml, sigterm_as_keyboard_interrupt, to_yaml
 
 OPTUNA_DIR = "optuna"
 """Folder of the studies in ``<log folder>/<algo>/``."""
@@ -119,8 +119,7 @@ def k_choices(n_agents: int | None = None) -> list[int]:
     """The choices of ``k`` for ``n_agents`` agents: :data:`K_CHOICES` below ``n_agents`` (``[0]`` for one agent)."""
     if n_agents is None:
         return list(K_CHOICES)
-    if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
-        raise ValueError(f"n_agents: expected an integer >= 1, got {n_agents!r}")
+    check_int("n_agents", n_agents)
     return [k for k in K_CHOICES if k < n_agents] or [0]
 
 
@@ -160,18 +159,6 @@ class _FirstChoiceTrial:
         return choices[0]
 
 
-def merge_sample(hyperparams: Mapping[str, Any], sample: Mapping[str, Any]) -> dict[str, Any]:
-    """``hyperparams`` with the sampled values in place (``policy_kwargs`` and the other mappings of
-    :data:`zoo.config.MERGED_KEYS` merged key by key, as a hyperparameter file's entries are)."""
-    merged = dict(hyperparams)
-    for key, value in sample.items():
-        if key in MERGED_KEYS and isinstance(merged.get(key), Mapping) and isinstance(value, Mapping):
-            merged[key] = {**merged[key], **value}
-        else:
-            merged[key] = value
-    return merged
-
-
 def trial_hyperparams(
     algo: str, env_id: str, hyperparams: Mapping[str, Any], trial: optuna.Trial, n_agents: int | None = None
 ) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -181,7 +168,7 @@ def trial_hyperparams(
     """
     sample = SAMPLERS[algo](trial, n_agents)
     validate_hyperparams(algo, env_id, sample)
-    return sample, validate_hyperparams(algo, env_id, merge_sample(hyperparams, sample))
+    return sample, validate_hyperparams(algo, env_id, merge(hyperparams, sample))
 
 
 def make_sampler(name: str, n_startup_trials: int = 10, seed: int | None = None) -> optuna.samplers.BaseSampler:
@@ -370,29 +357,28 @@ def _open_storage(url: str) -> optuna.storages.RDBStorage:
         raise ValueError(f"--storage {shown!r}: cannot open the database: {str(error).replace(url, shown)}") from None
 
 
-def trials_csv(study: optuna.Study) -> str:
+def write_trials_csv(path: Path, study: optuna.Study) -> Path:
     """The study's trials as CSV, with the columns of ``Study.trials_dataframe`` (no pandas needed)."""
     trials = study.get_trials(deepcopy=False)
     params = sorted({name for trial in trials for name in trial.params})
     attrs = sorted({name for trial in trials for name in trial.user_attrs})
     columns = ["number", "value", "datetime_start", "datetime_complete", "duration"]
     columns += [f"params_{name}" for name in params] + [f"user_attrs_{name}" for name in attrs] + ["state"]
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
+    rows = []
     for trial in trials:
         start, end = trial.datetime_start, trial.datetime_complete
-        row = [
-            trial.number,
-            "" if trial.value is None else repr(float(trial.value)),
-            start.isoformat() if start else "",
-            end.isoformat() if end else "",
-            f"{(end - start).total_seconds():.3f}" if start and end else "",
-        ]
-        row += [trial.params.get(name, "") for name in params]
-        row += [trial.user_attrs.get(name, "") for name in attrs]
-        writer.writerow([*row, trial.state.name])
-    return buffer.getvalue()
+        row = {
+            "number": trial.number,
+            "value": None if trial.value is None else repr(float(trial.value)),
+            "datetime_start": start.isoformat() if start else None,
+            "datetime_complete": end.isoformat() if end else None,
+            "duration": f"{(end - start).total_seconds():.3f}" if start and end else None,
+            "state": trial.state.name,
+        }
+        row.update({f"params_{name}": value for name, value in trial.params.items()})
+        row.update({f"user_attrs_{name}": value for name, value in trial.user_attrs.items()})
+        rows.append(row)
+    return write_csv(path, rows, columns)
 
 
 def best_entry(
@@ -482,7 +468,7 @@ def optimize(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> int:
         print("Interrupted: the study keeps its finished trials; run the same command to go on", file=sys.stderr)
         status = EXIT_INTERRUPTED
 
-    atomic_write_text(out / TRIALS_NAME, trials_csv(study))
+    write_trials_csv(out / TRIALS_NAME, study)
     if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         print(f"No trial of the study {study.study_name} completed; wrote {out / TRIALS_NAME}", file=sys.stderr)
         return status or 1

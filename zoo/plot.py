@@ -19,7 +19,6 @@ else from a sweep's run name ``<env id>_<label>_s<seed>``.
 from __future__ import annotations
 
 import argparse
-import csv
 import inspect
 import io
 import math
@@ -36,7 +35,8 @@ from scipy import stats
 
 from wrappers.registry import RetiredEnvError, module_style_id
 from zoo.config import zoo_env_id
-from zoo.utils import MONITOR_NAME, atomic_write_bytes, atomic_write_text, kwargs_label, load_monitor, load_run_config
+from zoo.tables import markdown_table, write_csv
+from zoo.utils import MONITOR_NAME, atomic_write_bytes, check_int, kwargs_label, load_monitor, load_run_config
 
 X_AXES = {"steps": "environment steps", "episodes": "episodes", "time": "seconds"}
 """What the x axis may count, with its axis label."""
@@ -237,8 +237,7 @@ def learning_curves(
     :param n_resamples: of the bootstrap
     :param seed: of the bootstrap's generator, so that a plot is reproducible
     """
-    if isinstance(bins, bool) or not isinstance(bins, int) or bins < 1:
-        raise ValueError(f"bins must be an integer >= 1, got {bins!r}")
+    check_int("bins", bins)
     if not 0 < last <= 1:
         raise ValueError(f"last must be a fraction in (0, 1], got {last!r}")
     if not 0 < confidence < 1:
@@ -317,15 +316,15 @@ def final_table(
     return rows
 
 
-def markdown_table(rows: Sequence[Mapping[str, Any]], confidence: float = 0.95, x: str = "steps") -> str:
+def final_markdown(rows: Sequence[Mapping[str, Any]], confidence: float = 0.95, x: str = "steps") -> str:
     """The rows of :func:`final_table` as a Markdown table."""
+    columns = ["env", "group", "algo", "seeds", f"final return ({confidence:.0%} CI)"]
     has_threshold = any("threshold" in row for row in rows)
-    header = ["env", "group", "algo", "seeds", f"final return ({confidence:.0%} CI)"]
     if has_threshold:
-        header.append(f"{x} to {rows[0]['threshold']:g}")
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+        columns.append(f"{x} to {rows[0]['threshold']:g}")
+    cells = []
     for row in rows:
-        cells = [
+        line = [
             row["env"],
             row["group"] or "-",
             row["label"],
@@ -334,9 +333,9 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], confidence: float = 0.95, 
         ]
         if has_threshold:
             reached = row.get("steps_to_threshold")
-            cells.append("not reached" if reached is None else f"{reached:g}")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+            line.append("not reached" if reached is None else f"{reached:g}")
+        cells.append(dict(zip(columns, line)))
+    return markdown_table(cells, columns)
 
 
 CURVE_COLUMNS = ("algo", "label", "env", "group", "step", "mean", "low", "high", "n_seeds")
@@ -359,16 +358,6 @@ def curve_rows(curves: Sequence[Curve]) -> list[dict[str, Any]]:
         for curve in curves
         for step, mean, low, high in zip(curve.steps, curve.mean, curve.low, curve.high)
     ]
-
-
-def write_csv(path: str | Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None) -> Path:
-    """Write rows as CSV atomically (None as an empty cell)."""
-    columns = list(columns or (rows[0].keys() if rows else []))
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=columns, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows({key: "" if row.get(key) is None else row.get(key) for key in columns} for row in rows)
-    return atomic_write_text(path, text.getvalue())
 
 
 def plot_curves(
@@ -411,8 +400,7 @@ def curves_figure(
         panels = [panel for panel in panels if panel in present] + sorted(present - set(panels))
     labels = sorted({curve.label for curve in curves})
     colors = {label: f"C{i % 10}" for i, label in enumerate(labels)}
-    if ncols is not None and (isinstance(ncols, bool) or not isinstance(ncols, int) or ncols < 1):
-        raise ValueError(f"ncols must be an integer >= 1 or None, got {ncols!r}")
+    check_int("ncols", ncols, allow_none=True)
     ncols = min(ncols or 3, len(panels))
     nrows = math.ceil(len(panels) / ncols)
     # A Figure without pyplot draws headless (Agg) and leaves matplotlib's global state alone.
@@ -502,7 +490,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.title,
     )
     rows = final_table(curves, args.threshold, args.confidence, args.n_resamples, args.seed)
-    print(markdown_table(rows, args.confidence, args.x))
+    print(final_markdown(rows, args.confidence, args.x))
     print(f"plot: {args.out}")
     if args.csv:
         write_csv(args.csv, curve_rows(curves), CURVE_COLUMNS)

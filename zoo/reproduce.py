@@ -60,7 +60,8 @@ from typing import Any
 import numpy as np
 
 from zoo import plot, sweep
-from zoo.utils import atomic_write_bytes, atomic_write_text, load_run_config, to_yaml
+from zoo.tables import columns_of, markdown_table, write_csv
+from zoo.utils import atomic_write_bytes, atomic_write_text, check_int, check_ints, load_run_config, to_yaml
 
 MAX_CYCLES = 25
 """Steps of an MPE episode (the paper's, and mpe2's default)."""
@@ -186,29 +187,15 @@ class Plan:
     """Run folder -> ``full`` or ``bounded``."""
 
 
-def _positive_ints(name: str, values: Sequence[int] | None) -> None:
-    if values is None:
-        return
-    if isinstance(values, (str, bytes)) or not values:
-        raise ValueError(f"{name} must be a non-empty list of integers, got {values!r}")
-    for value in values:
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise ValueError(f"{name} must be integers >= 0, got {value!r} in {list(values)}")
-    if len(set(values)) != len(values):
-        raise ValueError(f"{name} repeats a value: {list(values)}")
-
-
 def _check_sizes(sizes: Sequence[int] | None) -> None:
-    _positive_ints("sizes", sizes)
-    if sizes is not None and min(sizes) < 2:
+    if sizes is not None and min(check_ints("sizes", sizes)) < 2:
         raise ValueError(f"sizes must be >= 2 agents, got {list(sizes)}")
 
 
 def _check_runtime(sizes: Sequence[int], episodes: int, repeats: int) -> None:
     _check_sizes(sizes)
-    for name, value in (("episodes", episodes), ("repeats", repeats)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    check_int("episodes", episodes)
+    check_int("repeats", repeats)
 
 
 def plan(
@@ -236,17 +223,16 @@ def plan(
         raise ValueError(f"unknown budget {budget!r}; expected one of {list(BUDGETS)}")
     spec, chosen = FIGURES[figure], BUDGETS[budget]
     _check_sizes(sizes)
-    _positive_ints("seeds", seeds)
+    if seeds is not None:
+        check_ints("seeds", seeds)
     if sizes is not None and not spec.sizes:
         raise ValueError(
             f"the {figure} figure has one size; --sizes applies to {[f for f in FIGURES if FIGURES[f].sizes]}"
         )
-    if sizes is not None and min(sizes) < 2:
-        raise ValueError(f"sizes must be >= 2 agents, got {list(sizes)}")
     if isinstance(observations, str) or not observations or any(kind not in OBSERVATIONS for kind in observations):
         raise ValueError(f"observations must be a non-empty list from {list(OBSERVATIONS)}, got {observations!r}")
-    if episodes is not None and (isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1):
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if episodes is not None:
+        check_int("episodes", episodes)
     if sizes is None and spec.sizes:
         sizes = chosen.sizes or spec.sizes
     n_episodes = episodes or chosen.episodes
@@ -331,18 +317,6 @@ def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
     return rows
 
 
-def _format(value: Any) -> str:
-    if isinstance(value, float):
-        return "nan" if math.isnan(value) else f"{value:.3g}" if abs(value) < 10 else f"{value:.2f}"
-    return str(value)
-
-
-def _markdown(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
-    lines = ["| " + " | ".join(columns) + " |", "|" + "|".join("---" for _ in columns) + "|"]
-    lines += ["| " + " | ".join(_format(row.get(column, "")) for column in columns) + " |" for row in rows]
-    return "\n".join(lines)
-
-
 def critic_size_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """Critic input width per algorithm, N and observation kind (one line each, from the runs' configs)."""
     seen: dict[tuple, dict[str, Any]] = {}
@@ -350,7 +324,7 @@ def critic_size_table(rows: Sequence[Mapping[str, Any]]) -> str:
         if row["critic_input_dims"]:
             key = (row["observations"], row["N"], row["algo"])
             seen.setdefault(key, {k: row[k] for k in ("observations", "N", "algo", "n_agents", "critic_input_dims")})
-    return _markdown(
+    return markdown_table(
         [seen[key] for key in sorted(seen, key=str)], ("observations", "N", "algo", "n_agents", "critic_input_dims")
     )
 
@@ -394,12 +368,12 @@ def write_figure(
     sizes = {curve.group.split(" ")[0] for curve in curves_of}
     panels = [(planned.figure.env_id, group) for group in groups]
     curves = plot.plot_runs(curves_of, files["png"], title=title, panels=panels, ncols=max(2, len(sizes)))
-    plot.write_csv(files["csv"], plot.curve_rows(curves), plot.CURVE_COLUMNS)
+    write_csv(files["csv"], plot.curve_rows(curves), plot.CURVE_COLUMNS)
     table = plot.final_table(curves)
-    plot.write_csv(files["final"], table)
+    write_csv(files["final"], table)
     rows = run_rows(planned)
-    columns = list(dict.fromkeys(key for row in rows for key in row))
-    plot.write_csv(files["runs"], rows, columns)
+    columns = columns_of(rows)
+    write_csv(files["runs"], rows, columns)
 
     budget = planned.budget
     seeds = sorted({run.seed for run in planned.runs})
@@ -416,7 +390,7 @@ def write_figure(
         text.write(f"\n{machine}\n")
     text.write(f"\n![{name}]({files['png'].name})\n\n## Final training return\n\n")
     text.write("Mean over seeds of each seed's mean team return over its last 10% of training episodes.\n\n")
-    text.write(plot.markdown_table(table) + "\n\n## Critic input width\n\n")
+    text.write(plot.final_markdown(table) + "\n\n## Critic input width\n\n")
     text.write(critic_size_table(rows) + "\n\n## Runs\n\n")
     text.write(
         "`train_seconds` is a run's wall time as its monitor recorded it, with other runs sharing the machine: "
@@ -430,7 +404,7 @@ def write_figure(
         if c in columns
     ]
     shown += [c for c in columns if c.startswith("eval_") and c not in shown and c != "eval_steps"]
-    text.write(_markdown(rows, shown) + "\n")
+    text.write(markdown_table(rows, shown) + "\n")
     atomic_write_text(files["md"], text.getvalue())
     return files
 
@@ -516,7 +490,7 @@ def write_runtime(
 
     out = Path(out)
     files = {"png": out / "runtime.png", "csv": out / "runtime.csv", "md": out / "runtime.md"}
-    plot.write_csv(files["csv"], rows)
+    write_csv(files["csv"], rows)
     figure = Figure(figsize=(6, 4.2), layout="constrained")
     ax = figure.subplots()
     labels = {"maddpgk": "MADDPG-K (k=2)", "maddpg": "MADDPG", "iddpg": "DDPG", "mpe2": "mpe2 alone (random actions)"}
@@ -553,7 +527,7 @@ def write_runtime(
         f"![runtime]({files['png'].name})\n\n"
     )
     text.write(
-        _markdown(rows, ("n_agents", "algo", "seconds_per_100_episodes", "min", "max", "critic_input_dims")) + "\n"
+        markdown_table(rows, ("n_agents", "algo", "seconds_per_100_episodes", "min", "max", "critic_input_dims")) + "\n"
     )
     atomic_write_text(files["md"], text.getvalue())
     return files

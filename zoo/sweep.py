@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import csv
-import io
 import itertools
 import os
 import shlex
@@ -33,8 +31,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from zoo import tables
 from zoo.utils import (
-    atomic_write_text,
+    check_int,
+    check_ints,
     check_run_name,
     is_finished,
     kwargs_label,
@@ -172,18 +172,12 @@ def expand(
     :param prefix: the command a run's arguments follow (tests give a stand-in for ``zoo.train``)
     :param train_args: further ``zoo.train`` arguments of every run (see :func:`train_command`)
     """
-    for name, values in (("algos", algos), ("envs", envs), ("seeds", seeds)):
+    for name, values in (("algos", algos), ("envs", envs)):
         if isinstance(values, str) or not values:
             raise ValueError(f"{name} must be a non-empty list, got {values!r}")
-    for seed in seeds:
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise ValueError(f"seeds must be integers >= 0, got {seed!r}")
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise ValueError(f"threads must be an integer >= 1 or None, got {threads!r}")
-    if n_timesteps is not None and (
-        isinstance(n_timesteps, bool) or not isinstance(n_timesteps, int) or n_timesteps < 1
-    ):
-        raise ValueError(f"n_timesteps must be an integer >= 1 or None, got {n_timesteps!r}")
+    check_ints("seeds", seeds)
+    check_int("threads", threads, allow_none=True)
+    check_int("n_timesteps", n_timesteps, allow_none=True)
     from zoo.config import zoo_env_id
 
     envs = [zoo_env_id(env) for env in envs]  # run names use canonical ids, whichever spelling was given
@@ -294,8 +288,7 @@ def run_local(
 
     :param on_result: called with each result as it comes (skipped runs first)
     """
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
-        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
+    check_int("jobs", jobs)
     results, todo = _pending(runs)
     for result in results:
         if result is not None and on_result is not None:
@@ -392,22 +385,13 @@ def result_rows(results: Sequence[RunResult]) -> list[dict[str, Any]]:
 
 def write_csv(path: str | Path, results: Sequence[RunResult]) -> Path:
     """Write the sweep's table atomically."""
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=CSV_COLUMNS, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(result_rows(results))
-    return atomic_write_text(path, text.getvalue())
+    return tables.write_csv(path, result_rows(results), CSV_COLUMNS)
 
 
 def summary_table(results: Sequence[RunResult]) -> str:
     """The results as a Markdown table, with counts and the logs of failed runs below."""
-    columns = ("algo", "env", "env_kwargs", "seed", "status", "seconds", "error")
-    rows = [[str(row[c]) for c in columns] for row in result_rows(results)]
-    widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(columns)]
     lines = [
-        "| " + " | ".join(c.ljust(w) for c, w in zip(columns, widths)) + " |",
-        "|" + "|".join("-" * (w + 2) for w in widths) + "|",
-        *("| " + " | ".join(v.ljust(w) for v, w in zip(row, widths)) + " |" for row in rows),
+        tables.markdown_table(result_rows(results), ("algo", "env", "env_kwargs", "seed", "status", "seconds", "error"))
     ]
     counts = {status: sum(r.status == status for r in results) for status in ("finished", "skipped", "failed")}
     lines.append("")

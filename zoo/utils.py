@@ -20,7 +20,7 @@ import os
 import re
 import signal
 import tempfile
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,39 @@ CONFIG_NAME = "config.yml"
 """The run's algorithm, environment, seed, env_kwargs and merged hyperparameters."""
 
 _RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+=-]*$")
+
+
+def check_int(name: str, value: Any, minimum: int = 1, *, allow_none: bool = False) -> int | None:
+    """``value`` as an ``int`` if it is an integer (not a bool) ``>= minimum`` (or None where allowed).
+
+    The zoo's messages say ``n_episodes must be an integer >= 1, got 0``; the library's
+    (:func:`sb3_maddpgk.common.checks.check_int`) say "a positive integer". Hyperparameter files have
+    their own, ``key: expected ...`` (:mod:`zoo.config`).
+
+    :raises ValueError: naming ``name``, the value and what was expected
+    """
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}{' or None' if allow_none else ''}, got {value!r}")
+    return int(value)
+
+
+def check_ints(name: str, values: Any, minimum: int = 0) -> list[int]:
+    """``values`` as a list if it is a non-empty list of distinct integers ``>= minimum`` (seeds, sizes).
+
+    :raises ValueError: naming ``name``, the offending value and what was expected
+    """
+    if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
+        raise ValueError(f"{name} must be a non-empty list of integers, got {values!r}")
+    for value in values:
+        try:
+            check_int(name, value, minimum)
+        except ValueError:
+            raise ValueError(f"{name} must be integers >= {minimum}, got {value!r} in {list(values)}") from None
+    if len(set(values)) != len(values):
+        raise ValueError(f"{name} repeats a value: {list(values)}")
+    return [int(value) for value in values]
 
 
 def model_name(env_id: str) -> str:

@@ -15,7 +15,8 @@ import time
 
 import numpy as np
 
-from zoo.benchmark.common import interleaved, machine_line, set_single_thread, summary, write_csv
+from zoo.benchmark.common import interleaved, machine_line, set_single_thread, summary
+from zoo.tables import write_csv
 
 GOALS = {3: 1.15, 24: 1.05}
 

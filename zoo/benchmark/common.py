@@ -1,14 +1,12 @@
-"""What every benchmark shares: the machine line, one-thread set-up, interleaved repetitions, CSV output."""
+"""What every benchmark shares: the machine line, one-thread set-up, interleaved repetitions (CSV: zoo.tables)."""
 
 from __future__ import annotations
 
-import csv
 import os
 import platform
 import statistics
 import time
 from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
 
 
 def set_single_thread(threads: int = 1) -> None:
@@ -59,15 +57,3 @@ def interleaved(candidates: Mapping[str, Callable[[], float | None]], repeats: i
 def summary(values: Sequence[float]) -> tuple[float, float, float]:
     """Median, min and max."""
     return statistics.median(values), min(values), max(values)
-
-
-def write_csv(path: str | Path, rows: Sequence[Mapping[str, object]]) -> None:
-    """Write rows (dicts with the same keys) as CSV, creating the folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not rows:
-        return
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
-        writer.writeheader()
-        writer.writerows(rows)

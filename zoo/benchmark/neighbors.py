@@ -17,7 +17,8 @@ import time
 import numpy as np
 from gymnasium import spaces
 
-from zoo.benchmark.common import interleaved, machine_line, set_single_thread, summary, write_csv
+from zoo.benchmark.common import interleaved, machine_line, set_single_thread, summary
+from zoo.tables import write_csv
 
 KS = (2, 8)
 SIZES = [(1, 1000, KS), (64, 200, KS), (1024, 10, KS), (1024, 50, KS), (16, 4096, KS)]

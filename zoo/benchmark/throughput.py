@@ -14,7 +14,8 @@ import statistics
 import time
 
 from zoo.benchmark.adapter import bare_steps_per_second
-from zoo.benchmark.common import interleaved, machine_line, set_single_thread, summary, write_csv
+from zoo.benchmark.common import interleaved, machine_line, set_single_thread, summary
+from zoo.tables import write_csv
 
 GOALS = {3: 0.65, 24: 0.9}
 
@@ -55,8 +56,17 @@ def main(argv: list[str] | None = None) -> None:
             f"{statistics.median(results['learn']):7.0f} steps/s  ratio {ratio:.2f} (min {low:.2f}, max {high:.2f})"
             f"{verdict}"
         )
-        rows.append({"n_agents": n, "k": args.k, "bare_steps_per_s": statistics.median(results["bare"]),
-                     "learn_steps_per_s": statistics.median(results["learn"]), "ratio": ratio, "min": low, "max": high})
+        rows.append(
+            {
+                "n_agents": n,
+                "k": args.k,
+                "bare_steps_per_s": statistics.median(results["bare"]),
+                "learn_steps_per_s": statistics.median(results["learn"]),
+                "ratio": ratio,
+                "min": low,
+                "max": high,
+            }
+        )
     write_csv(args.out, rows)
     print(f"wrote {args.out}")
 
