@@ -5,7 +5,7 @@ import pytest
 
 from sb3_maddpgk import MADDPGK
 from tests.zoo_fast import FAST_HYPERPARAMS
-from zoo import train
+from zoo import algos, train
 from zoo.utils import load_monitor, load_run_config, load_yaml, run_dir
 
 FAST = [*FAST_HYPERPARAMS, "--verbose", "0"]
@@ -200,8 +200,8 @@ def test_sb3_train_freq_forms_run(tmp_path):
 
 
 def test_action_noise_has_the_stacked_action_shape():
-    noise = train.make_action_noise({"type": "normal", "sigma": 0.2}, n_agents=3, action_max=5)
+    noise = algos.make_action_noise({"type": "normal", "sigma": 0.2}, n_agents=3, action_max=5)
     assert noise().shape == (3, 5)
-    noise = train.make_action_noise({"type": "ornstein-uhlenbeck", "sigma": 0.2, "theta": 0.1}, 2, 4)
+    noise = algos.make_action_noise({"type": "ornstein-uhlenbeck", "sigma": 0.2, "theta": 0.1}, 2, 4)
     assert noise().shape == (2, 4)
-    assert train.make_action_noise(None, 3, 5) is None
+    assert algos.make_action_noise(None, 3, 5) is None

@@ -50,6 +50,7 @@ from optuna.trial import TrialState
 
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers.mpe import make_mpe_env
+from zoo.algos import create_model
 from zoo.config import (
     MERGED_KEYS,
     hyperparams_path,
@@ -61,11 +62,9 @@ from zoo.config import (
 )
 from zoo.tables import write_csv
 from zoo.train import (
-    ALGO_CLASSES,
     EVAL_SEED_OFFSET,
     EXIT_INTERRUPTED,
     PeriodicCallback,
-    make_action_noise,
     make_parser,
 )
 from zoo.utils import atomic_write_text, check_int, kwargs_label, load_yaml, sigterm_as_keyboard_interrupt, to_yaml
@@ -259,19 +258,8 @@ class Objective:
     def make_model(self, env, hyperparams: Mapping[str, Any]):
         """The algorithm on ``env`` with checked ``hyperparams`` (seeded with ``seed``)."""
         args = self.args
-        zoo_params, algo_kwargs = split_hyperparams(hyperparams)
-        groups = env.agent_groups
-        algo_kwargs["action_noise"] = make_action_noise(
-            algo_kwargs.get("action_noise"), groups.n_agents, groups.action_max
-        )
-        return ALGO_CLASSES[args.algo](
-            zoo_params.get("policy", "MlpPolicy"),
-            env,
-            verbose=args.verbose if args.verbose >= 2 else 0,
-            seed=args.seed,
-            device=args.device,
-            **algo_kwargs,
-        )
+        verbose = args.verbose if args.verbose >= 2 else 0
+        return create_model(args.algo, env, hyperparams, verbose=verbose, seed=args.seed, device=args.device)
 
     def __call__(self, trial: optuna.Trial) -> float:
         args = self.args

@@ -414,16 +414,14 @@ def write_figure(
 
 def _runtime_model(algo: str, n: int, seed: int = 0, overrides: Mapping[str, Any] | None = None):
     from wrappers.mpe import make_mpe_env
-    from zoo.config import load_hyperparams, split_hyperparams
-    from zoo.train import ALGO_CLASSES
+    from zoo.algos import create_model
+    from zoo.config import load_hyperparams
 
-    zoo_params, algo_kwargs = split_hyperparams(load_hyperparams(algo, "simple_spread_v4", {"N": n}, overrides))
-    env_kwargs = dict(zoo_params.get("env_kwargs") or {})
-    env = make_mpe_env("simple_spread_v4", seed=seed, **env_kwargs)
+    hyperparams = load_hyperparams(algo, "simple_spread_v4", {"N": n}, overrides)
+    env = make_mpe_env("simple_spread_v4", seed=seed, **hyperparams.get("env_kwargs", {}))
     # Warm up past one batch rather than the paper's 25 600 random steps: only the timed part counts.
-    algo_kwargs["learning_starts"] = algo_kwargs["batch_size"]
-    algo_kwargs.pop("action_noise", None)
-    return ALGO_CLASSES[algo]("MlpPolicy", env, seed=seed, **algo_kwargs)
+    hyperparams.update(learning_starts=hyperparams["batch_size"], action_noise=None)
+    return create_model(algo, env, hyperparams, seed=seed)
 
 
 def runtime(

@@ -48,19 +48,19 @@ import shlex
 import sys
 import time
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
-from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
-from sb3_maddpgk import IDDPG, MADDPG, MADDPGK
+from sb3_maddpgk import MADDPGK
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers.benchmark import BenchmarkRecorder, benchmark_metrics, has_benchmark, reported_benchmark
 from wrappers.mpe import VEC_ENV_CLASSES, make_mpe_env
+from zoo.algos import ALGO_CLASSES, create_model
 from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv, split_hyperparams
 from zoo.utils import (
     MONITOR_NAME,
@@ -78,8 +78,6 @@ from zoo.utils import (
     sigterm_as_keyboard_interrupt,
     to_yaml,
 )
-
-ALGO_CLASSES: dict[str, type[MADDPGK]] = {"maddpgk": MADDPGK, "maddpg": MADDPG, "iddpg": IDDPG}
 
 EVALUATIONS_NAME = "evaluations.npz"
 ARGS_NAME = "args.yml"
@@ -248,18 +246,6 @@ def _check_args(args: argparse.Namespace) -> None:
                     f"--study-name {args.study_name!r} names the study's output folder: use letters, digits "
                     "and '_.+=-', starting with a letter or digit"
                 ) from None
-
-
-def make_action_noise(spec: Mapping[str, Any] | None, n_agents: int, action_max: int):
-    """The SB3 noise ``spec`` names (``{type: normal, sigma: 0.1}``), of shape ``(n_agents, action_max)``."""
-    if spec is None:
-        return None
-    shape = (n_agents, action_max)
-    mean, sigma = np.zeros(shape), np.full(shape, spec["sigma"])
-    if spec["type"] == "normal":
-        return NormalActionNoise(mean, sigma)
-    extra = {key: spec[key] for key in ("theta", "dt") if key in spec}
-    return OrnsteinUhlenbeckActionNoise(mean, sigma, **extra)
 
 
 # ------------------------------------------------------------------------------------------------ files
@@ -552,7 +538,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from zoo.optimize import optimize
 
         return optimize(args, hyperparams)
-    zoo_params, algo_kwargs = split_hyperparams(hyperparams)
+    zoo_params, _ = split_hyperparams(hyperparams)
     n_timesteps = zoo_params.get("n_timesteps")
     if n_timesteps is None:
         parser.error(f"no n_timesteps for {args.algo} on {args.env}: pass -n or set it in the hyperparameter file")
@@ -599,26 +585,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         eval_env = make_mpe_env(args.env, n_envs=1, seed=args.seed + EVAL_SEED_OFFSET, **eval_kwargs)
 
     # Model.
-    algo_class = ALGO_CLASSES[args.algo]
     if checkpoint is not None:
-        model = algo_class.load(checkpoint, env=env, device=args.device, tensorboard_log=args.tensorboard_log)
+        model = ALGO_CLASSES[args.algo].load(
+            checkpoint, env=env, device=args.device, tensorboard_log=args.tensorboard_log
+        )
         model.load_replay_buffer(replay_buffer_path(checkpoint))
         if args.verbose >= 1:
             print(f"Resuming from {checkpoint} at {model.num_timesteps} steps")
     else:
-        groups = env.agent_groups
-        algo_kwargs["action_noise"] = make_action_noise(
-            algo_kwargs.get("action_noise"), groups.n_agents, groups.action_max
-        )
         try:
-            model = algo_class(
-                zoo_params.get("policy", "MlpPolicy"),
+            model = create_model(
+                args.algo,
                 env,
+                hyperparams,
                 tensorboard_log=args.tensorboard_log,
                 verbose=args.verbose,
                 seed=args.seed,
                 device=args.device,
-                **algo_kwargs,
             )
         except (ValueError, TypeError) as error:
             # E.g. a k the environment's groups do not have: still before any file is written.
