@@ -22,6 +22,7 @@ from wrappers.benchmark import (
 )
 from wrappers.mpe import make_mpe_env, make_mpe_parallel_env
 from zoo import train
+from zoo.callbacks import EvalCallback
 
 
 def parallel_env(name, **kwargs):
@@ -330,7 +331,7 @@ def test_zoo_train_records_the_metrics_of_each_evaluation(tmp_path, made, capsys
     np.testing.assert_allclose([value for _, value in logged], means, rtol=1e-6)
 
 
-def test_zoo_train_without_metrics_keeps_sb3_arrays(tmp_path, made):
+def test_zoo_train_without_metrics_keeps_sb3_arrays_and_each_groups_returns(tmp_path, made):
     argv = [
         "--algo", "maddpgk", "--env", "simple_push_v3", "--seed", "0", "-f", str(tmp_path), "--run-name", "push",
         "-n", "50", "--eval-freq", "50", "--eval-episodes", "1", "--verbose", "0", *FAST,
@@ -338,7 +339,10 @@ def test_zoo_train_without_metrics_keeps_sb3_arrays(tmp_path, made):
     assert train.main(argv) == 0
     assert ["benchmark_data" in kwargs for kwargs in made] == [False, False]
     with np.load(tmp_path / "maddpgk" / "push" / "evaluations.npz") as evaluations:
-        assert sorted(evaluations.files) == ["ep_lengths", "results", "timesteps"]
+        assert sorted(evaluations.files) == ["ep_lengths", "results", "results_adversary", "results_agent", "timesteps"]
+        np.testing.assert_allclose(
+            evaluations["results_adversary"] + evaluations["results_agent"], evaluations["results"], rtol=1e-5
+        )
 
 
 def test_eval_callback_resume_reloads_metrics_or_fills_nan(tmp_path):
@@ -351,18 +355,27 @@ def test_eval_callback_resume_reloads_metrics_or_fills_nan(tmp_path):
         ep_lengths=np.full((2, 3), 25),
         touches=np.arange(6.0).reshape(2, 3),
     )
-    callback = train.EvalCallback(env, path, 50, 3, resume=True)
+    callback = EvalCallback(env, n_eval_episodes=3, eval_freq=50, log_path=tmp_path, resume=True)
     assert callback.benchmark == "simple_tag_v4" and callback.metric_names == ("touches",)
-    assert callback.metrics["touches"] == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
+    assert callback.evaluations_metrics["touches"] == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
+    assert callback.evaluations_timesteps == [50, 100] and callback.evaluations_length == [[25] * 3] * 2
+    # SB3's best_model logic goes on from the best of the kept evaluations.
+    assert callback.best_mean_reward == 0.0
+    # Each group's returns, which this file lacks, are NaN for the kept evaluations.
+    assert callback.group_names == ("adversary", "agent")
+    assert np.isnan(callback.evaluations_group_results["adversary"]).all()
     # A file of the wrong shape for the metric (or without it) keeps the evaluations, with NaN metrics.
     np.savez(path, timesteps=np.array([50]), results=np.zeros((1, 3)), ep_lengths=np.full((1, 3), 25))
-    callback = train.EvalCallback(env, path, 50, 3, resume=True)
-    assert callback.timesteps == [50] and np.isnan(callback.metrics["touches"]).all()
-    assert np.shape(callback.metrics["touches"]) == (1, 3)
+    callback = EvalCallback(env, n_eval_episodes=3, eval_freq=50, log_path=tmp_path, resume=True)
+    assert callback.evaluations_timesteps == [50] and np.isnan(callback.evaluations_metrics["touches"]).all()
+    assert np.shape(callback.evaluations_metrics["touches"]) == (1, 3)
+    # Evaluations of another number of episodes are not kept; without resume none are.
+    assert EvalCallback(env, n_eval_episodes=2, log_path=tmp_path, resume=True).evaluations_timesteps == []
+    assert EvalCallback(env, n_eval_episodes=3, log_path=tmp_path).evaluations_timesteps == []
     # Metrics named explicitly must exist; None turns them off.
     with pytest.raises(ValueError, match="'simple_push_v3' has no benchmark metrics"):
-        train.EvalCallback(env, path, 50, 3, benchmark="simple_push_v3")
-    assert train.EvalCallback(env, path, 50, 3, benchmark=None).metric_names == ()
+        EvalCallback(env, log_path=tmp_path, benchmark="simple_push_v3")
+    assert EvalCallback(env, log_path=tmp_path, benchmark=None).metric_names == ()
     env.close()
 
 
@@ -381,8 +394,8 @@ def test_eval_callback_after_resume_replaces_the_repeated_evaluation(tmp_path):
     )
     model = RandomModel(4)
     model.num_timesteps, model.logger = 50, Logger(folder=None, output_formats=[])
-    callback = train.EvalCallback(env, path, 50, 3, resume=True)
-    callback.verbose = 0
+    model.get_env = lambda: env
+    callback = EvalCallback(env, n_eval_episodes=3, eval_freq=50, log_path=tmp_path, verbose=0, resume=True)
     callback.init_callback(model)
     callback.on_training_start({}, {})
     # The run goes on from a checkpoint at step 50: the evaluation at 100 is made again and replaces the old one.
@@ -395,4 +408,9 @@ def test_eval_callback_after_resume_replaces_the_repeated_evaluation(tmp_path):
         touches = evaluations["touches"][1]
         assert ((touches >= 0) & (touches == np.round(touches))).all()
         assert (evaluations["ep_lengths"][1] == 5).all()
+        # Each group's returns add up to the team return; the earlier part had none.
+        groups = evaluations["results_adversary"] + evaluations["results_agent"]
+        assert np.isnan(groups[0]).all()
+        np.testing.assert_allclose(groups[1], evaluations["results"][1], rtol=1e-5)
+        assert callback.last_mean_reward == pytest.approx(np.mean(evaluations["results"][1]))
     env.close()

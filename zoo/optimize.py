@@ -43,14 +43,13 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import optuna
 import torch as th
 from optuna.trial import TrialState
 
-from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers.mpe import make_mpe_env
 from zoo.algos import create_model
+from zoo.callbacks import TrialEvalCallback
 from zoo.config import (
     MERGED_KEYS,
     hyperparams_path,
@@ -64,7 +63,6 @@ from zoo.tables import write_csv
 from zoo.train import (
     EVAL_SEED_OFFSET,
     EXIT_INTERRUPTED,
-    PeriodicCallback,
     make_parser,
 )
 from zoo.utils import atomic_write_text, check_int, kwargs_label, load_yaml, sigterm_as_keyboard_interrupt, to_yaml
@@ -196,39 +194,6 @@ def make_pruner(name: str, n_startup_trials: int = 10, n_evaluations: int = 1) -
 # ------------------------------------------------------------------------------------------------ objective
 
 
-class TrialEvalCallback(PeriodicCallback):
-    """Every ``eval_freq`` steps, evaluate, report the mean team return to the trial and stop training
-    when the pruner says so (:attr:`is_pruned`)."""
-
-    def __init__(self, trial: optuna.Trial, eval_env, eval_freq: int, n_eval_episodes: int):
-        super().__init__(eval_freq)
-        self.trial = trial
-        self.eval_env = eval_env
-        self.n_eval_episodes = n_eval_episodes
-        self.n_evaluations = 0
-        self.last_mean_return: float | None = None
-        self.is_pruned = False
-
-    def _on_period(self) -> bool:
-        self.evaluate()
-        if self.trial.should_prune():
-            self.is_pruned = True
-            return False
-        return True
-
-    def evaluate(self) -> float:
-        """Evaluate now and report the mean team return as the trial's next intermediate value."""
-        returns, _ = evaluate_policy(
-            self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, return_episode_rewards=True
-        )
-        self.n_evaluations += 1
-        self.last_mean_return = float(np.mean(returns))
-        self.trial.report(self.last_mean_return, self.n_evaluations)
-        if self.verbose >= 1:
-            print(f"Trial {self.trial.number}: {self.num_timesteps} steps, team return {self.last_mean_return:.2f}")
-        return self.last_mean_return
-
-
 class Objective:
     """Train and evaluate one trial's hyperparameters; the value is the last evaluation's mean team return.
 
@@ -270,10 +235,11 @@ class Objective:
             _, hyperparams = trial_hyperparams(args.algo, args.env, self.hyperparams, trial, self.n_agents)
             eval_env = make_mpe_env(args.env, n_envs=1, seed=args.seed + EVAL_SEED_OFFSET, **self.env_kwargs)
             model = self.make_model(env, hyperparams)
-            callback = TrialEvalCallback(trial, eval_env, self.eval_freq, args.eval_episodes)
-            callback.verbose = 1 if args.verbose >= 2 else 0
+            callback = TrialEvalCallback(
+                eval_env, trial, args.eval_episodes, self.eval_freq, verbose=1 if args.verbose >= 2 else 0
+            )
             model.learn(self.n_timesteps, callback=callback)
-            if not callback.is_pruned and callback.n_evaluations < self.n_evaluations:
+            if not callback.is_pruned and callback.eval_idx < self.n_evaluations:
                 # With several env copies the last step may not cross an evaluation boundary.
                 callback.evaluate()
             trial.set_user_attr("timesteps", int(model.num_timesteps))
@@ -287,8 +253,8 @@ class Objective:
             if eval_env is not None:
                 eval_env.close()
         if callback.is_pruned:
-            raise optuna.TrialPruned(f"pruned at evaluation {callback.n_evaluations} ({model.num_timesteps} steps)")
-        return callback.last_mean_return
+            raise optuna.TrialPruned(f"pruned at evaluation {callback.eval_idx} ({model.num_timesteps} steps)")
+        return callback.last_mean_reward
 
 
 # ------------------------------------------------------------------------------------------------ study

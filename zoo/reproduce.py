@@ -35,7 +35,7 @@ Then, in ``--out`` (default ``<log folder>/figures``):
 - ``<figure>.csv``: the curves' points; ``<figure>_final.csv``: final return per curve (mean of each
   seed's last 10% of episodes);
 - ``<figure>_runs.csv``: one row per run: critic input width, training seconds, final training return, and the last
-  evaluation's return and benchmark metrics (``evaluations.npz``);
+  evaluation's return, each group's and the benchmark metrics (``evaluations.npz``);
 - ``<figure>.md``: the command, the budget, the machine and the tables, ready for ``docs/``.
 
 ``runtime`` writes ``runtime.png``, ``runtime.csv`` and ``runtime.md``: per n and algorithm, the median
@@ -273,7 +273,9 @@ def _evaluation_summary(path: Path) -> dict[str, float]:
         summary = {"eval_steps": int(data["timesteps"][-1]), "eval_return": float(np.mean(data["results"][-1]))}
         for key in data.files:
             if key not in ("timesteps", "results", "ep_lengths") and data[key].ndim == 2 and len(data[key]):
-                summary[f"eval_{key}"] = float(np.nanmean(data[key][-1]))
+                # A group's returns are results_<group>; the other arrays are benchmark metrics.
+                name = f"return_{key[len('results_') :]}" if key.startswith("results_") else key
+                summary[f"eval_{name}"] = float(np.nanmean(data[key][-1]))
     return summary
 
 

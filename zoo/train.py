@@ -24,7 +24,8 @@ A run lives in ``<log folder>/<algo>/<run name>/`` (``<env id>_<n>`` without ``-
   with the MADDPG paper's benchmark metrics (simple_spread_v4, simple_tag_v4, simple_adversary_v3, see
   :mod:`wrappers.benchmark`), also one ``[n_evals, n_eval_episodes]`` array per metric, named after it
   (e.g. ``avg_distance``, ``collisions``, ``occupied_landmarks``), from an evaluation env made with
-  ``benchmark_data=True`` (NaN for evaluations of a resumed run's earlier part that had no such array);
+  ``benchmark_data=True``; with several agent groups, also each group's returns as ``results_<group>`` (an
+  array a resumed run's earlier part lacked is NaN for its evaluations; see :class:`zoo.callbacks.EvalCallback`);
 - ``checkpoints/rl_model_<steps>_steps.zip`` every ``--save-freq`` steps, with
   ``checkpoints/rl_model_replay_buffer_<steps>_steps.pkl`` for the newest only (a buffer is large);
   ``checkpoints/interrupted.zip`` and ``checkpoints/interrupted_replay_buffer.pkl`` when the run is
@@ -42,12 +43,8 @@ continues.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import shlex
 import sys
-import time
-import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -56,17 +53,25 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-from sb3_maddpgk import MADDPGK
-from sb3_maddpgk.common.evaluation import evaluate_policy
-from wrappers.benchmark import BenchmarkRecorder, benchmark_metrics, has_benchmark, reported_benchmark
+from wrappers.benchmark import has_benchmark
 from wrappers.mpe import VEC_ENV_CLASSES, make_mpe_env
 from zoo.algos import ALGO_CLASSES, create_model
+from zoo.callbacks import (
+    CHECKPOINT_DIR,
+    INTERRUPTED,
+    CheckpointCallback,
+    EvalCallback,
+    MonitorCallback,
+    atomic_save_model,
+    checkpoint_steps,
+    newest_checkpoint,
+    replay_buffer_path,
+    save_checkpoint,
+)
 from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv, split_hyperparams
 from zoo.utils import (
     MONITOR_NAME,
-    atomic_save,
     atomic_save_yaml,
-    atomic_write_bytes,
     atomic_write_text,
     check_run_name,
     is_finished,
@@ -79,13 +84,8 @@ from zoo.utils import (
     to_yaml,
 )
 
-EVALUATIONS_NAME = "evaluations.npz"
 ARGS_NAME = "args.yml"
 COMMAND_NAME = "command.txt"
-CHECKPOINT_DIR = "checkpoints"
-INTERRUPTED = "interrupted"
-"""Stem of the checkpoint written when a run is stopped."""
-
 EXIT_INTERRUPTED = 130
 """Exit status of a stopped run (128 + SIGINT, as shells report Ctrl-C)."""
 
@@ -248,258 +248,6 @@ def _check_args(args: argparse.Namespace) -> None:
                 ) from None
 
 
-# ------------------------------------------------------------------------------------------------ files
-
-
-def atomic_save_model(model: MADDPGK, path: Path) -> Path:
-    """Save ``model`` to ``path`` (a ``.zip``) atomically."""
-    # SB3 adds ".zip" to a path without that suffix, so the temporary name keeps it.
-    return atomic_save(path, model.save, ".tmp.zip")
-
-
-def atomic_save_replay_buffer(model: MADDPGK, path: Path) -> Path:
-    """Save the model's replay buffer to ``path`` (a ``.pkl``) atomically."""
-    return atomic_save(path, model.save_replay_buffer, ".tmp.pkl")
-
-
-def save_checkpoint(model: MADDPGK, folder: Path, stem: str) -> Path:
-    """``<stem>.zip`` and its replay buffer; the buffer goes first so that a zip always has its buffer."""
-    folder.mkdir(parents=True, exist_ok=True)
-    atomic_save_replay_buffer(model, replay_buffer_path(folder / f"{stem}.zip"))
-    return atomic_save_model(model, folder / f"{stem}.zip")
-
-
-def replay_buffer_path(checkpoint: Path) -> Path:
-    """``rl_model_<n>_steps.zip`` -> ``rl_model_replay_buffer_<n>_steps.pkl`` (SB3's names);
-    ``interrupted.zip`` -> ``interrupted_replay_buffer.pkl``."""
-    stem = checkpoint.stem
-    if stem.startswith("rl_model_"):
-        return checkpoint.with_name(f"rl_model_replay_buffer_{stem[len('rl_model_') :]}.pkl")
-    return checkpoint.with_name(f"{stem}_replay_buffer.pkl")
-
-
-def checkpoint_steps(path: Path) -> int:
-    """``num_timesteps`` of a saved model, read from the zip's JSON without loading the networks."""
-    with zipfile.ZipFile(path) as archive:
-        return int(json.loads(archive.read("data"))["num_timesteps"])
-
-
-def newest_checkpoint(folder: Path) -> Path | None:
-    """The checkpoint (periodic or interrupted) with the most steps that has its replay buffer."""
-    candidates = [
-        path for path in folder.glob("*.zip") if not path.name.startswith(".") and replay_buffer_path(path).is_file()
-    ]
-    if not candidates:
-        return None
-    return max(candidates, key=lambda path: (checkpoint_steps(path), path.stat().st_mtime_ns))
-
-
-# ------------------------------------------------------------------------------------------------ callbacks
-
-
-class PeriodicCallback(BaseCallback):
-    """Calls :meth:`_on_period` each time the step count crosses a multiple of ``freq`` (``freq <= 0``: never).
-
-    Steps are timesteps of all env copies together, the unit of ``-n``, so the schedule does not
-    change with ``--n-envs``; a resumed run goes on from its checkpoint's count.
-    """
-
-    def __init__(self, freq: int):
-        super().__init__()
-        self.freq = freq
-        self._last = 0
-
-    def _on_training_start(self) -> None:
-        self._last = self.num_timesteps
-
-    def _on_step(self) -> bool:
-        if self.freq <= 0 or self.num_timesteps // self.freq == self._last // self.freq:
-            return True
-        self._last = self.num_timesteps
-        return self._on_period()
-
-    def _on_period(self) -> bool:
-        """The periodic work; False stops training."""
-        raise NotImplementedError
-
-
-class MonitorCallback(BaseCallback):
-    """Append one row per finished episode to ``monitor.csv`` (SB3's monitor format, per-group returns too).
-
-    Rows are appended and flushed rather than the file rewritten: rewriting it every episode would cost
-    time quadratic in the run's length, and readers drop a half-written last line.
-    """
-
-    def __init__(self, path: Path, env_id: str, groups: Sequence[str], resume: bool = False):
-        super().__init__()
-        self.path = path
-        self.groups = list(groups)
-        columns = ["r", "l", "t", *(f"r_{group}" for group in self.groups)]
-        header = None
-        if resume and path.is_file():
-            with open(path) as f:
-                first, names = f.readline(), f.readline().strip()
-            if first.startswith("#") and names == ",".join(columns):
-                header = json.loads(first[1:])
-        if header is None:
-            header = {"t_start": time.time(), "env_id": env_id}
-            atomic_write_text(path, f"#{json.dumps(header)}\n{','.join(columns)}\n")
-        self.t_start = float(header["t_start"])
-        self.file = None
-
-    def _on_training_start(self) -> None:
-        # Open for the whole of training (closed at its end or on a stop), not once per row.
-        self.file = open(self.path, "a", newline="")  # noqa: SIM115
-        # A run killed mid-line leaves a partial row; start on a fresh line so the next row stays whole.
-        if self.file.tell() > 0:
-            with open(self.path, "rb") as f:
-                f.seek(-1, os.SEEK_END)
-                if f.read(1) != b"\n":
-                    self.file.write("\n")
-
-    def _on_step(self) -> bool:
-        for info in self.locals["infos"]:
-            episode = info.get("episode")
-            if episode is None:
-                continue
-            returns = episode.get("group_returns", {})
-            row = [f"{episode['r']:.6g}", str(int(episode["l"])), f"{time.time() - self.t_start:.6f}"]
-            row += [f"{returns.get(group, float('nan')):.6g}" for group in self.groups]
-            self.file.write(",".join(row) + "\n")
-            self.file.flush()
-        return True
-
-    def _on_training_end(self) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self.file is not None:
-            self.file.close()
-            self.file = None
-
-
-class EvalCallback(PeriodicCallback):
-    """Every ``eval_freq`` steps, evaluate on ``eval_env`` and write ``evaluations.npz`` (as SB3's ``EvalCallback``).
-
-    A resumed run keeps its earlier evaluations.
-
-    With benchmark metrics (:mod:`wrappers.benchmark`), each evaluation episode's metrics are stored in
-    ``evaluations.npz`` as ``[n_evals, n_eval_episodes]`` arrays named after the metrics, their means are
-    logged as ``eval/<metric>`` and printed with the evaluation line.
-
-    :param benchmark: ``"auto"``: the metrics of the eval env's environment when it has them and reports
-        benchmark data (an mpe2 env made with ``benchmark_data=True``); None: no metrics; an env id: that
-        environment's metrics (the eval env must report benchmark data)
-    :raises ValueError: if ``benchmark`` names an environment without metrics
-    """
-
-    def __init__(
-        self,
-        eval_env,
-        path: Path,
-        eval_freq: int,
-        n_eval_episodes: int,
-        resume: bool = False,
-        benchmark: str | None = "auto",
-    ):
-        super().__init__(eval_freq)
-        self.eval_env = eval_env
-        self.path = path
-        self.n_eval_episodes = n_eval_episodes
-        self.benchmark = reported_benchmark(eval_env) if benchmark == "auto" else benchmark
-        self.metric_names = benchmark_metrics(self.benchmark) if self.benchmark is not None else ()
-        self.timesteps: list[int] = []
-        self.results: list[list[float]] = []
-        self.ep_lengths: list[list[int]] = []
-        self.metrics: dict[str, list[list[float]]] = {name: [] for name in self.metric_names}
-        if resume and path.is_file():
-            with np.load(path) as data:
-                if data["results"].ndim == 2 and data["results"].shape[1] == n_eval_episodes:
-                    self.timesteps = data["timesteps"].tolist()
-                    self.results = data["results"].tolist()
-                    self.ep_lengths = data["ep_lengths"].tolist()
-                    shape = (len(self.timesteps), n_eval_episodes)
-                    for name in self.metric_names:
-                        # An earlier part without this metric's array keeps NaN for its evaluations.
-                        saved = data[name] if name in data.files else None
-                        kept = saved if saved is not None and saved.shape == shape else np.full(shape, np.nan)
-                        self.metrics[name] = kept.astype(np.float64).tolist()
-
-    def _on_period(self) -> bool:
-        # Drop evaluations a resumed run made again after its checkpoint.
-        while self.timesteps and self.timesteps[-1] >= self.num_timesteps:
-            self.timesteps.pop(), self.results.pop(), self.ep_lengths.pop()
-            for values in self.metrics.values():
-                values.pop()
-        recorder = BenchmarkRecorder(self.benchmark) if self.benchmark is not None else None
-        returns, lengths = evaluate_policy(
-            self.model,
-            self.eval_env,
-            n_eval_episodes=self.n_eval_episodes,
-            return_episode_rewards=True,
-            callback=recorder,
-        )
-        self.timesteps.append(self.num_timesteps)
-        self.results.append(returns)
-        self.ep_lengths.append(lengths)
-        means: dict[str, float] = {}
-        if recorder is not None:
-            for name, values in recorder.arrays().items():
-                self.metrics[name].append(values.tolist())
-                means[name] = float(np.mean(values))
-        buffer = _npz_bytes(
-            timesteps=np.asarray(self.timesteps, dtype=np.int64),
-            results=np.asarray(self.results, dtype=np.float64),
-            ep_lengths=np.asarray(self.ep_lengths, dtype=np.int64),
-            **{name: np.asarray(values, dtype=np.float64) for name, values in self.metrics.items()},
-        )
-        atomic_write_bytes(self.path, buffer)
-        self.logger.record("eval/mean_reward", float(np.mean(returns)))
-        self.logger.record("eval/std_reward", float(np.std(returns)))
-        self.logger.record("eval/mean_ep_length", float(np.mean(lengths)))
-        for name, mean in means.items():
-            self.logger.record(f"eval/{name}", mean)
-        if self.verbose >= 1:
-            metrics = "".join(f", {name} {mean:.3f}" for name, mean in means.items())
-            print(
-                f"Eval num_timesteps={self.num_timesteps}, team return {np.mean(returns):.2f} +/- {np.std(returns):.2f}"
-                f"{metrics}"
-            )
-        self.logger.dump(self.num_timesteps)
-        return True
-
-
-def _npz_bytes(**arrays: np.ndarray) -> bytes:
-    import io
-
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    return buffer.getvalue()
-
-
-class CheckpointCallback(PeriodicCallback):
-    """Every ``save_freq`` steps, save ``rl_model_<steps>_steps.zip`` and its replay buffer atomically.
-
-    SB3's ``CheckpointCallback`` writes in place, so a run killed while saving could leave a
-    truncated zip that ``--resume`` would then pick.
-    """
-
-    def __init__(self, folder: Path, save_freq: int):
-        super().__init__(save_freq)
-        self.folder = folder
-
-    def _on_period(self) -> bool:
-        path = save_checkpoint(self.model, self.folder, f"rl_model_{self.num_timesteps}_steps")
-        # A buffer is as large as buffer_size allows; only the newest is needed to resume.
-        keep = replay_buffer_path(path)
-        for old in self.folder.glob("rl_model_replay_buffer_*_steps.pkl"):
-            if old != keep:
-                old.unlink(missing_ok=True)
-        if self.verbose >= 1:
-            print(f"Saving model checkpoint to {path}")
-        return True
-
-
 # ------------------------------------------------------------------------------------------------ main
 
 
@@ -637,12 +385,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"Run folder: {path}")
 
     monitor = MonitorCallback(path / MONITOR_NAME, args.env, env.agent_groups.names, resume=checkpoint is not None)
-    callbacks: list[BaseCallback] = [monitor, CheckpointCallback(checkpoint_dir, args.save_freq)]
+    callbacks: list[BaseCallback] = [monitor]
+    if args.save_freq > 0:
+        callbacks.append(CheckpointCallback(args.save_freq, checkpoint_dir, verbose=args.verbose))
     if eval_env is not None:
         evaluations = EvalCallback(
-            eval_env, path / EVALUATIONS_NAME, args.eval_freq, args.eval_episodes, resume=checkpoint is not None
+            eval_env,
+            n_eval_episodes=args.eval_episodes,
+            eval_freq=args.eval_freq,
+            log_path=path,
+            verbose=args.verbose,
+            resume=checkpoint is not None,
         )
-        evaluations.verbose = args.verbose
         callbacks.append(evaluations)
 
     # Learn; a stop saves a checkpoint that --resume continues from.
@@ -659,7 +413,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 )
     except KeyboardInterrupt:
         monitor.close()
-        saved = save_checkpoint(model, checkpoint_dir, INTERRUPTED)
+        saved = save_checkpoint(model, checkpoint_dir / f"{INTERRUPTED}.zip")
         print(f"Interrupted at {model.num_timesteps} steps; saved {saved}; continue with --resume", file=sys.stderr)
         env.close()
         if eval_env is not None:
