@@ -21,7 +21,7 @@ from wrappers.benchmark import (
     reported_benchmark,
 )
 from wrappers.mpe import make_mpe_env, make_mpe_parallel_env
-from zoo import train
+from zoo import experiment, train
 from zoo.callbacks import EvalCallback
 
 
@@ -284,7 +284,7 @@ def made(monkeypatch):
         calls.append(kwargs)
         return make_mpe_env(name, **kwargs)
 
-    monkeypatch.setattr(train, "make_mpe_env", recording_make_mpe_env)
+    monkeypatch.setattr(experiment, "make_mpe_env", recording_make_mpe_env)
     return calls
 
 

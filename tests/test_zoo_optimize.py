@@ -4,7 +4,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from zoo import optimize, train
+from zoo import callbacks, optimize, train
 from zoo.config import ALGOS, check_hyperparams_file, load_hyperparams, read_hyperparams_file, validate_hyperparams
 from zoo.utils import load_yaml
 
@@ -226,14 +226,14 @@ def test_study_without_a_completed_trial_exits_1(tmp_path, monkeypatch, capsys):
 
 
 def test_interrupted_study_keeps_its_trials_and_writes_its_outputs(tmp_path, monkeypatch, capsys):
-    evaluate = optimize.TrialEvalCallback.evaluate
+    evaluate = callbacks.TrialEvalCallback.evaluate
 
     def stop_in_second_trial(self):
         if self.trial.number == 1:
             raise KeyboardInterrupt
         return evaluate(self)
 
-    monkeypatch.setattr(optimize.TrialEvalCallback, "evaluate", stop_in_second_trial)
+    monkeypatch.setattr(callbacks.TrialEvalCallback, "evaluate", stop_in_second_trial)
     assert train.main(argv(tmp_path, "--n-trials", "3")) == train.EXIT_INTERRUPTED
     assert "Interrupted" in capsys.readouterr().err
     study = load_study(tmp_path)

@@ -5,7 +5,7 @@ import pytest
 
 from sb3_maddpgk import MADDPGK
 from tests.zoo_fast import FAST_HYPERPARAMS
-from zoo import algos, train
+from zoo import algos, callbacks, train
 from zoo.utils import load_monitor, load_run_config, load_yaml, run_dir
 
 FAST = [*FAST_HYPERPARAMS, "--verbose", "0"]
@@ -61,7 +61,7 @@ def test_smoke_run_writes_the_whole_layout(tmp_path):
 
 
 def test_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch):
-    on_step = train.MonitorCallback._on_step
+    on_step = callbacks.MonitorCallback._on_step
 
     def stop_at_100(self):
         # A Ctrl-C at a known step, so the checkpoint's step count is exact.
@@ -69,15 +69,15 @@ def test_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return on_step(self)
 
-    monkeypatch.setattr(train.MonitorCallback, "_on_step", stop_at_100)
+    monkeypatch.setattr(callbacks.MonitorCallback, "_on_step", stop_at_100)
     assert train.main(argv(tmp_path)) == train.EXIT_INTERRUPTED
     path = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "spread_s0")
     assert not (path / "simple_spread_v4.zip").exists()
     assert (path / "checkpoints" / "interrupted_replay_buffer.pkl").is_file()
-    assert train.checkpoint_steps(path / "checkpoints" / "interrupted.zip") == 100
+    assert callbacks.checkpoint_steps(path / "checkpoints" / "interrupted.zip") == 100
     assert len(load_monitor(path / "monitor.csv")["r"]) == 3  # episodes ending at 25, 50, 75
 
-    monkeypatch.setattr(train.MonitorCallback, "_on_step", on_step)
+    monkeypatch.setattr(callbacks.MonitorCallback, "_on_step", on_step)
     assert train.main(argv(tmp_path, "--resume")) == 0
     model = MADDPGK.load(path / "simple_spread_v4.zip")
     assert model.num_timesteps == 200
@@ -98,14 +98,14 @@ def test_resume_keeps_the_replay_buffer(tmp_path, monkeypatch):
         sizes.append((self.num_timesteps, self.replay_buffer.size()))
         return learn(self, *args, **kwargs)
 
-    on_step = train.MonitorCallback._on_step
+    on_step = callbacks.MonitorCallback._on_step
     monkeypatch.setattr(
-        train.MonitorCallback,
+        callbacks.MonitorCallback,
         "_on_step",
         lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.num_timesteps >= 50 else on_step(self),
     )
     assert train.main(argv(tmp_path, n=100)) == train.EXIT_INTERRUPTED
-    monkeypatch.setattr(train.MonitorCallback, "_on_step", on_step)
+    monkeypatch.setattr(callbacks.MonitorCallback, "_on_step", on_step)
     monkeypatch.setattr(MADDPGK, "learn", record_buffer)
     assert train.main(argv(tmp_path, "--resume", n=100)) == 0
     # The interrupted step had been counted but not stored, so the buffer holds one transition less.
@@ -120,9 +120,9 @@ def test_resume_without_checkpoint_fails_before_training(tmp_path, capsys):
 
 
 def test_resume_refuses_other_hyperparameters(tmp_path, monkeypatch, capsys):
-    on_step = train.MonitorCallback._on_step
+    on_step = callbacks.MonitorCallback._on_step
     monkeypatch.setattr(
-        train.MonitorCallback,
+        callbacks.MonitorCallback,
         "_on_step",
         lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.num_timesteps >= 50 else on_step(self),
     )

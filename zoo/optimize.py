@@ -8,7 +8,7 @@
 Each trial takes the run's hyperparameters (``zoo/hyperparams/<algo>.yml`` with ``--env-kwargs``,
 ``--hyperparams``, ``-n`` and ``--n-envs``, see :mod:`zoo.config`), replaces the keys a sampler draws
 (:data:`SAMPLERS`; ``--hyperparams`` may not set these), trains ``n_timesteps`` steps and evaluates
-``--n-evaluations`` times, evenly spaced, on a separate env seeded with ``seed + EVAL_SEED_OFFSET``
+``--n-evaluations`` times, evenly spaced, on a separate env seeded with ``seed + zoo.experiment.EVAL_SEED_OFFSET``
 (``--eval-episodes`` episodes each). The mean team return of each evaluation is reported to the pruner,
 which may stop the trial there; a trial's value is the mean team return of its last evaluation and the
 study maximises it. Every trial uses ``--seed``, so trials differ by their hyperparameters only. A trial
@@ -40,11 +40,11 @@ import re
 import sys
 import warnings
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import optuna
-import torch as th
 from optuna.trial import TrialState
 
 from wrappers.mpe import make_mpe_env
@@ -59,13 +59,17 @@ from zoo.config import (
     split_hyperparams,
     validate_hyperparams,
 )
+from zoo.experiment import make_eval_env, n_timesteps_of
 from zoo.tables import write_csv
-from zoo.train import (
-    EVAL_SEED_OFFSET,
+from zoo.utils import (
     EXIT_INTERRUPTED,
-    make_parser,
+    atomic_write_text,
+    check_int,
+    kwargs_label,
+    load_yaml,
+    sigterm_as_keyboard_interrupt,
+    to_yaml,
 )
-from zoo.utils import atomic_write_text, check_int, kwargs_label, load_yaml, sigterm_as_keyboard_interrupt, to_yaml
 
 OPTUNA_DIR = "optuna"
 """Folder of the studies in ``<log folder>/<algo>/``."""
@@ -233,7 +237,7 @@ class Objective:
             env = self.make_env()
             self.n_agents = env.agent_groups.n_agents
             _, hyperparams = trial_hyperparams(args.algo, args.env, self.hyperparams, trial, self.n_agents)
-            eval_env = make_mpe_env(args.env, n_envs=1, seed=args.seed + EVAL_SEED_OFFSET, **self.env_kwargs)
+            eval_env = make_eval_env(args.env, args.seed, self.env_kwargs, benchmark=False)
             model = self.make_model(env, hyperparams)
             callback = TrialEvalCallback(
                 eval_env, trial, args.eval_episodes, self.eval_freq, verbose=1 if args.verbose >= 2 else 0
@@ -380,23 +384,25 @@ def _tuned_conflicts(algo: str, overrides: Mapping[str, Any]) -> list[str]:
     return conflicts
 
 
-def optimize(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> int:
+@dataclass
+class StudySetup:
+    """A study ready to run: the study, the objective of its trials, its storage and the trials to run now."""
+
+    study: optuna.Study
+    objective: Objective
+    storage_url: str
+    n_trials: int
+
+
+def run_study(args: argparse.Namespace, setup: StudySetup) -> int:
     """Run the study of ``--optimize`` (see the module's doc) and write ``trials.csv`` and ``best.yml``.
 
-    Everything is checked before the study starts; a bad value exits with status 2 and a message naming it.
-
     :param args: the arguments of :func:`zoo.train.prepare`, with ``--optimize``
-    :param hyperparams: the run's checked hyperparameters
-    :return: 0, 1 when no trial completed, :data:`zoo.train.EXIT_INTERRUPTED` when stopped
+    :param setup: what :func:`prepare_study` checked and opened
+    :return: 0, 1 when no trial completed, :data:`zoo.utils.EXIT_INTERRUPTED` when stopped
     """
-    parser = make_parser()
-    optuna.logging.set_verbosity(optuna.logging.INFO if args.verbose >= 1 else optuna.logging.WARNING)
-    try:
-        setup = _prepare_study(args, hyperparams)
-    except (ValueError, TypeError) as error:
-        parser.error(str(error))
-    study, objective, storage_url, n_trials = setup
-    storage = shown_url(storage_url)
+    study, objective, n_trials = setup.study, setup.objective, setup.n_trials
+    storage = shown_url(setup.storage_url)
     out = optuna_dir(args) / study.study_name
     if args.verbose >= 1:
         done = len(study.get_trials(deepcopy=False, states=COUNTED_STATES))
@@ -436,14 +442,16 @@ def optimize(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> int:
     return status
 
 
-def _prepare_study(
-    args: argparse.Namespace, hyperparams: Mapping[str, Any]
-) -> tuple[optuna.Study, Objective, str, int]:
-    """Check everything, then open (or create) the study: ``(study, objective, storage URL, trials to run)``."""
+def prepare_study(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> StudySetup:
+    """Check everything a study of ``--optimize`` needs, then open (or create) it, running no trial.
+
+    :param args: the arguments of :func:`zoo.train.prepare`, with ``--optimize``
+    :param hyperparams: the run's checked hyperparameters, which each trial's sample updates
+    :raises ValueError: a bad value, named in the message (``zoo.train`` exits with status 2)
+    """
+    optuna.logging.set_verbosity(optuna.logging.INFO if args.verbose >= 1 else optuna.logging.WARNING)
     zoo_params, _ = split_hyperparams(hyperparams)
-    n_timesteps = zoo_params.get("n_timesteps")
-    if n_timesteps is None:
-        raise ValueError(f"no n_timesteps for {args.algo} on {args.env}: pass -n or set it in the hyperparameter file")
+    n_timesteps = n_timesteps_of(args.algo, args.env, zoo_params)
     n_envs = zoo_params.get("n_envs", 1)
     n_evaluations = args.n_evaluations
     if n_evaluations is None:
@@ -461,7 +469,6 @@ def _prepare_study(
         )
     storage_url = args.storage if args.storage is not None else default_storage(args)
     study_name = args.study_name if args.study_name is not None else default_study_name(args)
-    th.set_num_threads(args.threads)
 
     # One env and model with the first choice of every sampled value: errors that would fail every trial
     # (an environment that rejects its arguments, a per-group setting naming no group) come out here.
@@ -514,4 +521,4 @@ def _prepare_study(
     if args.max_total_trials is not None:
         done = len(study.get_trials(deepcopy=False, states=COUNTED_STATES))
         n_trials = max(0, min(n_trials, args.max_total_trials - done))
-    return study, objective, storage_url, n_trials
+    return StudySetup(study, objective, storage_url, n_trials)

@@ -51,47 +51,11 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-from wrappers.benchmark import has_benchmark
-from wrappers.mpe import VEC_ENV_CLASSES, make_mpe_env
-from zoo.algos import ALGO_CLASSES, create_model
-from zoo.callbacks import (
-    CHECKPOINT_DIR,
-    INTERRUPTED,
-    CheckpointCallback,
-    EvalCallback,
-    MonitorCallback,
-    atomic_save_model,
-    checkpoint_steps,
-    newest_checkpoint,
-    replay_buffer_path,
-    save_checkpoint,
-)
-from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv, split_hyperparams
-from zoo.utils import (
-    MONITOR_NAME,
-    atomic_save_yaml,
-    atomic_write_text,
-    check_run_name,
-    is_finished,
-    load_run_config,
-    load_yaml,
-    model_name,
-    run_dir,
-    save_run_config,
-    sigterm_as_keyboard_interrupt,
-    to_yaml,
-)
-
-ARGS_NAME = "args.yml"
-COMMAND_NAME = "command.txt"
-EXIT_INTERRUPTED = 130
-"""Exit status of a stopped run (128 + SIGINT, as shells report Ctrl-C)."""
-
-EVAL_SEED_OFFSET = 10_000
-"""The evaluation env is seeded with ``seed + EVAL_SEED_OFFSET`` so it never replays a training episode."""
-
+from wrappers.mpe import VEC_ENV_CLASSES
+from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv
+from zoo.experiment import ExperimentManager
+from zoo.utils import EXIT_INTERRUPTED, check_run_name
 
 # ------------------------------------------------------------------------------------------------ arguments
 
@@ -275,160 +239,33 @@ def prepare(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, Any]]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Train one run; return 0 when finished, :data:`EXIT_INTERRUPTED` when stopped (a checkpoint is saved)."""
+    """Train one run, or tune with ``--optimize``; return 0 when finished, :data:`EXIT_INTERRUPTED` when stopped
+    (a run saves a checkpoint that ``--resume`` continues from)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = make_parser()
     try:
         args, hyperparams = prepare(argv)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
-    if args.optimize:
-        from zoo.optimize import optimize
-
-        return optimize(args, hyperparams)
-    zoo_params, _ = split_hyperparams(hyperparams)
-    n_timesteps = zoo_params.get("n_timesteps")
-    if n_timesteps is None:
-        parser.error(f"no n_timesteps for {args.algo} on {args.env}: pass -n or set it in the hyperparameter file")
-    n_envs = zoo_params.get("n_envs", 1)
-    env_kwargs = zoo_params.get("env_kwargs") or {}
     th.set_num_threads(args.threads)
+    if args.optimize:
+        # Optuna is imported only to tune.
+        from zoo import optimize
 
-    # The run's folder, and on --resume the checkpoint to go on from, before any env or file is made.
-    path = run_dir(args.log_folder, args.algo, args.env, args.run_name)
-    checkpoint_dir = path / CHECKPOINT_DIR
-    checkpoint = None
-    if args.run_name is not None and is_finished(path, args.env):
-        parser.error(f"the run {path} is finished ({model_name(args.env)} exists): pick another --run-name")
-    if args.resume:
-        config = load_run_config(path)
-        if config and (config.get("algo"), config.get("env")) != (args.algo, args.env):
-            parser.error(
-                f"--resume: {path} holds a run of {config.get('algo')} on {config.get('env')}, "
-                f"not {args.algo} on {args.env}"
-            )
-        checkpoint = newest_checkpoint(checkpoint_dir) if checkpoint_dir.is_dir() else None
-        if checkpoint is None:
-            parser.error(f"--resume: no checkpoint with its replay buffer in {checkpoint_dir}")
-        if config.get("seed") is not None:
-            args.seed = int(config["seed"])
-        # The checkpoint holds the hyperparameters it was trained with; others on the command line would
-        # be recorded in config.yml without taking effect. Only the step budget may change.
-        asked = load_yaml(to_yaml({k: v for k, v in hyperparams.items() if k != "n_timesteps"}))
-        saved = {k: v for k, v in (config.get("hyperparams") or {}).items() if k != "n_timesteps"}
-        changed = sorted(key for key in {*asked, *saved} if asked.get(key) != saved.get(key))
-        if config and changed:
-            parser.error(f"--resume: the hyperparameters {changed} differ from those of the run in {path}")
-    start_steps = checkpoint_steps(checkpoint) if checkpoint is not None else 0
+        try:
+            study = optimize.prepare_study(args, hyperparams)
+        except (ValueError, TypeError) as error:
+            parser.error(str(error))
+        return optimize.run_study(args, study)
 
-    # Environments. A resumed run's env gets a fresh seed so it does not replay the first episodes.
+    experiment = ExperimentManager(args, hyperparams, shlex.join([sys.executable, "-m", "zoo.train", *argv]))
     try:
-        env = make_mpe_env(args.env, n_envs=n_envs, vec=args.vec, seed=args.seed + start_steps, **env_kwargs)
+        model = experiment.setup_experiment()
     except (ValueError, TypeError) as error:
         parser.error(str(error))
-    eval_env = None
-    if args.eval_freq > 0:
-        # Benchmark data only for evaluation: the training env is left as configured.
-        eval_kwargs = {**env_kwargs, "benchmark_data": True} if has_benchmark(args.env) else env_kwargs
-        eval_env = make_mpe_env(args.env, n_envs=1, seed=args.seed + EVAL_SEED_OFFSET, **eval_kwargs)
-
-    # Model.
-    if checkpoint is not None:
-        model = ALGO_CLASSES[args.algo].load(
-            checkpoint, env=env, device=args.device, tensorboard_log=args.tensorboard_log
-        )
-        model.load_replay_buffer(replay_buffer_path(checkpoint))
-        if args.verbose >= 1:
-            print(f"Resuming from {checkpoint} at {model.num_timesteps} steps")
-    else:
-        try:
-            model = create_model(
-                args.algo,
-                env,
-                hyperparams,
-                tensorboard_log=args.tensorboard_log,
-                verbose=args.verbose,
-                seed=args.seed,
-                device=args.device,
-            )
-        except (ValueError, TypeError) as error:
-            # E.g. a k the environment's groups do not have: still before any file is written.
-            env.close()
-            parser.error(f"{args.algo} on {args.env}: {error}")
-        if checkpoint_dir.is_dir():
-            # Checkpoints of an earlier attempt at this run would be taken for this one's by --resume.
-            for stale in [*checkpoint_dir.glob("*.zip"), *checkpoint_dir.glob("*.pkl")]:
-                stale.unlink()
-
-    # Files describing the run, then the callbacks that write during training.
-    # Without --run-name the id is claimed only now, so a run that failed its checks takes none.
-    path = run_dir(args.log_folder, args.algo, args.env, args.run_name, create=True)
-    checkpoint_dir = path / CHECKPOINT_DIR
-    save_run_config(
-        path,
-        args.algo,
-        args.env,
-        args.seed,
-        args.env_kwargs_parsed,
-        hyperparams,
-        critic_input_dims=dict(model.policy.critic_input_dims),
-        n_agents=env.agent_groups.n_agents,
-    )
-    recorded = {key: value for key, value in vars(args).items() if key != "env_kwargs_parsed"}
-    atomic_save_yaml(path / ARGS_NAME, recorded)
-    command = shlex.join([sys.executable, "-m", "zoo.train", *argv]) + "\n"
-    if checkpoint is not None and (path / COMMAND_NAME).is_file():
-        # A resumed run keeps the command lines of its earlier parts, one a line.
-        command = (path / COMMAND_NAME).read_text() + command
-    atomic_write_text(path / COMMAND_NAME, command)
-    if args.verbose >= 1:
-        print(f"Run folder: {path}")
-
-    monitor = MonitorCallback(path / MONITOR_NAME, args.env, env.agent_groups.names, resume=checkpoint is not None)
-    callbacks: list[BaseCallback] = [monitor]
-    if args.save_freq > 0:
-        callbacks.append(CheckpointCallback(args.save_freq, checkpoint_dir, verbose=args.verbose))
-    if eval_env is not None:
-        evaluations = EvalCallback(
-            eval_env,
-            n_eval_episodes=args.eval_episodes,
-            eval_freq=args.eval_freq,
-            log_path=path,
-            verbose=args.verbose,
-            resume=checkpoint is not None,
-        )
-        callbacks.append(evaluations)
-
-    # Learn; a stop saves a checkpoint that --resume continues from.
-    remaining = n_timesteps - model.num_timesteps
-    try:
-        with sigterm_as_keyboard_interrupt():
-            if remaining > 0:
-                model.learn(
-                    remaining,
-                    callback=CallbackList(callbacks),
-                    reset_num_timesteps=checkpoint is None,
-                    tb_log_name=path.name,
-                    progress_bar=args.progress,
-                )
-    except KeyboardInterrupt:
-        monitor.close()
-        saved = save_checkpoint(model, checkpoint_dir / f"{INTERRUPTED}.zip")
-        print(f"Interrupted at {model.num_timesteps} steps; saved {saved}; continue with --resume", file=sys.stderr)
-        env.close()
-        if eval_env is not None:
-            eval_env.close()
+    if not experiment.learn(model):
         return EXIT_INTERRUPTED
-    finally:
-        monitor.close()
-
-    env.close()
-    if eval_env is not None:
-        eval_env.close()
-    # The model last: its existence marks the run as finished.
-    atomic_save_model(model, path / model_name(args.env))
-    if args.verbose >= 1:
-        print(f"Saved {path / model_name(args.env)} after {model.num_timesteps} steps")
+    experiment.save_trained_model(model)
     return 0
 
 

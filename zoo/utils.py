@@ -32,6 +32,9 @@ MONITOR_NAME = "monitor.csv"
 CONFIG_NAME = "config.yml"
 """The run's algorithm, environment, seed, env_kwargs and merged hyperparameters."""
 
+EXIT_INTERRUPTED = 130
+"""Exit status of a run or a study stopped by Ctrl-C or SIGTERM (128 + SIGINT, as shells report Ctrl-C)."""
+
 _RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+=-]*$")
 
 

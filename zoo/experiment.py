@@ -1,0 +1,283 @@
+"""What a zoo run is: its envs and model, the files that describe it, its callbacks, resuming and stopping.
+
+As rl-baselines3-zoo's ``ExperimentManager``, which ``python -m zoo.train`` drives (the layout of a run's
+folder is described there)::
+
+    experiment = ExperimentManager(args, hyperparams, command)
+    model = experiment.setup_experiment()      # checks, envs, model (or the newest checkpoint), run files, callbacks
+    if experiment.learn(model):                # False: stopped by Ctrl-C or SIGTERM, a checkpoint saved
+        experiment.save_trained_model(model)   # last: a run is finished exactly when its model exists
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+from sb3_maddpgk import MADDPGK
+from wrappers.benchmark import has_benchmark
+from wrappers.mpe import make_mpe_env
+from zoo.algos import ALGO_CLASSES, create_model
+from zoo.callbacks import (
+    CHECKPOINT_DIR,
+    INTERRUPTED,
+    CheckpointCallback,
+    EvalCallback,
+    MonitorCallback,
+    atomic_save_model,
+    checkpoint_steps,
+    newest_checkpoint,
+    replay_buffer_path,
+    save_checkpoint,
+)
+from zoo.config import split_hyperparams
+from zoo.utils import (
+    MONITOR_NAME,
+    atomic_save_yaml,
+    atomic_write_text,
+    is_finished,
+    load_run_config,
+    load_yaml,
+    model_name,
+    run_dir,
+    save_run_config,
+    sigterm_as_keyboard_interrupt,
+    to_yaml,
+)
+
+ARGS_NAME = "args.yml"
+COMMAND_NAME = "command.txt"
+
+EVAL_SEED_OFFSET = 10_000
+"""The evaluation env is seeded with ``seed + EVAL_SEED_OFFSET`` so it never replays a training episode."""
+
+
+def n_timesteps_of(algo: str, env_id: str, hyperparams: Mapping[str, Any]) -> int:
+    """The ``n_timesteps`` of checked hyperparameters.
+
+    :raises ValueError: if neither ``-n`` nor the hyperparameter file gives one
+    """
+    n_timesteps = hyperparams.get("n_timesteps")
+    if n_timesteps is None:
+        raise ValueError(f"no n_timesteps for {algo} on {env_id}: pass -n or set it in the hyperparameter file")
+    return int(n_timesteps)
+
+
+def make_eval_env(env_id: str, seed: int, env_kwargs: Mapping[str, Any], benchmark: bool = True):
+    """The evaluation env: one copy, seeded with ``seed + EVAL_SEED_OFFSET``.
+
+    :param benchmark: made with mpe2's ``benchmark_data=True`` where the environment has the MADDPG paper's
+        benchmark metrics (:mod:`wrappers.benchmark`); only the evaluation env is, the training env is left as
+        configured
+    """
+    kwargs = {**env_kwargs, "benchmark_data": True} if benchmark and has_benchmark(env_id) else dict(env_kwargs)
+    return make_mpe_env(env_id, n_envs=1, seed=seed + EVAL_SEED_OFFSET, **kwargs)
+
+
+class ExperimentManager:
+    """One training run of ``python -m zoo.train``.
+
+    :param args: the arguments of :func:`zoo.train.prepare` (``algo``, ``env``, ``seed``, ``log_folder``,
+        ``run_name``, ``resume``, ``vec``, ``device``, ``tensorboard_log``, ``eval_freq``, ``eval_episodes``,
+        ``save_freq``, ``progress``, ``verbose``, ...), all recorded in ``args.yml``; on ``--resume`` the seed
+        becomes the run's
+    :param hyperparams: the run's checked hyperparameters (:func:`zoo.config.load_hyperparams`)
+    :param command: the command line, recorded in ``command.txt``
+    """
+
+    def __init__(self, args: argparse.Namespace, hyperparams: Mapping[str, Any], command: str):
+        self.args = args
+        self.hyperparams = dict(hyperparams)
+        self.command = command
+        zoo_params, _ = split_hyperparams(self.hyperparams)
+        self.n_timesteps: int | None = zoo_params.get("n_timesteps")
+        self.n_envs = int(zoo_params.get("n_envs", 1))
+        self.env_kwargs = dict(zoo_params.get("env_kwargs") or {})
+        self.path = run_dir(args.log_folder, args.algo, args.env, args.run_name)
+        """The run's folder; without ``--run-name`` the next free id, claimed by :meth:`setup_experiment`."""
+        self.checkpoint: Path | None = None
+        """On ``--resume``, the checkpoint the run goes on from."""
+        self.env = self.eval_env = None
+        self.monitor: MonitorCallback | None = None
+        self.callbacks: list[BaseCallback] = []
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.path / CHECKPOINT_DIR
+
+    def setup_experiment(self) -> MADDPGK:
+        """Check the run, make its envs and its model (on ``--resume``, the newest checkpoint with its replay buffer),
+        write ``config.yml``, ``args.yml`` and ``command.txt``, and wire the callbacks.
+
+        Every check comes before any file is written.
+
+        :raises ValueError: a finished run, a ``--resume`` without a checkpoint or with other hyperparameters, an
+            environment or a model its arguments do not fit, named in the message
+        """
+        args = self.args
+        self.n_timesteps = n_timesteps_of(args.algo, args.env, self.hyperparams)
+        self.checkpoint = self._checkpoint_to_resume()
+        start_steps = checkpoint_steps(self.checkpoint) if self.checkpoint is not None else 0
+        # A resumed run's env gets a fresh seed so it does not replay the first episodes.
+        self.env = make_mpe_env(
+            args.env, n_envs=self.n_envs, vec=args.vec, seed=args.seed + start_steps, **self.env_kwargs
+        )
+        try:
+            if args.eval_freq > 0:
+                self.eval_env = make_eval_env(args.env, args.seed, self.env_kwargs)
+            model = self._load_checkpoint() if self.checkpoint is not None else self._create_model()
+        except BaseException:
+            self.close()
+            raise
+        self._save_run_files(model)
+        self.callbacks = self._create_callbacks()
+        return model
+
+    def _checkpoint_to_resume(self) -> Path | None:
+        """On ``--resume``, the newest checkpoint of the run, after checking that the run is the one asked for."""
+        args, path = self.args, self.path
+        if args.run_name is not None and is_finished(path, args.env):
+            raise ValueError(f"the run {path} is finished ({model_name(args.env)} exists): pick another --run-name")
+        if not args.resume:
+            return None
+        config = load_run_config(path)
+        if config and (config.get("algo"), config.get("env")) != (args.algo, args.env):
+            raise ValueError(
+                f"--resume: {path} holds a run of {config.get('algo')} on {config.get('env')}, "
+                f"not {args.algo} on {args.env}"
+            )
+        checkpoint = newest_checkpoint(self.checkpoint_dir) if self.checkpoint_dir.is_dir() else None
+        if checkpoint is None:
+            raise ValueError(f"--resume: no checkpoint with its replay buffer in {self.checkpoint_dir}")
+        if config.get("seed") is not None:
+            args.seed = int(config["seed"])
+        # The checkpoint holds the hyperparameters it was trained with; others on the command line would
+        # be recorded in config.yml without taking effect. Only the step budget may change.
+        asked = load_yaml(to_yaml({k: v for k, v in self.hyperparams.items() if k != "n_timesteps"}))
+        saved = {k: v for k, v in (config.get("hyperparams") or {}).items() if k != "n_timesteps"}
+        changed = sorted(key for key in {*asked, *saved} if asked.get(key) != saved.get(key))
+        if config and changed:
+            raise ValueError(f"--resume: the hyperparameters {changed} differ from those of the run in {path}")
+        return checkpoint
+
+    def _load_checkpoint(self) -> MADDPGK:
+        args = self.args
+        model = ALGO_CLASSES[args.algo].load(
+            self.checkpoint, env=self.env, device=args.device, tensorboard_log=args.tensorboard_log
+        )
+        model.load_replay_buffer(replay_buffer_path(self.checkpoint))
+        if args.verbose >= 1:
+            print(f"Resuming from {self.checkpoint} at {model.num_timesteps} steps")
+        return model
+
+    def _create_model(self) -> MADDPGK:
+        args = self.args
+        try:
+            model = create_model(
+                args.algo,
+                self.env,
+                self.hyperparams,
+                tensorboard_log=args.tensorboard_log,
+                verbose=args.verbose,
+                seed=args.seed,
+                device=args.device,
+            )
+        except (ValueError, TypeError) as error:
+            # E.g. a k the environment's groups do not have: still before any file is written.
+            raise ValueError(f"{args.algo} on {args.env}: {error}") from error
+        if self.checkpoint_dir.is_dir():
+            # Checkpoints of an earlier attempt at this run would be taken for this one's by --resume.
+            for stale in [*self.checkpoint_dir.glob("*.zip"), *self.checkpoint_dir.glob("*.pkl")]:
+                stale.unlink()
+        return model
+
+    def _save_run_files(self, model: MADDPGK) -> None:
+        """``config.yml``, ``args.yml`` and ``command.txt``."""
+        args = self.args
+        # Without --run-name the id is claimed only now, so a run that failed its checks takes none.
+        self.path = run_dir(args.log_folder, args.algo, args.env, args.run_name, create=True)
+        save_run_config(
+            self.path,
+            args.algo,
+            args.env,
+            args.seed,
+            args.env_kwargs_parsed,
+            self.hyperparams,
+            critic_input_dims=dict(model.policy.critic_input_dims),
+            n_agents=self.env.agent_groups.n_agents,
+        )
+        atomic_save_yaml(self.path / ARGS_NAME, {k: v for k, v in vars(args).items() if k != "env_kwargs_parsed"})
+        command = self.command + "\n"
+        if self.checkpoint is not None and (self.path / COMMAND_NAME).is_file():
+            # A resumed run keeps the command lines of its earlier parts, one a line.
+            command = (self.path / COMMAND_NAME).read_text() + command
+        atomic_write_text(self.path / COMMAND_NAME, command)
+        if args.verbose >= 1:
+            print(f"Run folder: {self.path}")
+
+    def _create_callbacks(self) -> list[BaseCallback]:
+        """``monitor.csv`` always; checkpoints every ``--save-freq`` steps and evaluations every ``--eval-freq``."""
+        args, resumed = self.args, self.checkpoint is not None
+        self.monitor = MonitorCallback(self.path / MONITOR_NAME, args.env, self.env.agent_groups.names, resume=resumed)
+        callbacks: list[BaseCallback] = [self.monitor]
+        if args.save_freq > 0:
+            callbacks.append(CheckpointCallback(args.save_freq, self.checkpoint_dir, verbose=args.verbose))
+        if self.eval_env is not None:
+            callbacks.append(
+                EvalCallback(
+                    self.eval_env,
+                    n_eval_episodes=args.eval_episodes,
+                    eval_freq=args.eval_freq,
+                    log_path=self.path,
+                    verbose=args.verbose,
+                    resume=resumed,
+                )
+            )
+        return callbacks
+
+    def learn(self, model: MADDPGK) -> bool:
+        """Train the steps left to ``n_timesteps``, the step count going on from a resumed checkpoint's.
+
+        A stop (Ctrl-C, or SIGTERM from a sweep or a cluster's time limit) saves ``checkpoints/interrupted.zip``
+        and its replay buffer, which ``--resume`` continues from. The envs are closed either way.
+
+        :return: True when trained to the end, False when stopped
+        """
+        remaining = self.n_timesteps - model.num_timesteps
+        try:
+            with sigterm_as_keyboard_interrupt():
+                if remaining > 0:
+                    model.learn(
+                        remaining,
+                        callback=CallbackList(self.callbacks),
+                        reset_num_timesteps=self.checkpoint is None,
+                        tb_log_name=self.path.name,
+                        progress_bar=self.args.progress,
+                    )
+        except KeyboardInterrupt:
+            self.monitor.close()
+            saved = save_checkpoint(model, self.checkpoint_dir / f"{INTERRUPTED}.zip")
+            print(f"Interrupted at {model.num_timesteps} steps; saved {saved}; continue with --resume", file=sys.stderr)
+            return False
+        finally:
+            self.monitor.close()
+            self.close()
+        return True
+
+    def save_trained_model(self, model: MADDPGK) -> Path:
+        """Save the trained model as ``<env id>.zip`` atomically; its existence marks the run as finished."""
+        path = atomic_save_model(model, self.path / model_name(self.args.env))
+        if self.args.verbose >= 1:
+            print(f"Saved {path} after {model.num_timesteps} steps")
+        return path
+
+    def close(self) -> None:
+        """Close the envs."""
+        for env in (self.env, self.eval_env):
+            if env is not None:
+                env.close()
