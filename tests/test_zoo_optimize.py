@@ -144,7 +144,9 @@ def test_k_choices_fit_the_environment():
 
 
 def test_samplers_and_pruners_by_name():
-    assert isinstance(optimize.make_sampler("tpe", 5, 0), optuna.samplers.TPESampler)
+    tpe = optimize.make_sampler("tpe", 5, 0)
+    # rl-zoo's TPE: multivariate, random for the first trials.
+    assert isinstance(tpe, optuna.samplers.TPESampler) and tpe._multivariate and tpe._n_startup_trials == 5
     assert isinstance(optimize.make_sampler("random", 5, 0), optuna.samplers.RandomSampler)
     median = optimize.make_pruner("median", 5, n_evaluations=9)
     assert isinstance(median, optuna.pruners.MedianPruner)

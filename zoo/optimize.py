@@ -173,9 +173,17 @@ def trial_hyperparams(
 
 
 def make_sampler(name: str, n_startup_trials: int = 10, seed: int | None = None) -> optuna.samplers.BaseSampler:
-    """``"tpe"``: TPE after ``n_startup_trials`` random trials; ``"random"``: uniform sampling."""
+    """``"tpe"``: multivariate TPE after ``n_startup_trials`` random trials; ``"random"``: uniform sampling
+    (rl-baselines3-zoo's samplers).
+
+    Multivariate TPE models the hyperparameters jointly (``learning_rate`` with ``batch_size``, ...), where
+    the independent TPE models each alone.
+    """
     if name == "tpe":
-        return optuna.samplers.TPESampler(n_startup_trials=n_startup_trials, seed=seed)
+        with warnings.catch_warnings():
+            # Older Optuna versions (the zoo takes 3.3 on) mark multivariate TPE as experimental.
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return optuna.samplers.TPESampler(n_startup_trials=n_startup_trials, seed=seed, multivariate=True)
     if name == "random":
         return optuna.samplers.RandomSampler(seed=seed)
     raise ValueError(f"Unknown sampler {name!r}; expected one of ['random', 'tpe']")
@@ -184,7 +192,7 @@ def make_sampler(name: str, n_startup_trials: int = 10, seed: int | None = None)
 def make_pruner(name: str, n_startup_trials: int = 10, n_evaluations: int = 1) -> optuna.pruners.BasePruner:
     """``"median"``: prune below the median of earlier trials at the same evaluation, after
     ``n_startup_trials`` trials and the first third of the evaluations; ``"halving"``: successive
-    halving; ``"none"``: never prune."""
+    halving; ``"none"``: never prune (rl-baselines3-zoo's pruners)."""
     if name == "median":
         # Evaluations are reported as steps 1, 2, ...; Optuna prunes from step n_warmup_steps on.
         return optuna.pruners.MedianPruner(n_startup_trials=n_startup_trials, n_warmup_steps=n_evaluations // 3 + 1)
