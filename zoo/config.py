@@ -218,8 +218,12 @@ def _mapping(name: str, value: Any) -> dict[str, Any]:
     return dict(value)
 
 
-def _per_group(validator: Validator, what: str) -> Validator:
-    """A value for every group alike, or a mapping group -> value."""
+def _one_or_per_group(validator: Validator, what: str) -> Validator:
+    """A value for every group alike, or a mapping group -> value, each checked by ``validator``.
+
+    Only the values are checked here: the groups are known once the env is made, and the algorithm then
+    resolves such a value for each group and refuses a mapping naming one the env lacks.
+    """
 
     def check(name: str, value: Any) -> Any:
         if isinstance(value, Mapping):
@@ -271,7 +275,7 @@ def _train_freq(name: str, value: Any) -> int | tuple[int, str]:
 def _k(name: str, value: Any) -> int | dict[str, int] | None:
     if value is None:
         return None
-    return _per_group(_int(0), "an integer >= 0 (neighbours besides the agent)")(name, value)
+    return _one_or_per_group(_int(0), "an integer >= 0 (neighbours besides the agent)")(name, value)
 
 
 def _action_noise(name: str, value: Any) -> dict[str, Any] | None:
@@ -309,9 +313,9 @@ def _import_class(name: str, value: Any) -> type | None:
 POLICY_KWARGS: dict[str, Validator] = {
     "net_arch": _net_arch,
     "activation_fn": _by_name(ACTIVATIONS),
-    "share_parameters": _per_group(_bool, "true or false"),
+    "share_parameters": _one_or_per_group(_bool, "true or false"),
     "agent_id": _bool,
-    "action_mode": _optional(_per_group(_optional(_choice(ACTION_MODES)), f"one of {list(ACTION_MODES)}")),
+    "action_mode": _optional(_one_or_per_group(_optional(_choice(ACTION_MODES)), f"one of {list(ACTION_MODES)}")),
     "gumbel_hard": _bool,
     "gumbel_temperature": _float(0.0, low_open=True),
     "optimizer_class": _by_name(OPTIMIZERS),
