@@ -4,7 +4,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from zoo import optimize, train
+from zoo import callbacks, optimize, train
 from zoo.config import ALGOS, check_hyperparams_file, load_hyperparams, read_hyperparams_file, validate_hyperparams
 from zoo.utils import load_yaml
 
@@ -139,12 +139,14 @@ def test_k_choices_fit_the_environment():
     assert optimize.k_choices(3) == [1, 2]
     assert optimize.k_choices(9) == [1, 2, 3, 4, 6, 8]
     assert optimize.k_choices(None) == list(optimize.K_CHOICES)
-    with pytest.raises(ValueError, match="n_agents: expected an integer >= 1, got 0"):
+    with pytest.raises(ValueError, match="n_agents must be an integer >= 1, got 0"):
         optimize.k_choices(0)
 
 
 def test_samplers_and_pruners_by_name():
-    assert isinstance(optimize.make_sampler("tpe", 5, 0), optuna.samplers.TPESampler)
+    tpe = optimize.make_sampler("tpe", 5, 0)
+    # rl-zoo's TPE: multivariate, random for the first trials.
+    assert isinstance(tpe, optuna.samplers.TPESampler) and tpe._multivariate and tpe._n_startup_trials == 5
     assert isinstance(optimize.make_sampler("random", 5, 0), optuna.samplers.RandomSampler)
     median = optimize.make_pruner("median", 5, n_evaluations=9)
     assert isinstance(median, optuna.pruners.MedianPruner)
@@ -226,14 +228,14 @@ def test_study_without_a_completed_trial_exits_1(tmp_path, monkeypatch, capsys):
 
 
 def test_interrupted_study_keeps_its_trials_and_writes_its_outputs(tmp_path, monkeypatch, capsys):
-    evaluate = optimize.TrialEvalCallback.evaluate
+    evaluate = callbacks.TrialEvalCallback.evaluate
 
     def stop_in_second_trial(self):
         if self.trial.number == 1:
             raise KeyboardInterrupt
         return evaluate(self)
 
-    monkeypatch.setattr(optimize.TrialEvalCallback, "evaluate", stop_in_second_trial)
+    monkeypatch.setattr(callbacks.TrialEvalCallback, "evaluate", stop_in_second_trial)
     assert train.main(argv(tmp_path, "--n-trials", "3")) == train.EXIT_INTERRUPTED
     assert "Interrupted" in capsys.readouterr().err
     study = load_study(tmp_path)

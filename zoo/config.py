@@ -218,8 +218,12 @@ def _mapping(name: str, value: Any) -> dict[str, Any]:
     return dict(value)
 
 
-def _per_group(validator: Validator, what: str) -> Validator:
-    """A value for every group alike, or a mapping group -> value."""
+def _one_or_per_group(validator: Validator, what: str) -> Validator:
+    """A value for every group alike, or a mapping group -> value, each checked by ``validator``.
+
+    Only the values are checked here: the groups are known once the env is made, and the algorithm then
+    resolves such a value for each group and refuses a mapping naming one the env lacks.
+    """
 
     def check(name: str, value: Any) -> Any:
         if isinstance(value, Mapping):
@@ -271,7 +275,7 @@ def _train_freq(name: str, value: Any) -> int | tuple[int, str]:
 def _k(name: str, value: Any) -> int | dict[str, int] | None:
     if value is None:
         return None
-    return _per_group(_int(0), "an integer >= 0 (neighbours besides the agent)")(name, value)
+    return _one_or_per_group(_int(0), "an integer >= 0 (neighbours besides the agent)")(name, value)
 
 
 def _action_noise(name: str, value: Any) -> dict[str, Any] | None:
@@ -309,9 +313,9 @@ def _import_class(name: str, value: Any) -> type | None:
 POLICY_KWARGS: dict[str, Validator] = {
     "net_arch": _net_arch,
     "activation_fn": _by_name(ACTIVATIONS),
-    "share_parameters": _per_group(_bool, "true or false"),
+    "share_parameters": _one_or_per_group(_bool, "true or false"),
     "agent_id": _bool,
-    "action_mode": _optional(_per_group(_optional(_choice(ACTION_MODES)), f"one of {list(ACTION_MODES)}")),
+    "action_mode": _optional(_one_or_per_group(_optional(_choice(ACTION_MODES)), f"one of {list(ACTION_MODES)}")),
     "gumbel_hard": _bool,
     "gumbel_temperature": _float(0.0, low_open=True),
     "optimizer_class": _by_name(OPTIMIZERS),
@@ -388,7 +392,9 @@ def _check_keys(entry: Any, valid: Sequence[str], algo: str, source: str) -> dic
     return dict(entry)
 
 
-def _merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+def merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``update``, the mappings of :data:`MERGED_KEYS` (``policy_kwargs``, ...) key by key
+    and every other value replaced whole, as a hyperparameter file's entries are merged."""
     merged = dict(base)
     for key, value in update.items():
         if key in MERGED_KEYS and isinstance(merged.get(key), Mapping) and isinstance(value, Mapping):
@@ -541,7 +547,7 @@ def merge_hyperparams(
     used = [name for name in ("default", env_id) if name in entries]
     merged: dict[str, Any] = {}
     for name in used:
-        merged = _merge(merged, _check_keys(entries[name], valid, algo, f"{file.name}[{name}]"))
+        merged = merge(merged, _check_keys(entries[name], valid, algo, f"{file.name}[{name}]"))
     overrides = _check_keys(overrides, valid, algo, "the overrides")
     for source, value in (("env_kwargs", env_kwargs), ("the overrides' env_kwargs", overrides.get("env_kwargs"))):
         if value is not None and not isinstance(value, Mapping):
@@ -549,11 +555,11 @@ def merge_hyperparams(
     target_kwargs = {**(merged.get("env_kwargs") or {}), **(env_kwargs or {}), **(overrides.get("env_kwargs") or {})}
     variant = _matching_variant(entries, env_id, target_kwargs)
     if variant is not None:
-        merged = _merge(merged, _check_keys(entries[variant], valid, algo, f"{file.name}[{variant}]"))
+        merged = merge(merged, _check_keys(entries[variant], valid, algo, f"{file.name}[{variant}]"))
         used.append(variant)
     if env_kwargs:
-        merged = _merge(merged, {"env_kwargs": dict(env_kwargs)})
-    return _merge(merged, overrides), used
+        merged = merge(merged, {"env_kwargs": dict(env_kwargs)})
+    return merge(merged, overrides), used
 
 
 def load_hyperparams(

@@ -8,7 +8,7 @@
 Each trial takes the run's hyperparameters (``zoo/hyperparams/<algo>.yml`` with ``--env-kwargs``,
 ``--hyperparams``, ``-n`` and ``--n-envs``, see :mod:`zoo.config`), replaces the keys a sampler draws
 (:data:`SAMPLERS`; ``--hyperparams`` may not set these), trains ``n_timesteps`` steps and evaluates
-``--n-evaluations`` times, evenly spaced, on a separate env seeded with ``seed + EVAL_SEED_OFFSET``
+``--n-evaluations`` times, evenly spaced, on a separate env seeded with ``seed + zoo.experiment.EVAL_SEED_OFFSET``
 (``--eval-episodes`` episodes each). The mean team return of each evaluation is reported to the pruner,
 which may stop the trial there; a trial's value is the mean team return of its last evaluation and the
 study maximises it. Every trial uses ``--seed``, so trials differ by their hyperparameters only. A trial
@@ -36,39 +36,40 @@ Exit status: 0, 1 when no trial completed, 130 when stopped by Ctrl-C or SIGTERM
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import re
 import sys
 import warnings
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import optuna
-import torch as th
 from optuna.trial import TrialState
 
-from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers.mpe import make_mpe_env
+from zoo.algos import create_model
+from zoo.callbacks import TrialEvalCallback
 from zoo.config import (
     MERGED_KEYS,
     hyperparams_path,
     load_hyperparams,
+    merge,
     parse_kv,
     split_hyperparams,
     validate_hyperparams,
 )
-from zoo.train import (
-    ALGO_CLASSES,
-    EVAL_SEED_OFFSET,
+from zoo.experiment import make_eval_env, n_timesteps_of
+from zoo.tables import write_csv
+from zoo.utils import (
     EXIT_INTERRUPTED,
-    PeriodicCallback,
-    make_action_noise,
-    make_parser,
+    atomic_write_text,
+    check_int,
+    kwargs_label,
+    load_yaml,
+    sigterm_as_keyboard_interrupt,
+    to_yaml,
 )
-from zoo.utils import atomic_write_text, kwargs_label, load_yaml, sigterm_as_keyboard_interrupt, to_yaml
 
 OPTUNA_DIR = "optuna"
 """Folder of the studies in ``<log folder>/<algo>/``."""
@@ -119,8 +120,7 @@ def k_choices(n_agents: int | None = None) -> list[int]:
     """The choices of ``k`` for ``n_agents`` agents: :data:`K_CHOICES` below ``n_agents`` (``[0]`` for one agent)."""
     if n_agents is None:
         return list(K_CHOICES)
-    if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
-        raise ValueError(f"n_agents: expected an integer >= 1, got {n_agents!r}")
+    check_int("n_agents", n_agents)
     return [k for k in K_CHOICES if k < n_agents] or [0]
 
 
@@ -160,18 +160,6 @@ class _FirstChoiceTrial:
         return choices[0]
 
 
-def merge_sample(hyperparams: Mapping[str, Any], sample: Mapping[str, Any]) -> dict[str, Any]:
-    """``hyperparams`` with the sampled values in place (``policy_kwargs`` and the other mappings of
-    :data:`zoo.config.MERGED_KEYS` merged key by key, as a hyperparameter file's entries are)."""
-    merged = dict(hyperparams)
-    for key, value in sample.items():
-        if key in MERGED_KEYS and isinstance(merged.get(key), Mapping) and isinstance(value, Mapping):
-            merged[key] = {**merged[key], **value}
-        else:
-            merged[key] = value
-    return merged
-
-
 def trial_hyperparams(
     algo: str, env_id: str, hyperparams: Mapping[str, Any], trial: optuna.Trial, n_agents: int | None = None
 ) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -181,13 +169,21 @@ def trial_hyperparams(
     """
     sample = SAMPLERS[algo](trial, n_agents)
     validate_hyperparams(algo, env_id, sample)
-    return sample, validate_hyperparams(algo, env_id, merge_sample(hyperparams, sample))
+    return sample, validate_hyperparams(algo, env_id, merge(hyperparams, sample))
 
 
 def make_sampler(name: str, n_startup_trials: int = 10, seed: int | None = None) -> optuna.samplers.BaseSampler:
-    """``"tpe"``: TPE after ``n_startup_trials`` random trials; ``"random"``: uniform sampling."""
+    """``"tpe"``: multivariate TPE after ``n_startup_trials`` random trials; ``"random"``: uniform sampling
+    (rl-baselines3-zoo's samplers).
+
+    Multivariate TPE models the hyperparameters jointly (``learning_rate`` with ``batch_size``, ...), where
+    the independent TPE models each alone.
+    """
     if name == "tpe":
-        return optuna.samplers.TPESampler(n_startup_trials=n_startup_trials, seed=seed)
+        with warnings.catch_warnings():
+            # Older Optuna versions (the zoo takes 3.3 on) mark multivariate TPE as experimental.
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return optuna.samplers.TPESampler(n_startup_trials=n_startup_trials, seed=seed, multivariate=True)
     if name == "random":
         return optuna.samplers.RandomSampler(seed=seed)
     raise ValueError(f"Unknown sampler {name!r}; expected one of ['random', 'tpe']")
@@ -196,7 +192,7 @@ def make_sampler(name: str, n_startup_trials: int = 10, seed: int | None = None)
 def make_pruner(name: str, n_startup_trials: int = 10, n_evaluations: int = 1) -> optuna.pruners.BasePruner:
     """``"median"``: prune below the median of earlier trials at the same evaluation, after
     ``n_startup_trials`` trials and the first third of the evaluations; ``"halving"``: successive
-    halving; ``"none"``: never prune."""
+    halving; ``"none"``: never prune (rl-baselines3-zoo's pruners)."""
     if name == "median":
         # Evaluations are reported as steps 1, 2, ...; Optuna prunes from step n_warmup_steps on.
         return optuna.pruners.MedianPruner(n_startup_trials=n_startup_trials, n_warmup_steps=n_evaluations // 3 + 1)
@@ -208,39 +204,6 @@ def make_pruner(name: str, n_startup_trials: int = 10, n_evaluations: int = 1) -
 
 
 # ------------------------------------------------------------------------------------------------ objective
-
-
-class TrialEvalCallback(PeriodicCallback):
-    """Every ``eval_freq`` steps, evaluate, report the mean team return to the trial and stop training
-    when the pruner says so (:attr:`is_pruned`)."""
-
-    def __init__(self, trial: optuna.Trial, eval_env, eval_freq: int, n_eval_episodes: int):
-        super().__init__(eval_freq)
-        self.trial = trial
-        self.eval_env = eval_env
-        self.n_eval_episodes = n_eval_episodes
-        self.n_evaluations = 0
-        self.last_mean_return: float | None = None
-        self.is_pruned = False
-
-    def _on_period(self) -> bool:
-        self.evaluate()
-        if self.trial.should_prune():
-            self.is_pruned = True
-            return False
-        return True
-
-    def evaluate(self) -> float:
-        """Evaluate now and report the mean team return as the trial's next intermediate value."""
-        returns, _ = evaluate_policy(
-            self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, return_episode_rewards=True
-        )
-        self.n_evaluations += 1
-        self.last_mean_return = float(np.mean(returns))
-        self.trial.report(self.last_mean_return, self.n_evaluations)
-        if self.verbose >= 1:
-            print(f"Trial {self.trial.number}: {self.num_timesteps} steps, team return {self.last_mean_return:.2f}")
-        return self.last_mean_return
 
 
 class Objective:
@@ -272,19 +235,8 @@ class Objective:
     def make_model(self, env, hyperparams: Mapping[str, Any]):
         """The algorithm on ``env`` with checked ``hyperparams`` (seeded with ``seed``)."""
         args = self.args
-        zoo_params, algo_kwargs = split_hyperparams(hyperparams)
-        groups = env.agent_groups
-        algo_kwargs["action_noise"] = make_action_noise(
-            algo_kwargs.get("action_noise"), groups.n_agents, groups.action_max
-        )
-        return ALGO_CLASSES[args.algo](
-            zoo_params.get("policy", "MlpPolicy"),
-            env,
-            verbose=args.verbose if args.verbose >= 2 else 0,
-            seed=args.seed,
-            device=args.device,
-            **algo_kwargs,
-        )
+        verbose = args.verbose if args.verbose >= 2 else 0
+        return create_model(args.algo, env, hyperparams, verbose=verbose, seed=args.seed, device=args.device)
 
     def __call__(self, trial: optuna.Trial) -> float:
         args = self.args
@@ -293,12 +245,13 @@ class Objective:
             env = self.make_env()
             self.n_agents = env.agent_groups.n_agents
             _, hyperparams = trial_hyperparams(args.algo, args.env, self.hyperparams, trial, self.n_agents)
-            eval_env = make_mpe_env(args.env, n_envs=1, seed=args.seed + EVAL_SEED_OFFSET, **self.env_kwargs)
+            eval_env = make_eval_env(args.env, args.seed, self.env_kwargs, benchmark=False)
             model = self.make_model(env, hyperparams)
-            callback = TrialEvalCallback(trial, eval_env, self.eval_freq, args.eval_episodes)
-            callback.verbose = 1 if args.verbose >= 2 else 0
+            callback = TrialEvalCallback(
+                eval_env, trial, args.eval_episodes, self.eval_freq, verbose=1 if args.verbose >= 2 else 0
+            )
             model.learn(self.n_timesteps, callback=callback)
-            if not callback.is_pruned and callback.n_evaluations < self.n_evaluations:
+            if not callback.is_pruned and callback.eval_idx < self.n_evaluations:
                 # With several env copies the last step may not cross an evaluation boundary.
                 callback.evaluate()
             trial.set_user_attr("timesteps", int(model.num_timesteps))
@@ -312,8 +265,8 @@ class Objective:
             if eval_env is not None:
                 eval_env.close()
         if callback.is_pruned:
-            raise optuna.TrialPruned(f"pruned at evaluation {callback.n_evaluations} ({model.num_timesteps} steps)")
-        return callback.last_mean_return
+            raise optuna.TrialPruned(f"pruned at evaluation {callback.eval_idx} ({model.num_timesteps} steps)")
+        return callback.last_mean_reward
 
 
 # ------------------------------------------------------------------------------------------------ study
@@ -370,29 +323,28 @@ def _open_storage(url: str) -> optuna.storages.RDBStorage:
         raise ValueError(f"--storage {shown!r}: cannot open the database: {str(error).replace(url, shown)}") from None
 
 
-def trials_csv(study: optuna.Study) -> str:
+def write_trials_csv(path: Path, study: optuna.Study) -> Path:
     """The study's trials as CSV, with the columns of ``Study.trials_dataframe`` (no pandas needed)."""
     trials = study.get_trials(deepcopy=False)
     params = sorted({name for trial in trials for name in trial.params})
     attrs = sorted({name for trial in trials for name in trial.user_attrs})
     columns = ["number", "value", "datetime_start", "datetime_complete", "duration"]
     columns += [f"params_{name}" for name in params] + [f"user_attrs_{name}" for name in attrs] + ["state"]
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
+    rows = []
     for trial in trials:
         start, end = trial.datetime_start, trial.datetime_complete
-        row = [
-            trial.number,
-            "" if trial.value is None else repr(float(trial.value)),
-            start.isoformat() if start else "",
-            end.isoformat() if end else "",
-            f"{(end - start).total_seconds():.3f}" if start and end else "",
-        ]
-        row += [trial.params.get(name, "") for name in params]
-        row += [trial.user_attrs.get(name, "") for name in attrs]
-        writer.writerow([*row, trial.state.name])
-    return buffer.getvalue()
+        row = {
+            "number": trial.number,
+            "value": None if trial.value is None else repr(float(trial.value)),
+            "datetime_start": start.isoformat() if start else None,
+            "datetime_complete": end.isoformat() if end else None,
+            "duration": f"{(end - start).total_seconds():.3f}" if start and end else None,
+            "state": trial.state.name,
+        }
+        row.update({f"params_{name}": value for name, value in trial.params.items()})
+        row.update({f"user_attrs_{name}": value for name, value in trial.user_attrs.items()})
+        rows.append(row)
+    return write_csv(path, rows, columns)
 
 
 def best_entry(
@@ -440,23 +392,25 @@ def _tuned_conflicts(algo: str, overrides: Mapping[str, Any]) -> list[str]:
     return conflicts
 
 
-def optimize(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> int:
+@dataclass
+class StudySetup:
+    """A study ready to run: the study, the objective of its trials, its storage and the trials to run now."""
+
+    study: optuna.Study
+    objective: Objective
+    storage_url: str
+    n_trials: int
+
+
+def run_study(args: argparse.Namespace, setup: StudySetup) -> int:
     """Run the study of ``--optimize`` (see the module's doc) and write ``trials.csv`` and ``best.yml``.
 
-    Everything is checked before the study starts; a bad value exits with status 2 and a message naming it.
-
     :param args: the arguments of :func:`zoo.train.prepare`, with ``--optimize``
-    :param hyperparams: the run's checked hyperparameters
-    :return: 0, 1 when no trial completed, :data:`zoo.train.EXIT_INTERRUPTED` when stopped
+    :param setup: what :func:`prepare_study` checked and opened
+    :return: 0, 1 when no trial completed, :data:`zoo.utils.EXIT_INTERRUPTED` when stopped
     """
-    parser = make_parser()
-    optuna.logging.set_verbosity(optuna.logging.INFO if args.verbose >= 1 else optuna.logging.WARNING)
-    try:
-        setup = _prepare_study(args, hyperparams)
-    except (ValueError, TypeError) as error:
-        parser.error(str(error))
-    study, objective, storage_url, n_trials = setup
-    storage = shown_url(storage_url)
+    study, objective, n_trials = setup.study, setup.objective, setup.n_trials
+    storage = shown_url(setup.storage_url)
     out = optuna_dir(args) / study.study_name
     if args.verbose >= 1:
         done = len(study.get_trials(deepcopy=False, states=COUNTED_STATES))
@@ -482,7 +436,7 @@ def optimize(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> int:
         print("Interrupted: the study keeps its finished trials; run the same command to go on", file=sys.stderr)
         status = EXIT_INTERRUPTED
 
-    atomic_write_text(out / TRIALS_NAME, trials_csv(study))
+    write_trials_csv(out / TRIALS_NAME, study)
     if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         print(f"No trial of the study {study.study_name} completed; wrote {out / TRIALS_NAME}", file=sys.stderr)
         return status or 1
@@ -496,14 +450,16 @@ def optimize(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> int:
     return status
 
 
-def _prepare_study(
-    args: argparse.Namespace, hyperparams: Mapping[str, Any]
-) -> tuple[optuna.Study, Objective, str, int]:
-    """Check everything, then open (or create) the study: ``(study, objective, storage URL, trials to run)``."""
+def prepare_study(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> StudySetup:
+    """Check everything a study of ``--optimize`` needs, then open (or create) it, running no trial.
+
+    :param args: the arguments of :func:`zoo.train.prepare`, with ``--optimize``
+    :param hyperparams: the run's checked hyperparameters, which each trial's sample updates
+    :raises ValueError: a bad value, named in the message (``zoo.train`` exits with status 2)
+    """
+    optuna.logging.set_verbosity(optuna.logging.INFO if args.verbose >= 1 else optuna.logging.WARNING)
     zoo_params, _ = split_hyperparams(hyperparams)
-    n_timesteps = zoo_params.get("n_timesteps")
-    if n_timesteps is None:
-        raise ValueError(f"no n_timesteps for {args.algo} on {args.env}: pass -n or set it in the hyperparameter file")
+    n_timesteps = n_timesteps_of(args.algo, args.env, zoo_params)
     n_envs = zoo_params.get("n_envs", 1)
     n_evaluations = args.n_evaluations
     if n_evaluations is None:
@@ -521,7 +477,6 @@ def _prepare_study(
         )
     storage_url = args.storage if args.storage is not None else default_storage(args)
     study_name = args.study_name if args.study_name is not None else default_study_name(args)
-    th.set_num_threads(args.threads)
 
     # One env and model with the first choice of every sampled value: errors that would fail every trial
     # (an environment that rejects its arguments, a per-group setting naming no group) come out here.
@@ -574,4 +529,4 @@ def _prepare_study(
     if args.max_total_trials is not None:
         done = len(study.get_trials(deepcopy=False, states=COUNTED_STATES))
         n_trials = max(0, min(n_trials, args.max_total_trials - done))
-    return study, objective, storage_url, n_trials
+    return StudySetup(study, objective, storage_url, n_trials)
