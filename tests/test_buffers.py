@@ -191,9 +191,9 @@ def test_absurd_size_is_refused_before_allocating():
 
 def test_bad_arguments_and_shapes_name_the_problem():
     groups = _groups()
-    with pytest.raises(ValueError, match="buffer_size must be a positive integer, got 0"):
+    with pytest.raises(ValueError, match="buffer_size must be an integer >= 1, got 0"):
         NeighborReplayBuffer(0, agent_groups=groups)
-    with pytest.raises(ValueError, match="neighbor_width must be a positive integer or None, got True"):
+    with pytest.raises(ValueError, match="neighbor_width must be an integer >= 1 or None, got True"):
         NeighborReplayBuffer(4, agent_groups=groups, neighbor_width=True)
     buffer = NeighborReplayBuffer(4, agent_groups=groups, device="cpu", neighbor_width=2)
     obs = np.zeros((1, 3, 4))

@@ -151,8 +151,8 @@ def test_train_freq_in_episodes_needs_one_env():
     "train_freq, message",
     [
         ((1, "epoch"), r'train_freq must be an int or \(n, "step" \| "episode"\), got \(1, \'epoch\'\)'),
-        (0, "train_freq must be a positive integer, got 0"),
-        ((0, "step"), r"train_freq\[0\] must be a positive integer, got 0"),
+        (0, "train_freq must be an integer >= 1, got 0"),
+        ((0, "step"), r"train_freq\[0\] must be an integer >= 1, got 0"),
     ],
 )
 def test_bad_train_freq_is_named(train_freq, message):

@@ -197,7 +197,7 @@ def test_maddpg_and_iddpg_need_no_positions():
         (lambda: _line_env(), {"k": -1}, ValueError, "-1"),
         (lambda: _line_env(), {"k": 1.5}, TypeError, "1.5"),
         (lambda: _line_env(), {"k": {"enemy": 1}}, ValueError, "enemy"),
-        (lambda: _line_env(), {"batch_size": 0}, ValueError, "batch_size must be a positive integer, got 0"),
+        (lambda: _line_env(), {"batch_size": 0}, ValueError, "batch_size must be an integer >= 1, got 0"),
         (lambda: _line_env(), {"gamma": 1.5}, ValueError, "gamma"),
         (lambda: _line_env(), {"tau": 0}, ValueError, "tau"),
         (lambda: _line_env(), {"neighbor_search": "octree"}, ValueError, "octree"),

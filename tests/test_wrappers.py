@@ -77,7 +77,7 @@ def test_bad_env_kwargs_are_named(kwargs, message):
     "kwargs, message",
     [
         ({"vec": "threads"}, "Unknown vec 'threads'"),
-        ({"n_envs": 0}, "n_envs must be a positive integer"),
+        ({"n_envs": 0}, "n_envs must be an integer >= 1"),
         ({"seed": 1.5}, "seed"),
     ],
 )

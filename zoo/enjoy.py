@@ -36,12 +36,13 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_maddpgk.common.checks import check_int
 from wrappers.benchmark import EpisodeBenchmark, has_benchmark, make_benchmark
 from wrappers.mpe import check_env_kwargs, make_mpe_env, make_mpe_parallel_env
 from zoo.algos import ALGO_CLASSES
 from zoo.callbacks import CHECKPOINT_DIR, INTERRUPTED, checkpoint_steps
 from zoo.config import ALGOS, env_arg, parse_kv
-from zoo.utils import atomic_write_bytes, check_int, check_run_name, get_latest_run_id, load_run_config, model_name
+from zoo.utils import atomic_write_bytes, check_run_name, get_latest_run_id, load_run_config, model_name
 
 VIDEO_DIR = "videos"
 """Folder of a run's GIFs."""

@@ -33,10 +33,11 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
+from sb3_maddpgk.common.checks import check_int
 from wrappers.registry import RetiredEnvError, module_style_id
 from zoo.config import zoo_env_id
 from zoo.tables import markdown_table, write_csv
-from zoo.utils import MONITOR_NAME, atomic_write_bytes, check_int, kwargs_label, load_monitor, load_run_config
+from zoo.utils import MONITOR_NAME, atomic_write_bytes, kwargs_label, load_monitor, load_run_config
 
 X_AXES = {"steps": "environment steps", "episodes": "episodes", "time": "seconds"}
 """What the x axis may count, with its axis label."""

@@ -59,9 +59,10 @@ from typing import Any
 
 import numpy as np
 
+from sb3_maddpgk.common.checks import check_int
 from zoo import plot, sweep
 from zoo.tables import columns_of, markdown_table, write_csv
-from zoo.utils import atomic_write_bytes, atomic_write_text, check_int, check_ints, load_run_config, to_yaml
+from zoo.utils import atomic_write_bytes, atomic_write_text, check_ints, load_run_config, to_yaml
 
 MAX_CYCLES = 25
 """Steps of an MPE episode (the paper's, and mpe2's default)."""

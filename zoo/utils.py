@@ -27,6 +27,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from sb3_maddpgk.common.checks import check_int
+
 MONITOR_NAME = "monitor.csv"
 """Episode statistics of a run, in Stable-Baselines3's monitor format."""
 CONFIG_NAME = "config.yml"
@@ -36,22 +38,6 @@ EXIT_INTERRUPTED = 130
 """Exit status of a run or a study stopped by Ctrl-C or SIGTERM (128 + SIGINT, as shells report Ctrl-C)."""
 
 _RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+=-]*$")
-
-
-def check_int(name: str, value: Any, minimum: int = 1, *, allow_none: bool = False) -> int | None:
-    """``value`` as an ``int`` if it is an integer (not a bool) ``>= minimum`` (or None where allowed).
-
-    The zoo's messages say ``n_episodes must be an integer >= 1, got 0``; the library's
-    (:func:`sb3_maddpgk.common.checks.check_int`) say "a positive integer". Hyperparameter files have
-    their own, ``key: expected ...`` (:mod:`zoo.config`).
-
-    :raises ValueError: naming ``name``, the value and what was expected
-    """
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}{' or None' if allow_none else ''}, got {value!r}")
-    return int(value)
 
 
 def check_ints(name: str, values: Any, minimum: int = 0) -> list[int]:

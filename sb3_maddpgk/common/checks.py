@@ -1,4 +1,4 @@
-"""Argument checks shared by the library: one rule per kind of value, one wording per error."""
+"""Argument checks shared by the library and the zoo: one rule per kind of value, one wording per error."""
 
 from __future__ import annotations
 
@@ -15,6 +15,5 @@ def check_int(name: str, value: Any, minimum: int = 1, *, allow_none: bool = Fal
     if value is None and allow_none:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        expected = {1: "a positive integer", 0: "a non-negative integer"}.get(minimum, f"an integer >= {minimum}")
-        raise ValueError(f"{name} must be {expected}{' or None' if allow_none else ''}, got {value!r}")
+        raise ValueError(f"{name} must be an integer >= {minimum}{' or None' if allow_none else ''}, got {value!r}")
     return int(value)
