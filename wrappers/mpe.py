@@ -59,9 +59,7 @@ def check_env_kwargs(name: str, env_kwargs: Mapping[str, Any]) -> None:
         if valid is not None and key not in valid:
             raise ValueError(f"{env_id} takes no argument {key!r}; valid arguments are {valid}")
         if key in _COUNT_KWARGS and value is not None:
-            least = _COUNT_KWARGS[key]
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise ValueError(f"{env_id}: {key} must be an integer >= {least}, got {value!r}")
+            check_int(f"{env_id}: {key}", value, _COUNT_KWARGS[key])
         if key in _BOOL_KWARGS and not isinstance(value, bool):
             raise ValueError(f"{env_id}: {key} must be True or False, got {value!r}")
         if key in _CHOICE_KWARGS and value not in _CHOICE_KWARGS[key]:

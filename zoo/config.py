@@ -56,6 +56,7 @@ import torch as th
 import yaml
 
 from sb3_maddpgk.common.action_heads import ACTION_MODES
+from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.neighbors import STRATEGIES
 from wrappers.mpe import check_env_kwargs
 from wrappers.registry import MPE_ENVS, RetiredEnvError, UnknownEnvError, resolve_env
@@ -161,15 +162,15 @@ def _bad(name: str, value: Any, expected: str) -> ValueError:
     return ValueError(f"{name}: expected {expected}, got {value!r}")
 
 
-def _int(least: int, also: tuple[int, ...] = ()) -> Validator:
+def _int(least: int) -> Validator:
     def check(name: str, value: Any) -> int:
         # 1e5 in YAML is a float; take it as the integer it names.
         if isinstance(value, float) and value.is_integer():
             value = int(value)
-        if isinstance(value, bool) or not isinstance(value, int) or (value < least and value not in also):
-            extra = "".join(f" or {v}" for v in also)
-            raise _bad(name, value, f"an integer >= {least}{extra}")
-        return value
+        try:
+            return check_int(name, value, least)
+        except ValueError:
+            raise _bad(name, value, f"an integer >= {least}") from None
 
     return check
 

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sb3_maddpgk.common.agent_groups import AgentGroups
+from sb3_maddpgk.common.checks import check_int
 
 STRATEGIES = ("auto", "brute", "kdtree", "grid")
 
@@ -59,8 +60,7 @@ def index_dtype(n: int) -> np.dtype:
 
     :param n: number of agents
     """
-    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
-        raise ValueError(f"Expected a positive integer number of agents, got {n!r}")
+    check_int("the number of agents", n)
     for dtype in (np.uint8, np.uint16, np.uint32, np.uint64):
         if n - 1 <= np.iinfo(dtype).max:
             return np.dtype(dtype)
