@@ -73,24 +73,7 @@ def critic_inputs(obs, actions, rows, groups, padded=False) -> th.Tensor:
     Each slot is the agent's observation and action at its group's true widths, or, with ``padded``
     (an int ``k`` over several groups), both at the widest widths followed by the group's one-hot.
     """
-    batch, m = len(rows), len(rows[0])
-    out = []
-    for r in range(m):
-        per_sample = []
-        for b in range(batch):
-            slots = []
-            for j in rows[b][r]:
-                g = int(groups.group_index[j])
-                group = groups.groups[g]
-                if padded:
-                    one_hot = th.zeros(len(groups))
-                    one_hot[g] = 1.0
-                    slots += [obs[b, j], actions[b, j], one_hot]
-                else:
-                    slots += [obs[b, j, : group.obs_dim], actions[b, j, : group.action_dim]]
-            per_sample.append(th.cat(slots))
-        out.append(th.stack(per_sample))
-    return th.stack(out)
+    return critic_inputs_with_own(obs, actions, rows, groups, None, None, padded)
 
 
 def tanh_actions(actors, obs, groups) -> th.Tensor:
@@ -114,7 +97,8 @@ def sgd_step(module, loss_fn, lr) -> list[th.Tensor]:
 
 def critic_inputs_with_own(obs, actions, rows, groups, agents, own, padded=False) -> th.Tensor:
     """As :func:`critic_inputs`, with agent ``agents[r]``'s own action replaced by ``own[r]``
-    (``[m, B, action_dim]``, differentiable) wherever it fills a slot of its own row ``r``."""
+    (``[m, B, action_dim]``, differentiable) wherever it fills a slot of its own row ``r``; ``agents=None``
+    replaces none."""
     batch, m = len(rows), len(rows[0])
     out = []
     for r in range(m):
@@ -125,7 +109,7 @@ def critic_inputs_with_own(obs, actions, rows, groups, agents, own, padded=False
                 g = int(groups.group_index[j])
                 group = groups.groups[g]
                 action = actions[b, j]
-                if j == agents[r]:
+                if agents is not None and j == agents[r]:
                     action = th.nn.functional.pad(own[r, b], (0, groups.action_max - group.action_dim))
                 if padded:
                     one_hot = th.zeros(len(groups))
