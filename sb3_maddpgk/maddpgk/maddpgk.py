@@ -26,6 +26,8 @@ from sb3_maddpgk.common.critic_inputs import critic_input_dim, critic_layout, ga
 from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
 from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
 from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, TeamReward
+from sb3_maddpgk.maddpgk.numpy_actors import NumpyActors
+from sb3_maddpgk.maddpgk.numpy_actors import supported as numpy_actors_supported
 from sb3_maddpgk.maddpgk.policies import MADDPGKPolicy
 
 SelfMADDPGK = TypeVar("SelfMADDPGK", bound="MADDPGK")
@@ -158,6 +160,9 @@ class MADDPGK(OffPolicyAlgorithm):
     :param max_grad_norm: each agent's gradient norm is clipped to this (``None``: no clipping)
     :param actor_regularization: weight of the mean squared actor output (logits), as in MADDPG's code
     :param stats_window_size: window of the rollout logging averages, in episodes
+    :param numpy_actors: choose the collection actions with a numpy copy of the actors where they run on the
+        CPU (several times cheaper than torch's per-call cost for networks this small; refreshed whenever the
+        weights change); False always uses the torch modules
     :param _init_setup_model: whether or not to build the networks at the creation of the instance
     """
 
@@ -192,6 +197,7 @@ class MADDPGK(OffPolicyAlgorithm):
         max_grad_norm: float | None = 0.5,
         actor_regularization: float = 1e-3,
         stats_window_size: int = 100,
+        numpy_actors: bool = True,
         _init_setup_model: bool = True,
     ):
         if env is not None:
@@ -249,6 +255,8 @@ class MADDPGK(OffPolicyAlgorithm):
         self.sb3_maddpgk_version = __version__
         self.agent_groups: AgentGroups | None = env.agent_groups if env is not None else None
         self._last_neighbors: np.ndarray | None = None
+        self.numpy_actors = bool(numpy_actors)
+        self._actor_copy: NumpyActors | None = None
         if self.agent_groups is not None:
             self._check_k()
         if _init_setup_model:
@@ -322,7 +330,14 @@ class MADDPGK(OffPolicyAlgorithm):
         self._convert_train_freq()
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "replay_buffer", "search", "_static_neighbors", "_last_neighbors"]
+        return [
+            *super()._excluded_save_params(),
+            "replay_buffer",
+            "search",
+            "_static_neighbors",
+            "_last_neighbors",
+            "_actor_copy",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", *(f"policy.{name}" for name in self.policy.optimizer_attributes())], []
@@ -365,17 +380,34 @@ class MADDPGK(OffPolicyAlgorithm):
             with th.no_grad():
                 critic_actions = self.policy.to_critic_form(th.as_tensor(env_actions, device=self.device))
             return env_actions, critic_actions.cpu().numpy()
+        actors = self._numpy_actors()
+        if actors is not None:
+            critic_actions = actors.critic_actions(self._last_obs, explore=True)
+            if action_noise is not None and self._tanh_mask.any():
+                critic_actions = np.clip(critic_actions + self._masked_noise(action_noise, n_envs), -1.0, 1.0)
+            return actors.env_actions(critic_actions), critic_actions
         with th.no_grad():
             obs = th.as_tensor(self._last_obs, device=self.device)
             critic_actions = self.policy.critic_actions(obs, target=False, explore=True)
             if action_noise is not None and self._tanh_mask.any():
-                # SB3 vectorizes the noise over envs when there are several; one env's comes unbatched
-                noise = np.asarray(action_noise()).reshape(n_envs, *self._tanh_mask.shape) * self._tanh_mask
-                critic_actions = (critic_actions + th.as_tensor(noise, dtype=th.float32, device=self.device)).clamp(
-                    -1.0, 1.0
-                )
+                noise = th.as_tensor(self._masked_noise(action_noise, n_envs), device=self.device)
+                critic_actions = (critic_actions + noise).clamp(-1.0, 1.0)
             env_actions = self.policy.to_env_form(critic_actions)
         return env_actions.cpu().numpy(), critic_actions.cpu().numpy()
+
+    def _masked_noise(self, action_noise: ActionNoise, n_envs: int) -> np.ndarray:
+        # SB3 vectorizes the noise over envs when there are several; one env's comes unbatched
+        noise = np.asarray(action_noise()).reshape(n_envs, *self._tanh_mask.shape) * self._tanh_mask
+        return noise.astype(np.float32)
+
+    def _numpy_actors(self) -> NumpyActors | None:
+        """The online actors as numpy arrays where they can run so (the CPU; see :mod:`.numpy_actors`), rebuilt
+        whenever the policy's actor weights have changed; None to choose actions with torch."""
+        if not self.numpy_actors or not numpy_actors_supported(self.policy):
+            return None
+        if self._actor_copy is None or self._actor_copy.stale(self.policy):
+            self._actor_copy = NumpyActors(self.policy)
+        return self._actor_copy
 
     def _store_transition(
         self,

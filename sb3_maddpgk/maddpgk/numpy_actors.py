@@ -1,0 +1,167 @@
+"""The online actors as numpy arrays, to choose the actions of a collection step on the CPU.
+
+One env step asks the actors for a handful of tiny matrix products ([n, B, 18] by [18, 64] at N=3, B=1):
+torch spends several microseconds of dispatch on each of the ~40 calls that takes, numpy about one. The
+weights are copied from the policy (:meth:`NumpyActors.from_policy`) and compared with the policy's by
+their in-place version counters (:meth:`NumpyActors.stale`), so an update, ``load_state_dict`` or
+``set_parameters`` is noticed at the next step. Exploration noise is drawn from numpy's global generator,
+which SB3's ``set_random_seed`` seeds.
+
+It covers the actors that :func:`supported` accepts (ReLU or Tanh between the layers, any action mode) and
+leaves every other case, and all of training, to the torch modules.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from torch import nn
+
+from sb3_maddpgk.common.action_heads import GumbelSoftmaxHead, SoftmaxHead, TanhHead
+from sb3_maddpgk.common.torch_layers import BatchedLinear
+
+_ACTIVATIONS = {nn.ReLU: lambda x: np.maximum(x, 0.0, out=x), nn.Tanh: lambda x: np.tanh(x, out=x)}
+
+
+def supported(policy) -> bool:
+    """Whether every group's actor can run here: on the CPU, with an activation :data:`_ACTIVATIONS` has."""
+    return policy.device.type == "cpu" and policy.activation_fn in _ACTIVATIONS
+
+
+@dataclass
+class _GroupActor:
+    name: str
+    indices: np.ndarray  # the group's agents on the agent axis
+    obs_dim: int
+    action_dim: int
+    layers: list[tuple[np.ndarray, np.ndarray]]  # ([m or 1, in, out], [m or 1, 1, out])
+    activation: object
+    share_parameters: bool
+    agent_id: bool
+    head: object
+
+    def raw(self, obs: np.ndarray) -> np.ndarray:
+        """:param obs: ``[m, B, obs_dim]`` :return: ``[m, B, action_dim]``"""
+        m, batch, _ = obs.shape
+        x = obs
+        if self.agent_id:
+            x = np.concatenate([x, np.broadcast_to(np.eye(m, dtype=x.dtype)[:, None, :], (m, batch, m))], axis=-1)
+        if self.share_parameters:
+            x = x.reshape(1, m * batch, x.shape[-1])
+        last = len(self.layers) - 1
+        for i, (weight, bias) in enumerate(self.layers):
+            x = np.matmul(x, weight)
+            x += bias
+            if i < last:
+                x = self.activation(x)
+        return x.reshape(m, batch, self.action_dim)
+
+
+def _gumbel(shape: tuple[int, ...]) -> np.ndarray:
+    # -log(E), E ~ Exp(1), as the torch heads draw it
+    return -np.log(np.random.standard_exponential(shape)).astype(np.float32)
+
+
+def _softmax(x: np.ndarray) -> np.ndarray:
+    x = x - x.max(axis=-1, keepdims=True)
+    np.exp(x, out=x)
+    x /= x.sum(axis=-1, keepdims=True)
+    return x
+
+
+class NumpyActors:
+    """The policy's online actors, choosing critic-form and env-form actions as the torch policy does.
+
+    :param policy: a :class:`~sb3_maddpgk.maddpgk.policies.MADDPGKPolicy` that :func:`supported` accepts
+    """
+
+    def __init__(self, policy):
+        if not supported(policy):
+            raise ValueError(
+                f"NumpyActors runs CPU actors with ReLU or Tanh activations, not {policy.activation_fn.__name__} "
+                f"on {policy.device}"
+            )
+        groups = policy.agent_groups
+        self.n_agents, self.action_max, self.all_discrete = groups.n_agents, groups.action_max, groups.all_discrete
+        self._parameters = list(policy.actors.parameters())
+        self._versions = self._current_versions()
+        self.groups: list[_GroupActor] = []
+        for group in groups:
+            actor = policy.actors[group.name]
+            mlp = actor.mlp
+            layers = [
+                (layer.weight.detach().numpy().copy(), layer.bias.detach().numpy().copy())
+                for layer in mlp.net
+                if isinstance(layer, BatchedLinear)
+            ]
+            self.groups.append(
+                _GroupActor(
+                    group.name,
+                    np.asarray(group.indices),
+                    group.obs_dim,
+                    group.action_dim,
+                    layers,
+                    _ACTIVATIONS[policy.activation_fn],
+                    mlp.share_parameters,
+                    mlp.agent_id,
+                    actor.action_head,
+                )
+            )
+
+    def _current_versions(self) -> tuple[int, ...]:
+        return tuple(p._version for p in self._parameters)
+
+    def stale(self, policy) -> bool:
+        """Whether the policy's actor weights changed (or were replaced) since this copy was made."""
+        current = list(policy.actors.parameters())
+        replaced = len(current) != len(self._parameters) or any(a is not b for a, b in zip(current, self._parameters))
+        return replaced or self._current_versions() != self._versions
+
+    def critic_actions(self, observations: np.ndarray, explore: bool = True) -> np.ndarray:
+        """As :meth:`MADDPGKPolicy.critic_actions` with the online actors, without gradient.
+
+        :param observations: ``[B, n, obs_max]``
+        :param explore: sample (Gumbel noise) rather than act greedily, as the torch heads do
+        :return: ``[B, n, action_max]`` float32
+        """
+        obs = np.asarray(observations, dtype=np.float32)
+        out = np.zeros((obs.shape[0], self.n_agents, self.action_max), dtype=np.float32)
+        for group in self.groups:
+            raw = group.raw(obs[:, group.indices, : group.obs_dim].transpose(1, 0, 2))
+            out[:, group.indices, : group.action_dim] = self._critic_form(group.head, raw, explore).transpose(1, 0, 2)
+        return out
+
+    @staticmethod
+    def _critic_form(head, raw: np.ndarray, explore: bool) -> np.ndarray:
+        if isinstance(head, TanhHead):
+            return np.tanh(raw)
+        noisy = raw + _gumbel(raw.shape) if explore else raw
+        if isinstance(head, GumbelSoftmaxHead) and head.hard:
+            return np.eye(raw.shape[-1], dtype=np.float32)[noisy.argmax(axis=-1)]
+        if isinstance(head, (GumbelSoftmaxHead, SoftmaxHead)):
+            return _softmax(noisy / head.temperature)
+        raise TypeError(f"No numpy form for {head!r}")
+
+    def env_actions(self, critic_actions: np.ndarray) -> np.ndarray:
+        """As :meth:`MADDPGKPolicy.to_env_form`: ``[B, n]`` int64 when every group is ``Discrete``, else
+        ``[B, n, action_max]`` float32."""
+        batch = critic_actions.shape[0]
+        if self.all_discrete:
+            out = np.zeros((batch, self.n_agents), dtype=np.int64)
+        else:
+            out = np.zeros((batch, self.n_agents, self.action_max), dtype=np.float32)
+        for group in self.groups:
+            mine = critic_actions[:, group.indices, : group.action_dim]
+            head = group.head
+            if isinstance(head, GumbelSoftmaxHead):
+                actions = mine.argmax(axis=-1) + head.start
+                if self.all_discrete:
+                    out[:, group.indices] = actions
+                else:
+                    out[:, group.indices, 0] = actions
+            elif isinstance(head, TanhHead):
+                out[:, group.indices, : group.action_dim] = head.unscale(np.clip(mine, -1.0, 1.0))
+            else:
+                out[:, group.indices, : group.action_dim] = mine
+        return out

@@ -1,0 +1,102 @@
+"""The numpy copy of the actors chooses what the torch actors choose, and follows their weights."""
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_maddpgk import MADDPGK
+from sb3_maddpgk.maddpgk.numpy_actors import NumpyActors, supported
+from wrappers import make_mpe_env
+
+CASES = {
+    "discrete": (lambda: make_mpe_env("simple_spread_v4", N=3, n_envs=2, seed=0), {}),
+    "two groups": (lambda: make_mpe_env("simple_tag_v4", n_envs=2, seed=0), {"k": {"adversary": 2, "agent": 1}}),
+    "tanh": (lambda: make_mpe_env("simple_spread_v4", N=3, seed=0, continuous_actions=True), {}),
+    "softmax": (
+        lambda: make_mpe_env("simple_spread_v4", N=3, seed=0, continuous_actions=True),
+        {"policy_kwargs": {"action_mode": "softmax", "gumbel_temperature": 0.5}},
+    ),
+    "shared, agent id, soft": (
+        lambda: make_mpe_env("simple_spread_v4", N=3, seed=0),
+        {"policy_kwargs": {"share_parameters": True, "agent_id": True, "gumbel_hard": False}},
+    ),
+    "tanh activation": (
+        lambda: make_mpe_env("simple_adversary_v3", N=2, n_envs=3, seed=0),
+        {"policy_kwargs": {"activation_fn": th.nn.Tanh, "net_arch": [16, 8]}},
+    ),
+}
+
+
+def _model(case, **extra):
+    make_env, kwargs = CASES[case]
+    return MADDPGK(
+        "MlpPolicy", make_env(), seed=0, learning_starts=0, batch_size=16, buffer_size=500, **kwargs, **extra
+    )
+
+
+def _torch(model, obs, explore=False):
+    with th.no_grad():
+        return model.policy.critic_actions(th.as_tensor(obs), explore=explore).numpy()
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_greedy_actions_equal_the_torch_actors(case):
+    model = _model(case)
+    obs = model.env.reset() + np.random.default_rng(0).normal(size=model.observation_space.shape).astype(np.float32)
+    actors = NumpyActors(model.policy)
+    ours = actors.critic_actions(obs, explore=False)
+    np.testing.assert_allclose(ours, _torch(model, obs), atol=1e-6)
+    np.testing.assert_array_equal(actors.env_actions(ours), model.policy.to_env_form(th.as_tensor(ours)).numpy())
+
+
+def test_a_changed_policy_makes_the_copy_stale_and_it_is_rebuilt():
+    model = _model("discrete")
+    model.learn(60)  # stores transitions and updates the actors
+    copy = model._numpy_actors()
+    assert copy is model._numpy_actors()  # unchanged weights: the same copy
+    obs = model.env.reset()
+    model.train(gradient_steps=1, batch_size=16)
+    assert copy.stale(model.policy)
+    fresh = model._numpy_actors()
+    assert fresh is not copy and not fresh.stale(model.policy)
+    np.testing.assert_allclose(fresh.critic_actions(obs, explore=False), _torch(model, obs), atol=1e-6)
+    # loading other weights is noticed too
+    other = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=3, n_envs=2), seed=5)
+    model.policy.load_state_dict(other.policy.state_dict())
+    assert fresh.stale(model.policy)
+    np.testing.assert_allclose(model._numpy_actors().critic_actions(obs, explore=False), _torch(model, obs), atol=1e-6)
+
+
+def test_exploring_samples_follow_the_actors_distribution():
+    model = _model("discrete")
+    actors = NumpyActors(model.policy)
+    obs = np.repeat(model.env.reset()[:1], 20_000, axis=0)
+    np.random.seed(0)
+    counts = actors.critic_actions(obs, explore=True).mean(axis=0)  # [n, 5] frequencies of each one-hot
+    with th.no_grad():
+        probabilities = th.softmax(model.policy.actors["agent"](th.as_tensor(obs[:1]).transpose(0, 1)), -1)
+    np.testing.assert_allclose(counts, probabilities[:, 0].numpy(), atol=0.015)
+    np.testing.assert_array_equal(counts.sum(axis=-1), np.ones(3))
+
+
+def test_collection_uses_the_copy_only_where_it_can_run():
+    model = _model("discrete")
+    assert supported(model.policy) and model._numpy_actors() is not None
+    assert _model("discrete", numpy_actors=False)._numpy_actors() is None
+    elu = _model("discrete", policy_kwargs={"activation_fn": th.nn.ELU})
+    assert not supported(elu.policy) and elu._numpy_actors() is None
+    with pytest.raises(ValueError, match="NumpyActors runs CPU actors with ReLU or Tanh activations, not ELU"):
+        NumpyActors(elu.policy)
+    for m in (model, elu):
+        m.learn(200)  # one rollout of train_freq=100 steps of 2 copies, then an update
+        assert m.replay_buffer.size() == 100 and m._n_updates == 1
+
+
+def test_seeded_collection_is_reproducible():
+    # The seed is set when a model is made, so each model learns before the next is made.
+    first = _model("tanh")
+    first.learn(200)
+    second = _model("tanh")
+    second.learn(200)
+    for name, stored in first.replay_buffer.storage.items():
+        np.testing.assert_array_equal(stored, second.replay_buffer.storage[name], err_msg=name)
