@@ -36,14 +36,6 @@ _BOOL_KWARGS = ("continuous_actions", "dynamic_rescaling", "benchmark_data", "cu
 _CHOICE_KWARGS = {"knn_mode": ("compact", "masked")}
 
 
-def env_kwargs_of(name: str) -> list[str] | None:
-    """The keyword arguments an environment accepts, None where its signature does not say.
-
-    :param name: an environment id (see :mod:`wrappers.registry`)
-    """
-    return resolve_env(name).arguments()
-
-
 def check_env_kwargs(name: str, env_kwargs: Mapping[str, Any]) -> None:
     """Raise a clear error for a keyword the environment does not take or a value of the wrong kind.
 
@@ -51,10 +43,11 @@ def check_env_kwargs(name: str, env_kwargs: Mapping[str, Any]) -> None:
     :raises UnknownEnvError: for an unknown or retired id
     :raises ValueError: naming the environment, the bad key or value and what was expected
     """
-    env_id = resolve_env(name).id
+    resolved = resolve_env(name)
+    env_id = resolved.id
     if not isinstance(env_kwargs, Mapping):
         raise ValueError(f"{env_id}: env_kwargs must be a mapping such as {{'N': 5}}, got {env_kwargs!r}")
-    valid = env_kwargs_of(env_id)
+    valid = resolved.arguments()
     for key, value in env_kwargs.items():
         if valid is not None and key not in valid:
             raise ValueError(f"{env_id} takes no argument {key!r}; valid arguments are {valid}")

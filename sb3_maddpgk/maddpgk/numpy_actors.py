@@ -84,6 +84,7 @@ class NumpyActors:
             )
         groups = policy.agent_groups
         self.n_agents, self.action_max, self.all_discrete = groups.n_agents, groups.action_max, groups.all_discrete
+        self._policy = policy
         self._parameters = list(policy.actors.parameters())
         self._versions = self._current_versions()
         self.groups: list[_GroupActor] = []
@@ -113,10 +114,9 @@ class NumpyActors:
         return tuple(p._version for p in self._parameters)
 
     def stale(self, policy) -> bool:
-        """Whether the policy's actor weights changed (or were replaced) since this copy was made."""
-        current = list(policy.actors.parameters())
-        replaced = len(current) != len(self._parameters) or any(a is not b for a, b in zip(current, self._parameters))
-        return replaced or self._current_versions() != self._versions
+        """Whether ``policy`` is another policy, or its actor weights changed since this copy was made (updates,
+        ``load_state_dict`` and SB3's ``set_parameters`` write in place, which raises the version counters)."""
+        return policy is not self._policy or self._current_versions() != self._versions
 
     def critic_actions(self, observations: np.ndarray, explore: bool = True) -> np.ndarray:
         """As :meth:`MADDPGKPolicy.critic_actions` with the online actors, without gradient.

@@ -26,6 +26,7 @@ from collections import defaultdict
 
 from zoo.benchmark.adapter import bare_steps_per_second
 from zoo.benchmark.common import interleaved, machine_line, set_single_thread
+from zoo.benchmark.throughput import timed_steps, warmed_up_model
 from zoo.tables import markdown_table, write_csv
 
 PARTS = ("env", "actions", "neighbors", "buffer", "train", "loop")
@@ -55,11 +56,7 @@ def timed(model, totals: dict[str, float]) -> None:
 
 def breakdown(n: int, k: int, steps: int) -> dict[str, float]:
     """Microseconds per env step of each part of one timed ``learn(steps)`` after a warm-up."""
-    from sb3_maddpgk import MADDPGK
-    from wrappers import make_mpe_env
-
-    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=n, seed=0), k=k, seed=0)
-    model.learn(model.learning_starts + 200)
+    model = warmed_up_model(n, k)
     totals: dict[str, float] = defaultdict(float)
     timed(model, totals)
     start = time.perf_counter()
@@ -88,8 +85,7 @@ def main(argv: list[str] | None = None) -> None:
     print(machine_line())
     rows = []
     for n in args.agents:
-        steps = max(300, 6000 // n)
-        steps -= steps % 100  # whole update periods
+        steps = timed_steps(n)
         figures: dict[str, list[dict[str, float]]] = {"learn": []}
         bare: list[float] = []
 

@@ -20,6 +20,23 @@ from zoo.tables import write_csv
 GOALS = {3: 0.65, 24: 0.9}
 
 
+def timed_steps(n: int) -> int:
+    """Steps of one timed ``learn()`` for ``n`` agents: about 6,000 agent-steps, in whole update periods."""
+    steps = max(300, 6000 // n)
+    return steps - steps % 100
+
+
+def warmed_up_model(n: int, k: int):
+    """MADDPG-K at the paper's settings on simple_spread with ``n`` agents, trained past ``learning_starts`` so
+    that every timed round includes updates."""
+    from sb3_maddpgk import MADDPGK
+    from wrappers import make_mpe_env
+
+    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=n, seed=0), k=k, seed=0)
+    model.learn(model.learning_starts + 200)
+    return model
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--agents", type=int, nargs="+", default=[3, 24])
@@ -29,15 +46,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     set_single_thread()
     print(machine_line())
-    from sb3_maddpgk import MADDPGK
-    from wrappers import make_mpe_env
-
     rows = []
     for n in args.agents:
-        steps = max(300, 6000 // n)
-        steps -= steps % 100  # whole update periods
-        model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=n, seed=0), k=args.k, seed=0)
-        model.learn(model.learning_starts + 200)
+        steps = timed_steps(n)
+        model = warmed_up_model(n, args.k)
 
         def timed_learn(model=model, steps=steps):
             start = time.perf_counter()
