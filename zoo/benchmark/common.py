@@ -57,3 +57,39 @@ def interleaved(candidates: Mapping[str, Callable[[], float | None]], repeats: i
 def summary(values: Sequence[float]) -> tuple[float, float, float]:
     """Median, min and max."""
     return statistics.median(values), min(values), max(values)
+
+
+BENCHMARK_DIR = "docs/benchmarks"
+"""Where ``python -m zoo.benchmark NAME`` writes ``NAME.csv`` and ``NAME.png``."""
+
+
+def loglog_slope(xs: Sequence[float], ys: Sequence[float]) -> float:
+    """Least-squares slope of log(y) against log(x): the exponent of a power law ``y ~ x^slope``."""
+    import numpy as np
+
+    if len(xs) != len(ys) or len(xs) < 2:
+        raise ValueError(f"loglog_slope needs two or more (x, y) pairs, got {len(xs)} x and {len(ys)} y")
+    return float(np.polyfit(np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float)), 1)[0])
+
+
+def new_figure(n_axes: int = 1, width: float = 6.0, height: float = 4.2):
+    """A matplotlib ``Figure`` (headless: no pyplot, no global state) and its axes, one row of ``n_axes``."""
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(width * n_axes, height), layout="constrained")
+    axes = figure.subplots(1, n_axes)
+    return figure, axes
+
+
+def save_figure(figure, path: str, machine: str) -> str:
+    """Write ``figure`` as a PNG to ``path`` atomically, with the machine line along its foot."""
+    import io
+
+    from zoo.utils import atomic_write_bytes
+
+    figure.text(0.5, 0.0, machine, ha="center", va="bottom", fontsize=6, color="0.4", wrap=True)
+    figure.get_layout_engine().set(rect=(0, 0.04, 1, 0.96))
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=120)
+    atomic_write_bytes(path, buffer.getvalue())
+    return path

@@ -1,0 +1,43 @@
+"""``python -m zoo.benchmark NAME [options]``: run one benchmark; ``NAME --help`` lists its options.
+
+Each benchmark prints the machine line and its table, and writes ``docs/benchmarks/NAME.csv`` and
+``docs/benchmarks/NAME.png`` unless told otherwise (``--out``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+BENCHMARKS = {
+    "throughput": "learn() steps/s against bare mpe2 stepping (N = 3, 9, 24, 48)",
+    "breakdown": "where learn()'s time goes per env step, beside bare mpe2",
+    "update": "one update of all agents against its FLOP bound, MADDPG-K vs MADDPG, n = 3 ... 96",
+    "runtime": "the paper's runtime figure: seconds per 100 episodes, n = 10 ... 60",
+    "neighbors": "neighbour search strategies against brute force, gather cost, buffer memory",
+    "adapter": "the vec env's overhead over bare mpe2 stepping",
+    "vmas": "collection inside learn() on VMAS against VMAS stepping alone",
+    "peers": "learn() steps/s beside AgileRL's MADDPG, in the same run",
+    "gpu": "the throughput and update figures on a CUDA device",
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        for name, what in BENCHMARKS.items():
+            print(f"  {name:11s} {what}")
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in BENCHMARKS:
+        print(f"unknown benchmark {name!r}; expected one of {', '.join(BENCHMARKS)}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(f"zoo.benchmark.{name}")
+    sys.argv = [f"python -m zoo.benchmark {name}", *rest]
+    module.main(rest)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
