@@ -4,7 +4,13 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_maddpgk.common.agent_groups import AgentGroups
-from sb3_maddpgk.common.critic_inputs import SlotBlock, critic_input_dim, critic_layout, gather_critic_input
+from sb3_maddpgk.common.critic_inputs import (
+    SlotBlock,
+    critic_input_dim,
+    critic_layout,
+    gather_critic_input,
+    own_action_columns,
+)
 from sb3_maddpgk.common.neighbors import NeighborSearch
 
 
@@ -246,3 +252,41 @@ def test_three_groups_dict_k_blocks_and_values_of_groups_that_are_not_first():
         *[11, 12, 13, 0, 1, 0],
         *[31, 32, 33, 1, 0, 0],
     ]
+
+
+@pytest.mark.parametrize(
+    "spec, k, name",
+    [
+        ([("agent", 4, 2, 3)], 2, "agent"),
+        ([("agent", 4, 2, 3)], None, "agent"),
+        ([("adversary", 2, 3, 2), ("agent", 2, 2, 3)], 1, "agent"),
+        ([("adversary", 2, 3, 2), ("agent", 2, 2, 3)], None, "agent"),
+        ([("adversary", 2, 3, 2), ("agent", 2, 2, 3)], {"adversary": 1, "agent": 1}, "adversary"),
+    ],
+)
+def test_own_action_columns_are_where_own_actions_go(spec, k, name):
+    groups = _groups(spec)
+    group = groups[name]
+    layout = critic_layout(groups, k)[name]
+    obs, act = _batch(groups, 3)
+    rows = None
+    if k is not None:
+        positions = np.random.default_rng(0).uniform(-1, 1, size=(3, groups.n_agents, 2))
+        rows = _neighbors(NeighborSearch(k, groups), positions, group)
+    columns = own_action_columns(rows, group, groups, layout)
+    own = th.rand(group.size, 3, group.action_dim)
+    base = gather_critic_input(obs, act, rows, group, groups, layout)
+    got = gather_critic_input(obs, act, rows, group, groups, layout, own_actions=own)
+    index = columns.unsqueeze(1).expand(-1, 3, -1)
+    expected = base.scatter(2, index, own)
+    assert th.equal(got, expected)
+    assert not th.equal(got, base)
+
+
+def test_own_action_columns_none_where_a_row_does_not_put_the_agent_first():
+    groups = _groups([("agent", 3, 2, 3)])
+    group = groups["agent"]
+    layout = critic_layout(groups, 1)["agent"]
+    rows = th.tensor([[[0, 1], [1, 0], [2, 0]], [[0, 1], [0, 1], [2, 1]]])
+    assert own_action_columns(rows, group, groups, layout) is None
+    assert own_action_columns(rows[:1], group, groups, layout).tolist() == [[2, 3, 4]] * 3

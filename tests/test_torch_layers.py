@@ -206,3 +206,31 @@ def test_batched_mlp_rejects_bad_arguments_and_inputs():
     with pytest.raises(ValueError, match=r"\[3, B, 4\]"):
         mlp(th.randn(M, 2, IN + 1))
     assert copy.deepcopy(mlp)(th.zeros(M, 1, IN)).shape == (M, 1, OUT)
+
+
+@pytest.mark.parametrize("share, agent_id", [(False, False), (True, False), (True, True)])
+def test_delta_through_the_first_layer_equals_the_changed_input(share, agent_id):
+    mlp = BatchedMLP(M, IN, OUT, ARCH, share_parameters=share, agent_id=agent_id).double()
+    x = th.randn(M, 7, IN, dtype=th.float64)
+    columns = th.tensor([[1, 2], [0, 3], [2, 3]])
+    delta = th.randn(M, 7, 2, dtype=th.float64, requires_grad=True)
+    changed_delta = delta.detach().clone().requires_grad_(True)
+    changed = x.scatter_add(2, columns.unsqueeze(1).expand(-1, 7, -1), changed_delta)
+    weights = th.randn(M, 7, OUT, dtype=th.float64)
+    got = mlp(x, delta, columns)
+    expected = mlp(changed)
+    th.testing.assert_close(got, expected, rtol=0, atol=1e-12)
+    (got * weights).sum().backward()
+    (expected * weights).sum().backward()
+    th.testing.assert_close(delta.grad, changed_delta.grad, rtol=0, atol=1e-12)
+
+
+def test_delta_needs_its_columns_and_matching_shapes():
+    mlp = BatchedMLP(M, IN, OUT, ARCH)
+    x = th.randn(M, 7, IN)
+    with pytest.raises(ValueError, match="give both or neither"):
+        mlp(x, th.zeros(M, 7, 2))
+    with pytest.raises(ValueError, match="delta_columns"):
+        mlp(x, th.zeros(M, 6, 2), th.zeros(M, 2, dtype=th.int64))
+    with pytest.raises(ValueError, match="delta_columns"):
+        mlp(x, th.zeros(M, 7, 2), th.zeros(M, 3, dtype=th.int64))

@@ -191,6 +191,50 @@ def gather_critic_input(
     return parts[0] if len(parts) == 1 else th.cat(parts, dim=-1)
 
 
+def own_action_columns(
+    neighbors: th.Tensor | None, group: AgentGroup, groups: AgentGroups, layout: tuple[SlotBlock, ...]
+) -> th.Tensor | None:
+    """Where each agent's own action lies in its critic input: ``[m, action_dim]`` column indices.
+
+    With neighbour rows the agent is in slot 0 (neighbour search puts it first); for ``neighbors=None``
+    (every agent in order) agent ``j`` is in slot ``j``. Replacing these columns is what
+    :func:`gather_critic_input` does with ``own_actions``.
+
+    :param neighbors: the neighbour rows given to :func:`gather_critic_input`, or None
+    :return: the columns, or None where some row does not put the agent first (the columns then differ
+        between samples; build the input with ``own_actions`` instead)
+    """
+    device = neighbors.device if neighbors is not None else None
+    own = th.tensor(group.indices, device=device)
+    if neighbors is None:
+        starts = th.cat(_action_starts(groups, layout))[own]
+    else:
+        if not bool((neighbors[:, :, 0] == own).all()):
+            return None
+        first = layout[0]
+        start = groups.obs_max if first.group is None else groups.groups[first.group].obs_dim
+        starts = th.full((group.size,), start, dtype=th.int64, device=device)
+    return starts[:, None] + th.arange(group.action_dim, device=device)
+
+
+def _slot_widths(groups: AgentGroups, block: SlotBlock) -> tuple[int, int]:
+    if block.group is None:
+        return groups.obs_max, groups.action_max
+    return groups.groups[block.group].obs_dim, groups.groups[block.group].action_dim
+
+
+def _action_starts(groups: AgentGroups, layout: tuple[SlotBlock, ...], device=None) -> list[th.Tensor]:
+    """Column where each slot's action starts, block by block (slot j is agent j for ``k=None``)."""
+    starts = []
+    col = 0
+    for block in layout:
+        obs_w, _ = _slot_widths(groups, block)
+        width = slot_width(groups, block)
+        starts.append(col + obs_w + width * th.arange(block.count, device=device))
+        col += block.count * width
+    return starts
+
+
 def _gather_fixed_order(observations, actions, group, groups, layout, own_actions):
     """``k=None``: every critic sees the same input, so it is built once and broadcast.
 
@@ -199,28 +243,20 @@ def _gather_fixed_order(observations, actions, group, groups, layout, own_action
     batch = observations.shape[0]
     device = observations.device
     parts = []
-    # Column where each agent's action starts in the input; used to put in its own action.
-    action_col = []
-    slot = col = 0
+    slot = 0
     for block in layout:
         agents = slice(slot, slot + block.count)
-        if block.group is None:
-            obs_w, act_w = groups.obs_max, groups.action_max
-        else:
-            obs_w, act_w = groups.groups[block.group].obs_dim, groups.groups[block.group].action_dim
+        obs_w, act_w = _slot_widths(groups, block)
         pieces = [observations[:, agents, :obs_w], actions[:, agents, :act_w].to(observations.dtype)]
         if block.group is None:
             ids = th.tensor(groups.group_index[agents], device=device)
             pieces.append(th.nn.functional.one_hot(ids, len(groups)).to(observations.dtype).expand(batch, -1, -1))
-        width = obs_w + act_w + (len(groups) if block.group is None else 0)
-        action_col.append(col + obs_w + width * th.arange(block.count, device=device))
         parts.append(th.cat(pieces, dim=-1).reshape(batch, -1))
         slot += block.count
-        col += block.count * width
     base = th.cat(parts, dim=-1)
     m = group.size
     if own_actions is None:
         return base.expand(m, batch, base.shape[-1])
-    starts = th.cat(action_col)[th.tensor(group.indices, device=device)]
+    starts = th.cat(_action_starts(groups, layout, device))[th.tensor(group.indices, device=device)]
     cols = (starts[:, None] + th.arange(group.action_dim, device=device)).unsqueeze(1).expand(m, batch, -1)
     return base.expand(m, batch, base.shape[-1]).scatter(2, cols, own_actions.to(base.dtype))

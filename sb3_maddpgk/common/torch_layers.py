@@ -144,8 +144,15 @@ class BatchedMLP(nn.Module):
                 layers.append(activation_fn())
         self.net = nn.Sequential(*layers)
 
-    def forward(self, x: th.Tensor) -> th.Tensor:
+    def forward(
+        self, x: th.Tensor, delta: th.Tensor | None = None, delta_columns: th.Tensor | None = None
+    ) -> th.Tensor:
         """:param x: ``[m, B, in_dim]``, or ``[m, in_dim]`` for a single sample per member
+        :param delta: ``[m, B, c]``, added to the columns ``delta_columns`` of each member's input; the first
+            layer then computes ``x W + delta W[delta_columns]``, so that the gradient reaches ``delta`` through
+            a ``c``-column product instead of through the whole input (MADDPG's actor step changes only the
+            agent's own action in an input of every agent's). Only with a batched ``x``.
+        :param delta_columns: ``[m, c]`` int64, the input columns that ``delta`` changes, per member
         :return: ``[m, B, out_dim]`` (``[m, out_dim]`` for a ``[m, in_dim]`` input)
         """
         unbatched = x.dim() == 2
@@ -157,14 +164,31 @@ class BatchedMLP(nn.Module):
                 f"[{self.n_members}, {self.in_dim}], got {tuple(x.shape)}"
             )
         m, batch, _ = x.shape
+        if (delta is None) != (delta_columns is None):
+            raise ValueError("delta and delta_columns go together: give both or neither")
+        if delta is not None:
+            columns = delta.shape[-1] if delta.dim() == 3 else None
+            if unbatched or tuple(delta.shape[:2]) != (m, batch) or tuple(delta_columns.shape) != (m, columns):
+                raise ValueError(
+                    f"Expected delta [{m}, {batch}, c] and delta_columns [{m}, c] for input {tuple(x.shape)}, "
+                    f"got {tuple(delta.shape)} and {tuple(delta_columns.shape)}"
+                )
         if self.agent_id:
             ids = th.eye(m, dtype=x.dtype, device=x.device).unsqueeze(1).expand(m, batch, m)
             x = th.cat([x, ids], dim=-1)
-        if self.share_parameters:
-            # One network for all members: fold the member axis into the batch.
-            out = self.net(x.reshape(1, m * batch, x.shape[-1])).reshape(m, batch, self.out_dim)
+        # Shared weights: one network for all members, the member axis folded into the batch.
+        folded = (1, m * batch) if self.share_parameters else (m, batch)
+        if delta is None:
+            out = self.net(x.reshape(*folded, x.shape[-1]))
         else:
-            out = self.net(x)
+            first = self.net[0]
+            weight = first.weight.expand(m, -1, -1) if self.share_parameters else first.weight
+            rows = weight.gather(1, delta_columns.unsqueeze(-1).expand(-1, -1, weight.shape[-1]))  # [m, c, out]
+            hidden = first(x.reshape(*folded, x.shape[-1])) + th.bmm(delta.to(x.dtype), rows).reshape(
+                *folded, -1
+            )
+            out = self.net[1:](hidden)
+        out = out.reshape(m, batch, self.out_dim)
         return out.squeeze(1) if unbatched else out
 
 

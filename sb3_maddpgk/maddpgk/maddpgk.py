@@ -22,7 +22,12 @@ from sb3_maddpgk import __version__
 from sb3_maddpgk.common.agent_groups import AgentGroups
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from sb3_maddpgk.common.checks import check_int
-from sb3_maddpgk.common.critic_inputs import critic_input_dim, critic_layout, gather_critic_input
+from sb3_maddpgk.common.critic_inputs import (
+    critic_input_dim,
+    critic_layout,
+    gather_critic_input,
+    own_action_columns,
+)
 from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
 from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
 from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, TeamReward
@@ -490,9 +495,10 @@ class MADDPGK(OffPolicyAlgorithm):
                     target_q = rewards + self.gamma * (1.0 - dones) * next_q
 
                 # Each agent's loss is its own mean; summing keeps per-agent gradients (and their clipping) separate.
-                q = policy.critics[name](
-                    gather_critic_input(data.observations, data.actions, neighbors, group, self.agent_groups, layout)
+                critic_input = gather_critic_input(
+                    data.observations, data.actions, neighbors, group, self.agent_groups, layout
                 )
+                q = policy.critics[name](critic_input)
                 critic_loss = F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum()
                 self._clipped_step(policy.critics[name], critic_loss)
 
@@ -500,11 +506,18 @@ class MADDPGK(OffPolicyAlgorithm):
                 own_obs = policy.group_observations(data.observations, name)
                 raw = policy.actors[name](own_obs)
                 own_actions = policy.actors[name].action_head.critic_action(raw, explore=True)
-                q_pi = policy.critics[name](
-                    gather_critic_input(
-                        data.observations, data.actions, neighbors, group, self.agent_groups, layout, own_actions
+                columns = own_action_columns(neighbors, group, self.agent_groups, layout)
+                if columns is None:
+                    q_pi = policy.critics[name](
+                        gather_critic_input(
+                            data.observations, data.actions, neighbors, group, self.agent_groups, layout, own_actions
+                        )
                     )
-                )
+                else:
+                    # The same input, its own-action columns changed through the first layer alone: no second
+                    # gather, and the gradient reaches the actor through action_dim columns, not the whole input.
+                    stored = critic_input.gather(2, columns.unsqueeze(1).expand(-1, batch_size, -1))
+                    q_pi = policy.critics[name](critic_input, own_actions - stored, columns)
                 regularizer = policy.actors[name].action_head.regularizer(raw)
                 actor_loss = (-q_pi.mean(dim=1) + self.actor_regularization * regularizer).sum()
                 self._clipped_step(policy.actors[name], actor_loss)

@@ -96,11 +96,15 @@ class GroupCritic(nn.Module):
         super().__init__()
         self.mlp = BatchedMLP(n_agents, input_dim, 1, net_arch, activation_fn, share_parameters, agent_id)
 
-    def forward(self, x: th.Tensor) -> th.Tensor:
+    def forward(
+        self, x: th.Tensor, delta: th.Tensor | None = None, delta_columns: th.Tensor | None = None
+    ) -> th.Tensor:
         """:param x: critic inputs ``[m, B, input_dim]``
+        :param delta: ``[m, B, c]`` changes to the columns ``delta_columns`` (``[m, c]``) of each agent's input,
+            applied after the first layer (see :meth:`BatchedMLP.forward`)
         :return: Q-values ``[m, B]``
         """
-        return self.mlp(x).squeeze(-1)
+        return self.mlp(x, delta, delta_columns).squeeze(-1)
 
 
 def _split_net_arch(net_arch: list[int] | dict[str, list[int]] | None) -> tuple[list[int], list[int]]:
@@ -363,7 +367,13 @@ class MADDPGKPolicy(BasePolicy):
         :return: ``[m, B, obs_dim]``, the layout of the group's batched networks
         """
         group = self.agent_groups[name]
-        return observations.index_select(1, self.group_indices(name))[..., : group.obs_dim].transpose(0, 1)
+        start = int(group.indices[0])
+        if np.array_equal(group.indices, np.arange(start, start + group.size)):
+            # A run of consecutive agents is a view, not a copy.
+            mine = observations.narrow(1, start, group.size)
+        else:
+            mine = observations.index_select(1, self.group_indices(name))
+        return mine[..., : group.obs_dim].transpose(0, 1)
 
     def _check_observations(self, observations: th.Tensor) -> th.Tensor:
         expected = tuple(self.observation_space.shape)
@@ -435,8 +445,10 @@ class MADDPGKPolicy(BasePolicy):
         with th.no_grad() if target else nullcontext():
             for group in self.agent_groups:
                 actions = actors[group.name].critic_action(self.group_observations(obs, group.name), explore)
-                parts.append(F.pad(actions, (0, width - group.action_dim)).transpose(0, 1))
-            return self._ungroup_agents(th.cat(parts, dim=1))
+                if group.action_dim < width:
+                    actions = F.pad(actions, (0, width - group.action_dim))
+                parts.append(actions.transpose(0, 1))
+            return self._ungroup_agents(parts[0] if len(parts) == 1 else th.cat(parts, dim=1))
 
     def to_critic_form(self, actions: th.Tensor) -> th.Tensor:
         """Stacked env actions (as :meth:`_predict` lays them out) in critic form.
