@@ -93,3 +93,27 @@ def save_figure(figure, path: str, machine: str) -> str:
     figure.savefig(buffer, format="png", dpi=120)
     atomic_write_bytes(path, buffer.getvalue())
     return path
+
+
+def log_log(ax, xs: Sequence[float]) -> None:
+    """Log-log axes whose x ticks are the measured values, written plainly (3, 6, 12 rather than 10^0.5)."""
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks(sorted(set(xs)))
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.grid(alpha=0.3, which="both")
+
+
+def check_device(parser, device: str) -> None:
+    """Stop with a clear error where ``device`` is not a torch device, or names a GPU this machine lacks."""
+    import torch as th
+
+    try:
+        device = th.device(device)
+    except (RuntimeError, TypeError) as error:
+        parser.error(f"--device {device!r} is not a torch device ({error}); expected e.g. 'cpu' or 'cuda'")
+    if device.type == "cuda" and not th.cuda.is_available():
+        parser.error(f"--device {device} asks for a CUDA GPU, but torch {th.__version__} sees none here")

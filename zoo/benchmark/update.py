@@ -35,7 +35,9 @@ import numpy as np
 
 from zoo.benchmark.common import (
     BENCHMARK_DIR,
+    check_device,
     interleaved,
+    log_log,
     loglog_slope,
     machine_line,
     new_figure,
@@ -123,21 +125,33 @@ def _merged(matmuls: list[Matmul]) -> dict[tuple[int, int, int, int], int]:
     return counts
 
 
-def time_matmul(shape: tuple[int, int, int, int], min_seconds: float = 0.02, repeats: int = 1) -> float:
+def synchronize(device) -> None:
+    """Wait for the device's queued work (CUDA runs asynchronously); nothing to do on the CPU."""
+    import torch as th
+
+    if th.device(device).type == "cuda":
+        th.cuda.synchronize(device)
+
+
+def time_matmul(
+    shape: tuple[int, int, int, int], min_seconds: float = 0.02, repeats: int = 1, device="cpu"
+) -> float:
     """Median seconds of one ``th.bmm`` at ``shape``, each repetition looped to at least ``min_seconds``."""
     import torch as th
 
     members, rows, inner, cols = shape
-    a = th.randn(members, rows, inner)
-    b = th.randn(members, inner, cols)
-    out = th.empty(members, rows, cols)
+    a = th.randn(members, rows, inner, device=device)
+    b = th.randn(members, inner, cols, device=device)
+    out = th.empty(members, rows, cols, device=device)
     th.bmm(a, b, out=out)
+    synchronize(device)
     times = []
     for _ in range(repeats):
         loops, start = 0, time.perf_counter()
         while True:
             th.bmm(a, b, out=out)
             loops += 1
+            synchronize(device)
             elapsed = time.perf_counter() - start
             if elapsed >= min_seconds:
                 break
@@ -148,11 +162,11 @@ def time_matmul(shape: tuple[int, int, int, int], min_seconds: float = 0.02, rep
 def flop_bound(policy, batch: int) -> tuple[float, int]:
     """Seconds the update's matmuls take alone (each shape timed now) and their multiply-adds."""
     matmuls = update_matmuls(policy, batch)
-    seconds = sum(count * time_matmul(shape) for shape, count in _merged(matmuls).items())
+    seconds = sum(count * time_matmul(shape, device=policy.device) for shape, count in _merged(matmuls).items())
     return seconds, sum(mm.macs for mm in matmuls)
 
 
-def filled_model(algo: str, n: int, obs: str, batch: int, seed: int = 0):
+def filled_model(algo: str, n: int, obs: str, batch: int, seed: int = 0, device: str = "cpu"):
     """A model on simple_spread with ``n`` agents whose replay buffer holds ``batch`` random transitions."""
     from stable_baselines3.common.logger import configure
 
@@ -160,7 +174,7 @@ def filled_model(algo: str, n: int, obs: str, batch: int, seed: int = 0):
     from wrappers import make_mpe_env
 
     env = make_mpe_env("simple_spread_v4", N=n, seed=seed, **OBS_KWARGS[obs])
-    model = MADDPGK("MlpPolicy", env, k=ALGOS[algo], buffer_size=batch, batch_size=batch, seed=seed)
+    model = MADDPGK("MlpPolicy", env, k=ALGOS[algo], buffer_size=batch, batch_size=batch, seed=seed, device=device)
     model.set_logger(configure(None, []))
     rng = np.random.default_rng(seed)
     groups = model.agent_groups
@@ -184,12 +198,16 @@ def filled_model(algo: str, n: int, obs: str, batch: int, seed: int = 0):
 
 
 def timed_update(model, batch: int) -> float:
+    synchronize(model.device)
     start = time.perf_counter()
     model.train(gradient_steps=1, batch_size=batch)
+    synchronize(model.device)
     return time.perf_counter() - start
 
 
-def measure(obs: str, sizes: list[int], repeats: int, batch: int, algos: list[str]) -> Iterator[dict]:
+def measure(
+    obs: str, sizes: list[int], repeats: int, batch: int, algos: list[str], device: str = "cpu"
+) -> Iterator[dict]:
     """One row per (n, algo): update seconds (median, min, max), the FLOP bound and the multiply-adds.
 
     Each round times every model's update and then its bound, so that measured / bound is taken within a
@@ -200,7 +218,7 @@ def measure(obs: str, sizes: list[int], repeats: int, batch: int, algos: list[st
         for algo in algos:
             if algo == "maddpg" and obs == "full" and n > MADDPG_FULL_MAX:
                 continue
-            models[algo] = filled_model(algo, n, obs, batch)
+            models[algo] = filled_model(algo, n, obs, batch, device=device)
             timed_update(models[algo], batch)  # warm-up
         candidates = {}
         for algo, model in models.items():
@@ -213,6 +231,7 @@ def measure(obs: str, sizes: list[int], repeats: int, batch: int, algos: list[st
             bound = statistics.median(results[f"{algo} bound"])
             ratio = statistics.median(t / b for t, b in zip(results[algo], results[f"{algo} bound"], strict=True))
             row = {
+                "device": str(model.device),
                 "obs": obs,
                 "n_agents": n,
                 "algo": algo,
@@ -288,12 +307,10 @@ def plot(rows: list[dict], path: str, machine: str) -> None:
             ax.plot(n, [row["seconds"] for row in mine], marker="o", color=color, label=f"{label}: measured")
             ax.fill_between(n, [r["min"] for r in mine], [r["max"] for r in mine], color=color, alpha=0.2, lw=0)
             ax.plot(n, [row["bound_seconds"] for row in mine], ls="--", color=color, label=f"{label}: FLOP bound")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
+        log_log(ax, [row["n_agents"] for row in rows if row["obs"] == obs])
         ax.set_xlabel("number of agents n")
         ax.set_ylabel("seconds per update of all agents (batch 1024)")
         ax.set_title(f"One update, {obs} observations")
-        ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize="small")
     save_figure(figure, path, machine)
 
@@ -305,8 +322,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--algos", nargs="+", choices=list(ALGOS), default=list(ALGOS))
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--device", default="cpu", help='torch device of the networks and the buffer ("cuda")')
     parser.add_argument("--out", default=f"{BENCHMARK_DIR}/update", help="writes OUT.csv and OUT.png")
     args = parser.parse_args(argv)
+    check_device(parser, args.device)
     for name in ("repeats", "batch_size"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -315,7 +334,11 @@ def main(argv: list[str] | None = None) -> None:
     set_single_thread()
     machine = machine_line()
     print(machine)
-    rows = [row for obs in args.obs for row in measure(obs, args.agents, args.repeats, args.batch_size, args.algos)]
+    rows = [
+        row
+        for obs in args.obs
+        for row in measure(obs, args.agents, args.repeats, args.batch_size, args.algos, args.device)
+    ]
     for line in comparisons(rows):
         print(line)
     write_csv(f"{args.out}.csv", rows)
