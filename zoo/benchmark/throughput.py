@@ -26,15 +26,25 @@ def timed_steps(n: int) -> int:
     return steps - steps % 100
 
 
-def warmed_up_model(n: int, k: int):
+def warmed_up_model(n: int, k: int | None, **kwargs):
     """MADDPG-K at the paper's settings on simple_spread with ``n`` agents, trained past ``learning_starts`` so
-    that every timed round includes updates."""
+    that every timed round includes updates.
+
+    :param kwargs: other arguments of ``MADDPGK`` (default: its own, the paper's settings)
+    """
     from sb3_maddpgk import MADDPGK
     from wrappers import make_mpe_env
 
-    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=n, seed=0), k=k, seed=0)
+    model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=n, seed=0), k=k, seed=0, **kwargs)
     model.learn(model.learning_starts + 200)
     return model
+
+
+def learn_steps_per_second(model, steps: int) -> float:
+    """Env steps per second of one ``learn(steps)`` that continues ``model``'s run (updates included)."""
+    start = time.perf_counter()
+    model.learn(steps, reset_num_timesteps=False)
+    return steps / (time.perf_counter() - start)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -50,14 +60,12 @@ def main(argv: list[str] | None = None) -> None:
     for n in args.agents:
         steps = timed_steps(n)
         model = warmed_up_model(n, args.k)
-
-        def timed_learn(model=model, steps=steps):
-            start = time.perf_counter()
-            model.learn(steps, reset_num_timesteps=False)
-            return steps / (time.perf_counter() - start)
-
         results = interleaved(
-            {"bare": lambda n=n, steps=steps: bare_steps_per_second(n, steps), "learn": timed_learn}, args.repeats
+            {
+                "bare": lambda n=n, steps=steps: bare_steps_per_second(n, steps),
+                "learn": lambda model=model, steps=steps: learn_steps_per_second(model, steps),
+            },
+            args.repeats,
         )
         ratios = [learn / bare for learn, bare in zip(results["learn"], results["bare"])]
         ratio, low, high = summary(ratios)
