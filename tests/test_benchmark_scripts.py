@@ -96,3 +96,22 @@ def test_entry_point_lists_and_refuses(capsys):
     assert "unknown benchmark 'nope'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         update.main(["--device", "no-such-device"])
+
+
+def test_neighbors_rows_agree_with_brute_force_and_plot(tmp_path):
+    import numpy as np
+
+    from zoo.benchmark import neighbors
+
+    search = neighbors.bench_search([(2, 10, (2, 8))], 1, np.random.default_rng(0), "search")
+    assert {(row["k"], row["what"].split(" ")[0]) for row in search} == {
+        (k, s) for k in (2, 8) for s in neighbors.STRATEGIES
+    }
+    assert all(row["ratio"] > 0 for row in search)
+    memory = neighbors.bench_memory()
+    # Index sets cost bytes that MADDPG's buffer does not have, more for a wider k.
+    by = {(row["n_agents"], row["k"]): row["median"] for row in memory}
+    assert by[48, "None"] < by[48, 2] < by[48, 8]
+    assert all(row["ratio"] == pytest.approx(1.0) for row in memory)
+    neighbors.plot(search, memory, str(tmp_path / "neighbors.png"), "machine: test")
+    assert (tmp_path / "neighbors.png").read_bytes()[:4] == b"\x89PNG"

@@ -1,6 +1,9 @@
 """Neighbour search, critic-input gather and replay-buffer memory: the figures behind ``"auto"``.
 
-    python -m zoo.benchmark.neighbors --repeats 5 --out docs/results/neighbors.csv
+    python -m zoo.benchmark neighbors --repeats 5
+
+Writes ``docs/benchmarks/neighbors.csv`` (every row) and ``docs/benchmarks/neighbors.png`` (seconds per
+call against E x n for each strategy, and replay-buffer bytes per transition against n).
 
 Positions are uniform in ``[-1, 1]^2`` (MPE spawns agents uniformly in that square, whatever N).
 Each (E, n, k) row times every strategy interleaved, checks that each returns exactly what
@@ -17,7 +20,16 @@ import time
 import numpy as np
 from gymnasium import spaces
 
-from zoo.benchmark.common import interleaved, machine_line, set_single_thread, summary
+from zoo.benchmark.common import (
+    BENCHMARK_DIR,
+    interleaved,
+    log_log,
+    machine_line,
+    new_figure,
+    save_figure,
+    set_single_thread,
+    summary,
+)
 from zoo.tables import write_csv
 
 KS = (2, 8)
@@ -113,15 +125,13 @@ def bench_gather(repeats: int, rng: np.random.Generator, n: int = 48, k: int = 2
     act = th.nn.functional.one_hot(th.as_tensor(rng.integers(0, n_actions, (batch, n))), n_actions).float()
     search = NeighborSearch(k, groups)
     rows_k = th.as_tensor(search(rng.uniform(-1, 1, (batch, n, 2))).astype(np.int64))
-    own = th.zeros(n, batch, n_actions, requires_grad=True)
     layout_k = critic_layout(groups, k)[group.name]
     layout_all = critic_layout(groups, None)[group.name]
 
     def update(rows, layout):
-        # An update gathers three times: the critic's input, the target's (next state), the actor's.
+        # An update gathers twice: the critic's input (which the actor step reuses) and the target's.
         gather_critic_input(obs, act, rows, group, groups, layout)
         gather_critic_input(obs, act, rows, group, groups, layout)
-        gather_critic_input(obs, act, rows, group, groups, layout, own_actions=own)
 
     times = interleaved(
         {
@@ -139,7 +149,7 @@ def bench_gather(repeats: int, rng: np.random.Generator, n: int = 48, k: int = 2
                 "n_envs": batch,
                 "n_agents": n,
                 "k": name,
-                "what": f"3 gathers, obs {obs_dim}, action {n_actions}",
+                "what": f"2 gathers, obs {obs_dim}, action {n_actions}",
                 "unit": "s",
                 "median": median,
                 "min": low,
@@ -156,7 +166,7 @@ def bench_memory() -> list[dict]:
     from sb3_maddpgk.common.neighbors import NeighborSearch
 
     out = []
-    for n, k in [(3, 2), (24, 2), (48, 2), (48, 8), (48, None), (300, 8)]:
+    for n, k in [(n, k) for n in (3, 12, 24, 48, 96, 300) for k in (2, 8, None)]:
         groups = _groups(n, 18, 5)
         width = None if k is None else NeighborSearch(k).width_for(n)
         buffer = NeighborReplayBuffer(1000, agent_groups=groups, device="cpu", neighbor_width=width)
@@ -211,16 +221,43 @@ def _goals(rows: list[dict]) -> bool:
     return ok
 
 
-def main() -> None:
+def plot(search: list[dict], memory: list[dict], path: str, machine: str) -> None:
+    """Seconds per call against E x n per strategy (k=2 solid, k=8 dashed), and bytes per transition against n."""
+    figure, (ax, mem) = new_figure(2)
+    for i, strategy in enumerate(STRATEGIES):
+        for k, style in zip(KS, ("-", "--"), strict=True):
+            mine = [r for r in search if r["k"] == k and r["what"].split(" ")[0] == strategy]
+            points = sorted({r["n_envs"] * r["n_agents"]: r["median"] for r in mine}.items())
+            if points:
+                ax.plot(*zip(*points), style, marker="o", color=f"C{i}", label=f"{strategy}, k={k}")
+    log_log(ax, [r["n_envs"] * r["n_agents"] for r in search])
+    ax.tick_params(axis="x", labelrotation=45)
+    ax.set_xlabel("agents in all, E envs x n agents")
+    ax.set_ylabel("seconds per call")
+    ax.set_title("Neighbour search (uniform positions)")
+    ax.legend(fontsize="x-small", ncol=2)
+    for i, k in enumerate(dict.fromkeys(r["k"] for r in memory)):
+        mine = sorted((r["n_agents"], r["median"]) for r in memory if r["k"] == k)
+        mem.plot(*zip(*mine), marker="o", color=f"C{i}", label="MADDPG (no index sets)" if k == "None" else f"k={k}")
+    log_log(mem, [r["n_agents"] for r in memory])
+    mem.set_xlabel("number of agents n")
+    mem.set_ylabel("replay-buffer bytes per transition")
+    mem.set_title("Buffer memory (obs 18, Discrete(5))")
+    mem.legend(fontsize="small")
+    save_figure(figure, path, machine)
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=5, help="interleaved repetitions per row")
-    parser.add_argument("--out", default="docs/results/neighbors.csv", help="CSV of the raw numbers")
+    parser.add_argument("--out", default=f"{BENCHMARK_DIR}/neighbors", help="writes OUT.csv and OUT.png")
     parser.add_argument("--no-calibration", action="store_true", help="skip the extra rows behind the auto thresholds")
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     set_single_thread()
-    print(machine_line())
+    machine = machine_line()
+    print(machine)
     rng = np.random.default_rng(args.seed)
 
     search = bench_search(SIZES, args.repeats, rng, "search")
@@ -232,7 +269,7 @@ def main() -> None:
         _print_search(calibration)
 
     gather = bench_gather(args.repeats, rng)
-    print("\ncritic-input gather per update (3 gathers), n=48, batch 1024, obs 18, Discrete(5)")
+    print("\ncritic-input gather per update (2 gathers), n=48, batch 1024, obs 18, Discrete(5)")
     for r in gather:
         print(f"  {r['k']:<22} {1e3 * r['median']:8.2f} ms ({1e3 * r['min']:.2f}-{1e3 * r['max']:.2f})")
 
@@ -244,8 +281,9 @@ def main() -> None:
     print()
     ok = _goals(search)
     print(f"all goals: {'PASS' if ok else 'FAIL'}")
-    write_csv(args.out, search + calibration + gather + memory)
-    print(f"wrote {args.out}")
+    write_csv(f"{args.out}.csv", search + calibration + gather + memory)
+    plot(search + calibration, memory, f"{args.out}.png", machine)
+    print(f"wrote {args.out}.csv and {args.out}.png")
 
 
 if __name__ == "__main__":
