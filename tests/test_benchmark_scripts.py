@@ -115,3 +115,23 @@ def test_neighbors_rows_agree_with_brute_force_and_plot(tmp_path):
     assert all(row["ratio"] == pytest.approx(1.0) for row in memory)
     neighbors.plot(search, memory, str(tmp_path / "neighbors.png"), "machine: test")
     assert (tmp_path / "neighbors.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_gpu_benchmark_stops_before_any_work_without_a_gpu(capsys):
+    import torch as th
+
+    from zoo.benchmark import gpu
+
+    with pytest.raises(SystemExit):
+        gpu.main(["--device", "cpu"])
+    assert "measures a CUDA device" in capsys.readouterr().err
+    if not th.cuda.is_available():
+        with pytest.raises(SystemExit):
+            gpu.main([])
+        assert "sees no CUDA GPU" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a CUDA GPU")
+def test_update_on_the_gpu(tmp_path):
+    rows = list(update.measure("bounded", [2], repeats=1, batch=16, algos=["maddpgk"], device="cuda"))
+    assert rows[0]["device"].startswith("cuda") and rows[0]["seconds"] > 0

@@ -32,8 +32,9 @@ def machine_line() -> str:
                     break
     except OSError:
         pass
+    gpu = f", GPU {th.cuda.get_device_name()}" if th.cuda.is_available() else ""
     return (
-        f"machine: {cpu}, {os.cpu_count()} cores, python {platform.python_version()}, "
+        f"machine: {cpu}, {os.cpu_count()} cores{gpu}, python {platform.python_version()}, "
         f"torch {th.__version__} ({th.get_num_threads()} threads), numpy {np.__version__}"
     )
 
