@@ -84,3 +84,13 @@ def test_bad_env_kwargs_are_named(kwargs, message):
 def test_bad_factory_arguments_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         make_mpe_env("simple_spread_v4", **kwargs)
+
+
+def test_make_vmas_env_without_vmas_names_the_extra(monkeypatch):
+    import sys
+
+    from wrappers import make_vmas_env
+
+    monkeypatch.setitem(sys.modules, "vmas", None)  # `import vmas` now raises ImportError
+    with pytest.raises(ImportError, match=r'pip install "sb3-maddpgk\[vmas\]"'):
+        make_vmas_env("simple_spread", n_envs=2)

@@ -1,8 +1,9 @@
-"""Environment side of sb3-maddpgk: PettingZoo wrappers, environment ids and MPE factories."""
+"""Environment side of sb3-maddpgk: PettingZoo wrappers, environment ids, MPE and VMAS factories."""
 
 from wrappers.mpe import check_env_kwargs, make_mpe_env, make_mpe_parallel_env
 from wrappers.positions import AgentPositions, mpe_positions
 from wrappers.registry import MPE_ENVS, RetiredEnvError, UnknownEnvError, canonical_env_id, resolve_env
+from wrappers.vmas import make_vmas_env, vmas_scenarios
 
 __all__ = [
     "MPE_ENVS",
@@ -13,6 +14,8 @@ __all__ = [
     "check_env_kwargs",
     "make_mpe_env",
     "make_mpe_parallel_env",
+    "make_vmas_env",
     "mpe_positions",
     "resolve_env",
+    "vmas_scenarios",
 ]
