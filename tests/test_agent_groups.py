@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from sb3_maddpgk.common.agent_groups import AgentGroups, group_name_of
+from sb3_maddpgk.common.agent_groups import AgentGroups, group_name_of, sample_actions
 
 
 def _box(n):
@@ -57,3 +57,24 @@ def test_bad_group_mapping_and_spaces_raise():
         AgentGroups.from_spaces(agents, {"agent_0": spaces.Discrete(2)}, {"agent_0": spaces.Discrete(2)})
     with pytest.raises(TypeError, match="Discrete or a 1-D Box"):
         AgentGroups.from_spaces(agents, {"agent_0": _box(2)}, {"agent_0": spaces.MultiBinary(2)})
+
+
+@pytest.mark.parametrize(
+    "space",
+    [
+        spaces.MultiDiscrete([5, 9, 2]),
+        spaces.MultiDiscrete([3, 4], start=[1, -2]),
+        spaces.Box(np.array([[0, -1], [0, 0]], np.float32), np.array([[1, 1], [4, 0]], np.float32)),
+        spaces.Box(-np.inf, np.inf, shape=(2, 3), dtype=np.float32),  # unbounded: sampled one by one
+        spaces.Discrete(4),
+    ],
+)
+def test_sample_actions_draws_what_a_loop_of_sample_draws(space):
+    space.seed(3)
+    looped = np.stack([space.sample() for _ in range(17)])
+    space.seed(3)
+    batched = sample_actions(space, 17)
+    assert batched.dtype == looped.dtype and batched.shape == (17, *space.shape)
+    np.testing.assert_array_equal(batched, looped)
+    assert all(space.contains(row) for row in batched)
+    assert len(np.unique(batched.reshape(17, -1), axis=0)) > 1

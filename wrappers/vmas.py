@@ -163,7 +163,8 @@ class VmasVecEnv(MultiAgentVecEnv):
         self._start = time.time()
         self._no_agent_infos = types.MappingProxyType({a: types.MappingProxyType({}) for a in names})
         self._actions: th.Tensor | None = None
-        self._obs: np.ndarray | None = None
+        self._never = np.zeros(n, dtype=bool)
+        self._never.setflags(write=False)
         self.has_positions = True
         self.reset_infos = [{} for _ in range(E)]
 
@@ -243,17 +244,21 @@ class VmasVecEnv(MultiAgentVecEnv):
         done_t = terminated | truncated
         self._returns += reward_t
         self._lengths += 1
+        dones = self._to_numpy(done_t)
+        rewards_np = self._to_numpy(reward_t)
+        copy_infos = self._agent_infos(agent_infos)
+        if not dones.any():  # most steps: every copy's flags are the same all-False (read-only) array
+            never = self._never
+            infos: list[dict[str, Any]] = [
+                {"terminated": never, "truncated": never, "agent_infos": copy_infos[e]} for e in range(self.num_envs)
+            ]
+            return self._to_numpy(obs_t), rewards_np, dones, infos
         n = self.n_agents
         term = self._to_numpy(terminated[:, None].expand(-1, n).contiguous())
         trunc = self._to_numpy(truncated[:, None].expand(-1, n).contiguous())
-        dones = self._to_numpy(done_t)
-        rewards_np = self._to_numpy(reward_t)
-        infos: list[dict[str, Any]] = [
-            {"terminated": term[e], "truncated": trunc[e], "agent_infos": agent_infos_e}
-            for e, agent_infos_e in enumerate(self._agent_infos(agent_infos))
+        infos = [
+            {"terminated": term[e], "truncated": trunc[e], "agent_infos": copy_infos[e]} for e in range(self.num_envs)
         ]
-        if not bool(done_t.any()):
-            return self._to_numpy(obs_t), rewards_np, dones, infos
         # the true last state of the finished copies, before they are reset
         final_obs = self._to_numpy(obs_t)
         final_positions = self._positions()

@@ -275,3 +275,16 @@ def stacked_spaces(groups: AgentGroups) -> tuple[spaces.Space, spaces.Space]:
             low[group.indices, :width] = group.action_space.low
             high[group.indices, :width] = group.action_space.high
     return observation_space, spaces.Box(low, high, dtype=np.float32)
+
+
+def sample_actions(space: spaces.Space, n: int) -> np.ndarray:
+    """``n`` uniform random samples of ``space`` stacked on a new axis 0, equal to
+    ``np.stack([space.sample() for _ in range(n)])`` value for value (the same draws from ``space.np_random``,
+    in the same order), in one call for the stacked spaces of :func:`stacked_spaces` (``MultiDiscrete``, and a
+    ``Box`` bounded on every side); other spaces are sampled one by one."""
+    if isinstance(space, spaces.MultiDiscrete):
+        draws = space.np_random.random((n, *space.nvec.shape))
+        return (draws * space.nvec).astype(space.dtype) + space.start
+    if isinstance(space, spaces.Box) and space.dtype.kind == "f" and space.is_bounded("both"):
+        return space.np_random.uniform(space.low, space.high, size=(n, *space.shape)).astype(space.dtype)
+    return np.stack([space.sample() for _ in range(n)])

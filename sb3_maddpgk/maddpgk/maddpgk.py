@@ -19,7 +19,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
 
 from sb3_maddpgk import __version__
-from sb3_maddpgk.common.agent_groups import AgentGroups
+from sb3_maddpgk.common.agent_groups import AgentGroups, sample_actions
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.critic_inputs import critic_input_dim, critic_layout, gather_critic_input
@@ -376,7 +376,7 @@ class MADDPGK(OffPolicyAlgorithm):
         ``action_noise`` on ``tanh`` groups only, clamped to [-1, 1].
         """
         if self.num_timesteps < learning_starts:
-            env_actions = np.stack([self.action_space.sample() for _ in range(n_envs)])
+            env_actions = sample_actions(self.action_space, n_envs)  # SB3 samples env by env; the same draws
             with th.no_grad():
                 critic_actions = self.policy.to_critic_form(th.as_tensor(env_actions, device=self.device))
             return env_actions, critic_actions.cpu().numpy()
