@@ -271,3 +271,20 @@ def test_cuda_keeps_tensors_on_the_device():
         obs, rewards, dones, infos = env.step(_random_actions(env, rng))
     assert dones.all() and infos[0]["terminal_observation"].shape == (3, 14)
     np.testing.assert_allclose(env.positions(), obs[:, :, :2], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_benchmark_collects_exactly_the_steps_it_times():
+    from zoo.benchmark.vmas import collect_steps_per_second, collection_models, evaluate
+
+    models = collection_models(n_agents=3, n_envs=4, k=2, steps=25)
+    for name, model in models.items():
+        before = model.num_timesteps
+        assert collect_steps_per_second(model, 25) > 0
+        assert model.num_timesteps - before == 25 * 4, name  # one train_freq per learn() call, no more
+        assert model._n_updates == 0, name  # gradient_steps=0: collection only
+    assert models["collect_random"].num_timesteps < models["collect_random"].learning_starts
+    assert models["collect_actor"].num_timesteps > models["collect_actor"].learning_starts
+    noop = evaluate(lambda obs: np.zeros(obs.shape[:2], dtype=np.int64), n_episodes=3, seed=5)
+    again = evaluate(lambda obs: np.zeros(obs.shape[:2], dtype=np.int64), n_episodes=3, seed=5)
+    assert noop == again and len(noop) == 3 and all(r < 0 for r in noop)
