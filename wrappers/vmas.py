@@ -228,10 +228,8 @@ class VmasVecEnv(MultiAgentVecEnv):
         self._actions = tensor.to(th.float32) if self.continuous_actions else tensor.to(th.int64)
 
     def _agent_actions(self, actions: th.Tensor) -> list[th.Tensor]:
-        if not self.continuous_actions:
-            if actions.ndim == 2:
-                return [actions[:, i] for i in range(self.n_agents)]
-            return [actions[:, i, 0] for i in range(self.n_agents)]  # a mixed layout's integer column
+        if not self.continuous_actions:  # VMAS makes every agent discrete or none: [n_envs, n_agents] integers
+            return [actions[:, i] for i in range(self.n_agents)]
         return [actions[:, i, :width] for i, width in enumerate(self._act_widths)]
 
     def step_wait(self):
