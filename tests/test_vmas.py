@@ -288,3 +288,21 @@ def test_benchmark_collects_exactly_the_steps_it_times():
     noop = evaluate(lambda obs: np.zeros(obs.shape[:2], dtype=np.int64), n_episodes=3, seed=5)
     again = evaluate(lambda obs: np.zeros(obs.shape[:2], dtype=np.int64), n_episodes=3, seed=5)
     assert noop == again and len(noop) == 3 and all(r < 0 for r in noop)
+
+
+def test_benchmark_reference_policy_covers_the_landmarks():
+    from zoo.benchmark.vmas import reference_actions
+
+    env = make_vmas_env("simple_spread", n_envs=16, N=3, seed=11, max_cycles=None)
+    obs = env.reset()
+
+    def uncovered(obs):  # sum over landmarks of the nearest agent's distance, per copy
+        offsets = obs[:, :, 4:10].reshape(16, 3, 3, 2)
+        return np.linalg.norm(offsets, axis=-1).min(axis=1).sum(axis=1)
+
+    start = uncovered(obs)
+    actions = reference_actions(obs)
+    assert actions.shape == (16, 3) and actions.min() >= 0 and actions.max() <= 8
+    for _ in range(40):
+        obs, *_ = env.step(reference_actions(obs))
+    assert (uncovered(obs) < 0.5 * start).mean() > 0.8

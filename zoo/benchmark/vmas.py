@@ -20,7 +20,8 @@ SB3's default of 4 episodes would dump n_envs / 4 times at every episode end).
 
 The learning run trains MADDPG-K (k=2) on VMAS simple_spread N=3 with the paper's ratio of one gradient step
 per 100 transitions (``update_schedule``), evaluates the deterministic policy on held-out seeds along the way,
-and reports random play and the no-op policy (every agent idle) on the same evaluation episodes.
+and reports random play, the no-op policy (every agent idle) and a hand-coded reference (each agent heads for
+its landmark under the best assignment) on the same evaluation episodes.
 """
 
 from __future__ import annotations
@@ -225,6 +226,23 @@ def evaluate(policy_fn, n_episodes: int, seed: int, n_agents: int = 3) -> list[f
     return returns.tolist()
 
 
+def reference_actions(obs: np.ndarray, dead_zone: float = 0.02) -> np.ndarray:
+    """A hand-coded simple_spread policy from VMAS's observations: every step, the agent-to-landmark assignment
+    with the least total distance (all permutations, so for small N), and each agent pushes toward its
+    landmark on each axis (VMAS's discrete action ``3 * x + y`` with 0 stay, 1 minus, 2 plus), staying within
+    ``dead_zone``."""
+    import itertools
+
+    n_envs, n = obs.shape[:2]
+    offsets = obs[:, :, 4 : 4 + 2 * n].reshape(n_envs, n, n, 2)  # [env, agent, landmark, xy], landmark - agent
+    perms = np.array(list(itertools.permutations(range(n))))  # [P, n]: agent i takes landmark perm[i]
+    cost = np.linalg.norm(offsets, axis=-1)[:, np.arange(n), perms].sum(-1)  # [env, P]
+    best = perms[cost.argmin(axis=1)]  # [env, n]
+    target = offsets[np.arange(n_envs)[:, None], np.arange(n)[None, :], best]  # [env, n, xy]
+    axis = np.where(target > dead_zone, 2, np.where(target < -dead_zone, 1, 0))
+    return axis[..., 0] * 3 + axis[..., 1]
+
+
 def learning(args) -> list[dict]:
     import torch as th
 
@@ -235,13 +253,14 @@ def learning(args) -> list[dict]:
     rng = np.random.default_rng(eval_seed)
     random_returns = evaluate(lambda obs: rng.integers(0, 9, size=obs.shape[:2]), n_eval, eval_seed, n_agents)
     noop_returns = evaluate(lambda obs: np.zeros(obs.shape[:2], dtype=np.int64), n_eval, eval_seed, n_agents)
+    reference_returns = evaluate(reference_actions, n_eval, eval_seed, n_agents)
     rows = [
-        {"policy": "random", "seed": "", "env_steps": "", "return_mean": float(np.mean(random_returns))},
-        {"policy": "no-op", "seed": "", "env_steps": "", "return_mean": float(np.mean(noop_returns))},
+        {"policy": name, "seed": "", "env_steps": "", "return_mean": float(np.mean(r)), "return_std": float(np.std(r))}
+        for name, r in (("random", random_returns), ("no-op", noop_returns), ("reference", reference_returns))
     ]
     print(
-        f"random play {np.mean(random_returns):.1f}, no-op (all idle) {np.mean(noop_returns):.1f} "
-        f"(team return over {n_eval} held-out episodes)"
+        f"random play {np.mean(random_returns):.1f}, no-op (all idle) {np.mean(noop_returns):.1f}, hand-coded "
+        f"reference {np.mean(reference_returns):.1f} (team return over {n_eval} held-out episodes)"
     )
     schedule = update_schedule(args.n_envs, args.transitions_per_gradient_step)
     print(
@@ -296,7 +315,7 @@ def plot_learning(rows: list[dict], path: str, machine: str) -> None:
     for values in table:
         axes.plot(steps, values, color="C0", alpha=0.35, linewidth=1)
     axes.plot(steps, table.mean(axis=0), color="C0", linewidth=2, label=f"MADDPG-K k=2, mean of {len(seeds)} seeds")
-    for policy, color, linestyle in (("random", "C3", "--"), ("no-op", "k", ":")):
+    for policy, color, linestyle in (("random", "C3", "--"), ("no-op", "k", ":"), ("reference", "C2", "-.")):
         value = next(r["return_mean"] for r in rows if r["policy"] == policy)
         axes.axhline(value, color=color, linestyle=linestyle, label=f"{policy} ({value:.0f})")
     axes.set(xlabel="env steps (transitions)", ylabel="team return, held-out episodes")
