@@ -261,6 +261,12 @@ def test_algorithms_learn_save_and_load(algo, continuous, tmp_path):
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], actions)
 
 
+@pytest.mark.skipif(th.cuda.is_available(), reason="checks the error on a machine without CUDA")
+def test_cuda_without_a_device_is_refused_up_front():
+    with pytest.raises(ValueError, match=r"device='cuda' was asked for, but torch sees no CUDA device"):
+        make_vmas_env("simple_spread", n_envs=2, device="cuda")
+
+
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_keeps_tensors_on_the_device():
     env = make_vmas_env("simple_spread", n_envs=N_ENVS, N=3, seed=0, device="cuda", max_cycles=3)
