@@ -87,6 +87,7 @@ def test_bad_factory_arguments_are_named(kwargs, message):
 
 
 def test_make_vmas_env_without_vmas_names_the_extra(monkeypatch):
+    import subprocess
     import sys
 
     from wrappers import make_vmas_env
@@ -94,3 +95,8 @@ def test_make_vmas_env_without_vmas_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "vmas", None)  # `import vmas` now raises ImportError
     with pytest.raises(ImportError, match=r'pip install "sb3-maddpgk\[vmas\]"'):
         make_vmas_env("simple_spread", n_envs=2)
+    # and `import wrappers` itself needs no vmas: a fresh interpreter where vmas cannot be imported
+    code = "import sys; sys.modules['vmas'] = None; import wrappers; print(wrappers.make_vmas_env.__name__)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "make_vmas_env"
