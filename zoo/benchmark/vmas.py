@@ -12,7 +12,10 @@ thread, the CPU. Each round times, interleaved (A B C D A B C D ...):
 - ``collect_random``: ``MADDPGK.learn()`` (k=2) before ``learning_starts``: uniformly random actions,
   neighbour search and replay-buffer writes, no updates;
 - ``collect_actor``: ``learn()`` past ``learning_starts`` with ``gradient_steps=0``: the actors choose the
-  actions (with exploration), still no updates.
+  actions (with exploration), still no updates;
+- ``collect_random_gc_frozen``: ``collect_random`` inside ``gc.freeze()`` ... ``gc.unfreeze()``: SB3's
+  interface builds ``n_envs`` info dicts per step, and at thousands of copies that churn runs Python's cyclic
+  garbage collector over every live object often; frozen objects are left out of its passes.
 
 Ratios to ``vmas`` are taken per round. The goal: ``collect_random`` at N=3 x 1,024 copies >= 100,000
 env-steps/s. ``learn()`` runs with ``log_interval=n_envs`` (one log dump per episode end of all copies;
@@ -51,7 +54,7 @@ from zoo.tables import write_csv  # noqa: E402
 GOAL_STEPS_PER_S = 100_000
 GOAL_AT = (3, 1024)
 SETTINGS = [(3, 64), (3, 1024), (3, 4096), (24, 256)]
-MODES = ("vmas", "vec_env", "collect_random", "collect_actor")
+MODES = ("vmas", "vec_env", "collect_random", "collect_actor", "collect_random_gc_frozen")
 
 
 def timed_steps(n_agents: int, n_envs: int) -> int:
@@ -89,6 +92,17 @@ def collect_steps_per_second(model, steps: int) -> float:
     start = time.perf_counter()
     model.learn(steps * n_envs, reset_num_timesteps=False, log_interval=n_envs)
     return steps * n_envs / (time.perf_counter() - start)
+
+
+def collect_frozen_steps_per_second(model, steps: int) -> float:
+    """:func:`collect_steps_per_second` with every object alive now left out of the garbage collector's passes."""
+    import gc
+
+    gc.freeze()
+    try:
+        return collect_steps_per_second(model, steps)
+    finally:
+        gc.unfreeze()
 
 
 def collection_models(n_agents: int, n_envs: int, k: int, steps: int, seed: int = 0):
@@ -145,6 +159,9 @@ def throughput(args) -> list[dict]:
             "vec_env": lambda venv=venv, steps=steps, rng=rng: vec_env_steps_per_second(venv, steps, rng),
             "collect_random": lambda m=models["collect_random"], steps=steps: collect_steps_per_second(m, steps),
             "collect_actor": lambda m=models["collect_actor"], steps=steps: collect_steps_per_second(m, steps),
+            "collect_random_gc_frozen": lambda m=models["collect_random"], steps=steps: collect_frozen_steps_per_second(
+                m, steps
+            ),
         }
         results = interleaved(candidates, args.repeats)
         for mode in MODES:
@@ -181,7 +198,13 @@ def throughput(args) -> list[dict]:
 
 def plot_throughput(rows: list[dict], path: str, machine: str) -> None:
     figure, axes = new_figure(2, width=5.5)
-    styles = {"vmas": "k-o", "vec_env": "C0-s", "collect_random": "C1-^", "collect_actor": "C2-v"}
+    styles = {
+        "vmas": "k-o",
+        "vec_env": "C0-s",
+        "collect_random": "C1-^",
+        "collect_actor": "C2-v",
+        "collect_random_gc_frozen": "C4--^",
+    }
     for mode in MODES:
         line = [r for r in rows if r["mode"] == mode and r["n_agents"] == 3]
         if not line:
@@ -203,7 +226,7 @@ def plot_throughput(rows: list[dict], path: str, machine: str) -> None:
     axes[0].axhline(GOAL_STEPS_PER_S, color="0.6", linestyle=":", label=f"goal {GOAL_STEPS_PER_S:,} at 1,024")
     axes[0].set(xscale="log", yscale="log", xlabel="n_envs (VMAS copies)", ylabel="env-steps / s")
     axes[0].set_title("simple_spread N=3 (stars: N=24 x 256)", fontsize=9)
-    axes[1].set(xscale="log", xlabel="n_envs", ylabel="ratio to VMAS stepping alone (same round)", ylim=(0, 1.1))
+    axes[1].set(xscale="log", xlabel="n_envs", ylabel="ratio to VMAS stepping alone (same round)", ylim=(0, 1.2))
     axes[0].legend(fontsize=7)
     save_figure(figure, path, machine)
 
