@@ -19,7 +19,7 @@ from zoo.benchmark.common import BENCHMARK_DIR
 RUNS = {
     "update": ["--obs", "full", "bounded", "--agents", "3", "12", "48", "--repeats", "5"],
     "throughput": ["--agents", "3", "24", "--repeats", "5"],
-    "vmas": ["--n-envs", "64", "1024", "4096", "--repeats", "5"],
+    "vmas": ["--repeats", "5"],
 }
 
 

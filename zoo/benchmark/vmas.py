@@ -30,18 +30,13 @@ its landmark under the best assignment) on the same evaluation episodes.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
-# OpenBLAS (numpy's matmuls: the actors choose collection actions with numpy) reads its thread count when numpy
-# is first imported, so one thread is set before any import that loads numpy.
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 from zoo.benchmark.common import (
     BENCHMARK_DIR,
+    check_device,
     interleaved,
     machine_line,
     new_figure,
@@ -49,7 +44,7 @@ from zoo.benchmark.common import (
     set_single_thread,
     summary,
 )
-from zoo.tables import write_csv  # noqa: E402
+from zoo.tables import write_csv
 
 GOAL_STEPS_PER_S = 100_000
 GOAL_AT = (3, 1024)
@@ -72,7 +67,7 @@ def vmas_steps_per_second(env, steps: int, generator) -> float:
     n_envs, n_agents = env.num_envs, env.n_agents
     start = time.perf_counter()
     for _ in range(steps):
-        actions = th.randint(0, 9, (n_agents, n_envs), generator=generator)
+        actions = th.randint(0, 9, (n_agents, n_envs), generator=generator, device=generator.device)
         _, _, terminated, truncated, _ = env.step(list(actions))
         if bool((terminated | truncated).all()):
             env.reset()
@@ -105,7 +100,7 @@ def collect_frozen_steps_per_second(model, steps: int) -> float:
         gc.unfreeze()
 
 
-def collection_models(n_agents: int, n_envs: int, k: int, steps: int, seed: int = 0):
+def collection_models(n_agents: int, n_envs: int, k: int, steps: int, seed: int = 0, device: str = "cpu"):
     """The two collecting models, warmed up: one before ``learning_starts`` (random actions), one past it with
     ``gradient_steps=0`` (actor actions, no updates); each ``learn()`` call collects ``steps`` vec-env steps
     (``train_freq``: SB3 collects a whole ``train_freq`` per call)."""
@@ -114,7 +109,7 @@ def collection_models(n_agents: int, n_envs: int, k: int, steps: int, seed: int 
 
     models = {}
     for name, learning_starts in (("collect_random", 10**12), ("collect_actor", 0)):
-        env = make_vmas_env("simple_spread", n_envs=n_envs, N=n_agents, seed=seed)
+        env = make_vmas_env("simple_spread", n_envs=n_envs, N=n_agents, seed=seed, device=device)
         model = MADDPGK(
             "MlpPolicy",
             env,
@@ -124,6 +119,7 @@ def collection_models(n_agents: int, n_envs: int, k: int, steps: int, seed: int 
             train_freq=steps,
             buffer_size=max(100_000, 2 * steps * n_envs),
             seed=seed,
+            device=device,
         )
         model.learn(steps * n_envs, log_interval=n_envs)
         models[name] = model
@@ -149,11 +145,12 @@ def throughput(args) -> list[dict]:
             seed=0,
             terminated_truncated=True,
             n_agents=n_agents,
+            device=args.device,
         )
-        venv = make_vmas_env("simple_spread", n_envs=n_envs, N=n_agents, seed=0)
+        venv = make_vmas_env("simple_spread", n_envs=n_envs, N=n_agents, seed=0, device=args.device)
         venv.reset()
-        models = collection_models(n_agents, n_envs, args.k, steps)
-        generator, rng = th.Generator().manual_seed(0), np.random.default_rng(0)
+        models = collection_models(n_agents, n_envs, args.k, steps, device=args.device)
+        generator, rng = th.Generator(device=args.device).manual_seed(0), np.random.default_rng(0)
         candidates = {
             "vmas": lambda bare=bare, steps=steps, generator=generator: vmas_steps_per_second(bare, steps, generator),
             "vec_env": lambda venv=venv, steps=steps, rng=rng: vec_env_steps_per_second(venv, steps, rng),
@@ -169,6 +166,7 @@ def throughput(args) -> list[dict]:
             ratio, ratio_low, ratio_high = summary([a / b for a, b in zip(results[mode], results["vmas"])])
             rows.append(
                 {
+                    "device": args.device,
                     "n_agents": n_agents,
                     "n_envs": n_envs,
                     "mode": mode,
@@ -362,22 +360,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--learning-rate", type=float, default=1e-2)
     parser.add_argument("--learning-starts", type=int, default=25_600)
     parser.add_argument("--buffer-size", type=int, default=100_000)
-    parser.add_argument("--out", default=None, help="CSV path (the PNG goes beside it)")
+    parser.add_argument("--device", default="cpu", help='torch device of VMAS and the networks ("cuda")')
+    parser.add_argument("--out", default=None, help="writes OUT.csv and OUT.png (default docs/benchmarks/NAME)")
     args = parser.parse_args(argv)
+    check_device(parser, args.device)
     set_single_thread()
     machine = machine_line()
     print(machine)
     name = "vmas_learning" if args.learning else "vmas"
-    out = args.out or f"{BENCHMARK_DIR}/{name}.csv"
+    out = (args.out or f"{BENCHMARK_DIR}/{name}").removesuffix(".csv")
     if args.learning:
         rows = learning(args)
-        write_csv(out, rows)
-        plot_learning(rows, out.removesuffix(".csv") + ".png", machine)
+        write_csv(f"{out}.csv", rows)
+        plot_learning(rows, f"{out}.png", machine)
     else:
         rows = throughput(args)
-        write_csv(out, rows)
-        plot_throughput(rows, out.removesuffix(".csv") + ".png", machine)
-    print(f"wrote {out} and {out.removesuffix('.csv')}.png")
+        write_csv(f"{out}.csv", rows)
+        plot_throughput(rows, f"{out}.png", machine)
+    print(f"wrote {out}.csv and {out}.png")
 
 
 if __name__ == "__main__":
