@@ -141,7 +141,9 @@ class BatchedMLP(nn.Module):
         for i, (w_in, w_out) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
             layers.append(BatchedLinear(self.n_stored, w_in, w_out))
             if i < len(widths) - 2:
-                layers.append(activation_fn())
+                # A ReLU may overwrite the layer's fresh output (no backward needs it): one pass over the
+                # hidden activations fewer, and no new tensor to allocate.
+                layers.append(nn.ReLU(inplace=True) if activation_fn is nn.ReLU else activation_fn())
         self.net = nn.Sequential(*layers)
 
     def forward(
