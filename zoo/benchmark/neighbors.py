@@ -222,20 +222,30 @@ def _goals(rows: list[dict]) -> bool:
 
 
 def plot(search: list[dict], memory: list[dict], path: str, machine: str) -> None:
-    """Seconds per call against E x n per strategy (k=2 solid, k=8 dashed), and bytes per transition against n."""
-    figure, (ax, mem) = new_figure(2)
-    for i, strategy in enumerate(STRATEGIES):
-        for k, style in zip(KS, ("-", "--"), strict=True):
-            mine = [r for r in search if r["k"] == k and r["what"].split(" ")[0] == strategy]
-            points = sorted({r["n_envs"] * r["n_agents"]: r["median"] for r in mine}.items())
-            if points:
-                ax.plot(*zip(*points), style, marker="o", color=f"C{i}", label=f"{strategy}, k={k}")
-    log_log(ax, [r["n_envs"] * r["n_agents"] for r in search])
-    ax.tick_params(axis="x", labelrotation=45)
-    ax.set_xlabel("agents in all, E envs x n agents")
-    ax.set_ylabel("seconds per call")
-    ax.set_title("Neighbour search (uniform positions)")
-    ax.legend(fontsize="x-small", ncol=2)
+    """Seconds per call of each strategy for each (E envs, n agents), one panel per k, and bytes per transition
+    against n."""
+    import numpy as np
+
+    figure, axes = new_figure(len(KS) + 1, width=5.0)
+    shapes = list(dict.fromkeys((r["n_envs"], r["n_agents"]) for r in search))
+    width = 0.8 / len(STRATEGIES)
+    for ax, k in zip(axes, KS, strict=False):
+        for i, strategy in enumerate(STRATEGIES):
+            times = {
+                (r["n_envs"], r["n_agents"]): r["median"]
+                for r in search
+                if r["k"] == k and r["what"].split(" ")[0] == strategy
+            }
+            xs = [j + (i - (len(STRATEGIES) - 1) / 2) * width for j, shape in enumerate(shapes) if shape in times]
+            ax.bar(xs, [times[shape] for shape in shapes if shape in times], width, color=f"C{i}", label=strategy)
+        ax.set_yscale("log")
+        ax.set_xticks(np.arange(len(shapes)), [f"{e} x {n}" for e, n in shapes], rotation=45, fontsize=7)
+        ax.set_xlabel("E envs x n agents")
+        ax.set_ylabel("seconds per call")
+        ax.set_title(f"Neighbour search, k={k} (uniform positions)")
+        ax.grid(alpha=0.3, axis="y", which="both")
+        ax.legend(fontsize="x-small")
+    mem = axes[-1]
     for i, k in enumerate(dict.fromkeys(r["k"] for r in memory)):
         mine = sorted((r["n_agents"], r["median"]) for r in memory if r["k"] == k)
         mem.plot(*zip(*mine), marker="o", color=f"C{i}", label="MADDPG (no index sets)" if k == "None" else f"k={k}")
@@ -282,7 +292,7 @@ def main(argv: list[str] | None = None) -> None:
     ok = _goals(search)
     print(f"all goals: {'PASS' if ok else 'FAIL'}")
     write_csv(f"{args.out}.csv", search + calibration + gather + memory)
-    plot(search + calibration, memory, f"{args.out}.png", machine)
+    plot(search, memory, f"{args.out}.png", machine)
     print(f"wrote {args.out}.csv and {args.out}.png")
 
 
