@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from gymnasium import spaces
@@ -58,6 +59,9 @@ def _same_space(a: spaces.Space, b: spaces.Space) -> bool:
 class AgentGroup:
     """One group of agents with identical spaces.
 
+    Its widths are derived from the spaces once and kept (``cached_property``): collection and training read
+    them at every step.
+
     :param name: the group's name (``"adversary"``)
     :param agents: the group's agents, in environment order
     :param indices: their positions on the agent axis of stacked arrays
@@ -71,21 +75,21 @@ class AgentGroup:
     observation_space: spaces.Space
     action_space: spaces.Space
 
-    @property
+    @cached_property
     def size(self) -> int:
         return len(self.agents)
 
-    @property
+    @cached_property
     def obs_dim(self) -> int:
         """True width of one observation of this group."""
         return space_width(self.observation_space)
 
-    @property
+    @cached_property
     def action_dim(self) -> int:
         """Width of one action as networks see it (one-hot size for ``Discrete``)."""
         return space_width(self.action_space)
 
-    @property
+    @cached_property
     def discrete(self) -> bool:
         return isinstance(self.action_space, spaces.Discrete)
 
@@ -201,25 +205,25 @@ class AgentGroups:
             group_of=group_of,
         )
 
-    @property
+    @cached_property
     def n_agents(self) -> int:
         return len(self.agents)
 
-    @property
+    @cached_property
     def names(self) -> tuple[str, ...]:
         return tuple(g.name for g in self.groups)
 
-    @property
+    @cached_property
     def obs_max(self) -> int:
         """Width of the stacked observation array (the widest group's observation)."""
         return max(g.obs_dim for g in self.groups)
 
-    @property
+    @cached_property
     def action_max(self) -> int:
         """Width of the stacked action array as networks see it (the widest group's action)."""
         return max(g.action_dim for g in self.groups)
 
-    @property
+    @cached_property
     def all_discrete(self) -> bool:
         return all(g.discrete for g in self.groups)
 
