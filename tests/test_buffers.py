@@ -222,3 +222,27 @@ def test_rejected_add_leaves_the_oldest_transition_intact():
     for name, array in buffer.storage.items():
         np.testing.assert_array_equal(array[buffer.pos], before[name])
     assert buffer.pos == 0 and buffer.full
+
+
+@pytest.mark.parametrize(
+    "rows, accepted",
+    [
+        (np.array([[[0, 2], [1, 0], [2, 1]]], dtype=np.uint8), True),
+        (np.array([[[0, 2], [1, 0], [2, 1]]], dtype=np.int64), True),
+        (np.array([[[0, 3], [1, 0], [2, 1]]], dtype=np.uint8), False),  # past the last agent
+        (np.array([[[0, -1], [1, 0], [2, 1]]], dtype=np.int8), False),  # negative
+        (np.array([[[0, 2], [1, 0], [2, 1]]], dtype=np.float32), False),  # not integers
+    ],
+)
+def test_neighbour_indices_are_checked_whatever_their_dtype(rows, accepted):
+    buffer = NeighborReplayBuffer(4, agent_groups=_groups(), device="cpu", neighbor_width=2)
+    obs = np.zeros((1, 3, 4), dtype=np.float32)
+    args = (obs, obs, np.zeros((1, 3, 5)), np.zeros((1, 3)), [False], [False])
+    if accepted:
+        buffer.add(*args, rows, rows)
+        np.testing.assert_array_equal(buffer.storage["neighbors"][0], rows)
+        assert buffer.storage["neighbors"].dtype == np.uint8
+    else:
+        with pytest.raises(ValueError, match=r"agent indices in \[0, 3\)"):
+            buffer.add(*args, rows, rows)
+        assert buffer.pos == 0

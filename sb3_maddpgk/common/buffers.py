@@ -224,38 +224,49 @@ class NeighborReplayBuffer(ReplayBuffer):
         :param neighbors: ``[n_envs, n, K]`` index sets at ``obs``; required iff ``neighbor_width``
         :param next_neighbors: ``[n_envs, n, K]`` index sets at ``next_obs``
         """
-        groups = self.agent_groups
-        e, n = self.n_envs, groups.n_agents
+        storage = self.storage
         # Everything is checked before anything is written: a full buffer must not lose the
-        # transition at `pos` to half of a rejected one.
-        obs_shape = (e, n, groups.obs_max)
-        fields = {
-            "observations": self._check("obs", obs, obs_shape),
-            "next_observations": self._check("next_obs", next_obs, obs_shape),
-            "actions": self._check("actions", self._critic_actions(actions), (e, n, groups.action_max)),
-            "rewards": self._check("rewards", rewards, (e, n)),
-        }
-        terminated = np.broadcast_to(self._flags("terminated", terminated), (e, n))
-        truncated = np.broadcast_to(self._flags("truncated", truncated), (e, n))
-        fields["dones"] = terminated if self.handle_timeout_termination else terminated | truncated
+        # transition at `pos` to half of a rejected one. The shapes are the storage's own rows.
+        obs_shape = storage["observations"].shape[1:]
+        agent_shape = storage["rewards"].shape[1:]
+        obs = self._check("obs", obs, obs_shape)
+        next_obs = self._check("next_obs", next_obs, obs_shape)
+        actions = self._check("actions", self._critic_actions(actions), storage["actions"].shape[1:])
+        rewards = self._check("rewards", rewards, agent_shape)
+        # [n_envs, 1] flags broadcast to every agent as they are written
+        terminated = self._flags("terminated", terminated)
+        truncated = self._flags("truncated", truncated)
+        dones = terminated if self.handle_timeout_termination else terminated | truncated
         if self.neighbor_width is None:
             if neighbors is not None or next_neighbors is not None:
                 raise ValueError("This buffer stores no neighbour sets (neighbor_width=None), but some were given")
         else:
-            index_shape = (e, n, self.neighbor_width)
-            for name, value in (("neighbors", neighbors), ("next_neighbors", next_neighbors)):
-                if value is None:
-                    raise ValueError(f"{name} [n_envs, n, {self.neighbor_width}] is required (neighbor_width is set)")
-                value = self._check(name, value, index_shape)
-                if value.dtype.kind not in "iu" or (value.size and (value.min() < 0 or value.max() >= n)):
-                    raise ValueError(f"{name} must be agent indices in [0, {n}), got dtype {value.dtype}")
-                fields[name] = value
-        for name, value in fields.items():
-            self.storage[name][self.pos] = value
+            neighbors = self._check_indices("neighbors", neighbors)
+            next_neighbors = self._check_indices("next_neighbors", next_neighbors)
+        pos = self.pos
+        storage["observations"][pos] = obs
+        storage["next_observations"][pos] = next_obs
+        storage["actions"][pos] = actions
+        storage["rewards"][pos] = rewards
+        storage["dones"][pos] = dones
+        if self.neighbor_width is not None:
+            storage["neighbors"][pos] = neighbors
+            storage["next_neighbors"][pos] = next_neighbors
         self.pos += 1
         if self.pos == self.buffer_size:
             self.full = True
             self.pos = 0
+
+    def _check_indices(self, name: str, value) -> np.ndarray:
+        if value is None:
+            raise ValueError(f"{name} [n_envs, n, {self.neighbor_width}] is required (neighbor_width is set)")
+        value = self._check(name, value, self.storage[name].shape[1:])
+        n = value.shape[1]
+        kind = value.dtype.kind
+        # unsigned indices cannot be negative: one reduction instead of two
+        if kind not in "iu" or (value.size and ((kind == "i" and value.min() < 0) or value.max() >= n)):
+            raise ValueError(f"{name} must be agent indices in [0, {n}), got dtype {value.dtype}")
+        return value
 
     def _critic_actions(self, actions) -> np.ndarray:
         """Integer ``[n_envs, n]`` actions of an all-``Discrete`` env as one-hots; others as given."""
@@ -274,13 +285,14 @@ class NeighborReplayBuffer(ReplayBuffer):
         return one_hot
 
     def _flags(self, name: str, flags) -> np.ndarray:
+        """``[n_envs, n]`` bools, or ``[n_envs, 1]`` for per-env flags (they broadcast to every agent)."""
         flags = np.asarray(flags, dtype=bool)
+        n_agents = self.agent_groups.n_agents
         if flags.shape == (self.n_envs,):
             return flags[:, None]
-        if flags.shape != (self.n_envs, self.agent_groups.n_agents):
+        if flags.shape != (self.n_envs, n_agents):
             raise ValueError(
-                f"{name} must have shape ({self.n_envs}, {self.agent_groups.n_agents}) or ({self.n_envs},), "
-                f"got {flags.shape}"
+                f"{name} must have shape ({self.n_envs}, {n_agents}) or ({self.n_envs},), got {flags.shape}"
             )
         return flags
 
