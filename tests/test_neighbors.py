@@ -256,3 +256,11 @@ def test_auto_picks_brute_for_small_and_tree_for_large_envs():
     assert search._resolve(1, 10, 50, 2, 3) == "brute"
     assert search._resolve(16, 4096, 4096, 2, 3) == "kdtree"
     assert NeighborSearch(2, metric=lambda a, b: a[..., 0])._resolve(16, 4096, 4096, 2, 3) == "brute"
+
+
+@pytest.mark.parametrize("width", [16, 17, 24, 48, 49, 64, 100])
+def test_smallest_is_the_stable_order_on_both_sides_of_the_whole_sort_cutover(width):
+    rng = np.random.default_rng(width)
+    dist = rng.integers(0, 6, size=(40, width)).astype(np.float64)  # many ties, across the cut too
+    for count in (1, 3, 9):
+        np.testing.assert_array_equal(neighbors._smallest(dist, count), neighbors._sorted(dist, None)[:, :count])

@@ -48,6 +48,15 @@ _BRUTE_BLOCK = 1 << 22
 # Volume of the unit ball in 1, 2 and 3 dimensions, to size grid cells from the point density.
 _UNIT_BALL = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
 
+# Index dtypes by size and the largest index each holds (np.iinfo costs microseconds per call).
+_INDEX_DTYPES = tuple((np.dtype(t), int(np.iinfo(t).max)) for t in (np.uint8, np.uint16, np.uint32, np.uint64))
+
+# Up to this many columns a whole stable sort of each row is cheaper than a partition and a sort
+# of the part (per-call costs dominate; at 24 columns about 8x, at 64 the partition wins):
+# python -m zoo.benchmark.neighbors does not reach rows this short, so the figure is from timing
+# _smallest against _sorted alone.
+_SORT_WHOLE_UP_TO = 48
+
 # Rounding slack when a candidate radius from scipy's or the grid's own arithmetic is compared
 # with the oracle's exact squared distances; far above a few ulps, far below any real gap.
 _SLACK = 1e-9
@@ -61,9 +70,9 @@ def index_dtype(n: int) -> np.dtype:
     :param n: number of agents
     """
     check_int("the number of agents", n)
-    for dtype in (np.uint8, np.uint16, np.uint32, np.uint64):
-        if n - 1 <= np.iinfo(dtype).max:
-            return np.dtype(dtype)
+    for dtype, largest in _INDEX_DTYPES:
+        if n - 1 <= largest:
+            return dtype
     raise ValueError(f"{n} agents do not fit a 64-bit index")
 
 
@@ -407,7 +416,7 @@ def _smallest(dist: np.ndarray, count: int, labels: np.ndarray | None = None) ->
     the cut too.
     """
     w = dist.shape[-1]
-    if count >= w or w <= 16:
+    if count >= w or w <= _SORT_WHOLE_UP_TO:
         return _sorted(dist, labels)[..., :count]
     part = np.argpartition(dist, count, axis=-1)
     cols = part[..., :count]
