@@ -100,3 +100,37 @@ def test_seeded_collection_is_reproducible():
     second.learn(200)
     for name, stored in first.replay_buffer.storage.items():
         np.testing.assert_array_equal(stored, second.replay_buffer.storage[name], err_msg=name)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("explore", [True, False])
+def test_one_choice_gives_the_env_form_of_the_critic_actions_with_the_same_draws(case, explore):
+    model = _model(case)
+    actors = NumpyActors(model.policy)
+    obs = model.env.reset() + np.random.default_rng(1).normal(size=model.observation_space.shape).astype(np.float32)
+    for batch in (obs[:1], obs):  # one env takes the single-pass path where it applies
+        np.random.seed(3)
+        env_actions, critic_actions = actors.act(batch, explore=explore)
+        np.random.seed(3)
+        expected = actors.critic_actions(batch, explore=explore)
+        np.testing.assert_array_equal(critic_actions, expected)
+        np.testing.assert_array_equal(env_actions, actors.env_actions(expected))
+        assert env_actions.dtype == actors.env_actions(expected).dtype
+        assert critic_actions.dtype == np.float32
+
+
+def test_single_pass_choice_stores_what_the_two_pass_choice_stores(monkeypatch):
+    def run():
+        model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=3, seed=0), seed=0, learning_starts=50)
+        model.learn(250)
+        copy = model._numpy_actors()
+        assert copy.all_hard and copy.groups[0].whole  # simple_spread with one env: the single-pass case
+        return model.replay_buffer.storage
+
+    fast = run()
+    monkeypatch.setattr(
+        NumpyActors, "act", lambda self, obs, explore=True: (self.env_actions(a := self.critic_actions(obs)), a)
+    )
+    general = run()
+    for name, stored in fast.items():
+        np.testing.assert_array_equal(stored, general[name], err_msg=name)

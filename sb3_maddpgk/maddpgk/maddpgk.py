@@ -325,6 +325,7 @@ class MADDPGK(OffPolicyAlgorithm):
         for group in groups:
             if self.policy.action_modes[group.name] == "tanh":
                 self._tanh_mask[group.indices, : group.action_dim] = 1.0
+        self._has_tanh = bool(self._tanh_mask.any())
         if self.action_noise is None and self._tanh_mask.any():
             self.action_noise = NormalActionNoise(np.zeros(self._tanh_mask.shape), 0.1 * np.ones(self._tanh_mask.shape))
         self._convert_train_freq()
@@ -382,14 +383,15 @@ class MADDPGK(OffPolicyAlgorithm):
             return env_actions, critic_actions.cpu().numpy()
         actors = self._numpy_actors()
         if actors is not None:
+            if action_noise is None or not self._has_tanh:
+                return actors.act(self._last_obs, explore=True)
             critic_actions = actors.critic_actions(self._last_obs, explore=True)
-            if action_noise is not None and self._tanh_mask.any():
-                critic_actions = np.clip(critic_actions + self._masked_noise(action_noise, n_envs), -1.0, 1.0)
+            critic_actions = np.clip(critic_actions + self._masked_noise(action_noise, n_envs), -1.0, 1.0)
             return actors.env_actions(critic_actions), critic_actions
         with th.no_grad():
             obs = th.as_tensor(self._last_obs, device=self.device)
             critic_actions = self.policy.critic_actions(obs, target=False, explore=True)
-            if action_noise is not None and self._tanh_mask.any():
+            if action_noise is not None and self._has_tanh:
                 noise = th.as_tensor(self._masked_noise(action_noise, n_envs), device=self.device)
                 critic_actions = (critic_actions + noise).clamp(-1.0, 1.0)
             env_actions = self.policy.to_env_form(critic_actions)
@@ -403,10 +405,12 @@ class MADDPGK(OffPolicyAlgorithm):
     def _numpy_actors(self) -> NumpyActors | None:
         """The online actors as numpy arrays where they can run so (the CPU; see :mod:`.numpy_actors`), rebuilt
         whenever the policy's actor weights have changed; None to choose actions with torch."""
-        if not self.numpy_actors or not numpy_actors_supported(self.policy):
+        if not self.numpy_actors:
             return None
-        if self._actor_copy is None or self._actor_copy.stale(self.policy):
-            self._actor_copy = NumpyActors(self.policy)
+        copy = self._actor_copy
+        if copy is not None and not copy.stale(self.policy):  # the common case: checked first, it is the cheaper
+            return copy
+        self._actor_copy = NumpyActors(self.policy) if numpy_actors_supported(self.policy) else None
         return self._actor_copy
 
     def _store_transition(

@@ -40,6 +40,10 @@ class _GroupActor:
     share_parameters: bool
     agent_id: bool
     head: object
+    whole: bool  # the group is every agent, in order, at the full stacked widths: no gather, no scatter
+
+    def __post_init__(self):
+        self.one_hot = np.eye(self.action_dim, dtype=np.float32)
 
     def raw(self, obs: np.ndarray) -> np.ndarray:
         """:param obs: ``[m, B, obs_dim]`` :return: ``[m, B, action_dim]``"""
@@ -84,6 +88,7 @@ class NumpyActors:
             )
         groups = policy.agent_groups
         self.n_agents, self.action_max, self.all_discrete = groups.n_agents, groups.action_max, groups.all_discrete
+        every = np.arange(groups.n_agents)
         self._policy = policy
         self._parameters = list(policy.actors.parameters())
         self._versions = self._current_versions()
@@ -107,16 +112,43 @@ class NumpyActors:
                     mlp.share_parameters,
                     mlp.agent_id,
                     actor.action_head,
+                    np.array_equal(group.indices, every)
+                    and group.obs_dim == groups.obs_max
+                    and group.action_dim == groups.action_max,
                 )
             )
+        # every group samples one-hots (hard Gumbel): the env's integers are the sampled indices themselves
+        self.all_hard = all(isinstance(g.head, GumbelSoftmaxHead) and g.head.hard for g in self.groups)
 
     def _current_versions(self) -> tuple[int, ...]:
         return tuple(p._version for p in self._parameters)
 
     def stale(self, policy) -> bool:
-        """Whether ``policy`` is another policy, or its actor weights changed since this copy was made (updates,
-        ``load_state_dict`` and SB3's ``set_parameters`` write in place, which raises the version counters)."""
-        return policy is not self._policy or self._current_versions() != self._versions
+        """Whether ``policy`` is another policy, its actors left the CPU, or their weights changed since this copy
+        was made (updates, ``load_state_dict`` and SB3's ``set_parameters`` write in place, which raises the
+        version counters)."""
+        return (
+            policy is not self._policy
+            or self._current_versions() != self._versions
+            or self._parameters[0].device.type != "cpu"
+        )
+
+    def act(self, observations: np.ndarray, explore: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The env actions and the critic actions of one choice: :meth:`env_actions` of :meth:`critic_actions`,
+        with the same random draws. Where every group samples one-hots from a single agent axis (simple_spread's
+        one group, one env), the sampled indices are the env actions, without a second pass.
+
+        :param observations: ``[B, n, obs_max]``
+        :return: ``[B, n]`` int64 (all ``Discrete``) or ``[B, n, action_max]`` float32, and ``[B, n, action_max]``
+        """
+        obs = np.asarray(observations, dtype=np.float32)
+        if len(self.groups) == 1 and self.all_hard and self.groups[0].whole and obs.shape[0] == 1:
+            group = self.groups[0]
+            raw = group.raw(obs.transpose(1, 0, 2))  # [n, 1, a]: for one env the view is laid out as the gather
+            choice = (raw + _gumbel(raw.shape) if explore else raw).argmax(axis=-1)  # [n, 1]
+            return choice.T + group.head.start, group.one_hot[choice.T]
+        critic_actions = self.critic_actions(obs, explore)
+        return self.env_actions(critic_actions), critic_actions
 
     def critic_actions(self, observations: np.ndarray, explore: bool = True) -> np.ndarray:
         """As :meth:`MADDPGKPolicy.critic_actions` with the online actors, without gradient.
