@@ -264,3 +264,24 @@ def test_smallest_is_the_stable_order_on_both_sides_of_the_whole_sort_cutover(wi
     dist = rng.integers(0, 6, size=(40, width)).astype(np.float64)  # many ties, across the cut too
     for count in (1, 3, 9):
         np.testing.assert_array_equal(neighbors._smallest(dist, count), neighbors._sorted(dist, None)[:, :count])
+
+
+@pytest.mark.parametrize("n", [2, 3, 9, 24, 48])
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_one_piece_search_of_few_agents_equals_blocked_brute_force(n, d):
+    rng = np.random.default_rng(n * 10 + d)
+    spread = rng.normal(size=(4, n, d))
+    tied = rng.integers(0, 3, size=(4, n, d)).astype(np.float64)  # duplicates and equal distances
+    for positions in (spread, tied, spread[:1]):
+        assert neighbors._small(*positions.shape[:2])
+        for count in {1, 2, min(3, n), n}:
+            np.testing.assert_array_equal(
+                neighbors._knn_small(positions, count), neighbors._knn_brute(positions, positions, count, np.arange(n))
+            )
+
+
+def test_many_agents_or_envs_leave_the_one_piece_search():
+    assert not neighbors._small(1, neighbors._SORT_WHOLE_UP_TO + 1)
+    assert not neighbors._small(64, 24)  # 64 x 24 x 24 pairs: blocked brute force
+    positions = np.random.default_rng(0).normal(size=(64, 24, 2))
+    np.testing.assert_array_equal(NeighborSearch(2)(positions), NeighborSearch(2, strategy="kdtree")(positions))

@@ -57,6 +57,9 @@ _INDEX_DTYPES = tuple((np.dtype(t), int(np.iinfo(t).max)) for t in (np.uint8, np
 # _smallest against _sorted alone.
 _SORT_WHOLE_UP_TO = 48
 
+# Pairs (envs x agents x agents) up to which one piece of brute force serves a whole search.
+_SMALL_PAIRS = 1 << 15
+
 # Rounding slack when a candidate radius from scipy's or the grid's own arithmetic is compared
 # with the oracle's exact squared distances; far above a few ulps, far below any real gap.
 _SLACK = 1e-9
@@ -289,6 +292,8 @@ class NeighborSearch:
         width = min(self.k, n - 1) + 1
         if width == 1:
             return np.broadcast_to(np.arange(n, dtype=dtype)[:, None], (n_envs, n, 1)).copy()
+        if self.strategy in ("auto", "brute") and self.metric_kind != "distance" and _small(n_envs, n):
+            return _knn_small(positions, width).astype(dtype)
         own = np.arange(n)
         return self._knn(positions, positions, width, own).astype(dtype)
 
@@ -437,6 +442,22 @@ def _sorted(dist: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
     if labels is None:
         return np.argsort(dist, axis=-1, kind="stable")
     return np.lexsort((labels, dist), axis=-1)
+
+
+def _small(n_envs: int, n: int) -> bool:
+    """Whether :func:`_knn_small` takes ``n_envs`` envs of ``n`` agents: rows short enough to sort whole, and few
+    enough pairs in all for one piece (an env step of MPE: 3 to 48 agents, one env or a few)."""
+    return n <= _SORT_WHOLE_UP_TO and n_envs * n * n <= _SMALL_PAIRS
+
+
+def _knn_small(positions: np.ndarray, count: int) -> np.ndarray:
+    """``[E, n, count]`` by brute force in one piece, self first: :func:`_knn_brute`'s distances and order
+    (coordinates squared and summed in order, a stable sort of each whole row) in a handful of numpy calls,
+    where its blocks, masks and partial sorts cost more than the search itself."""
+    n_envs, n = positions.shape[:2]
+    dist = _sq_dists(positions[:, :, None, :], positions[:, None, :, :])  # a fresh [E, n, n]
+    dist.reshape(n_envs, n * n)[:, :: n + 1] = -np.inf  # the diagonal: each agent first in its own row
+    return np.argsort(dist, axis=-1, kind="stable")[..., :count]
 
 
 def _knn_brute(points, queries, count, own, distance=None) -> np.ndarray:
