@@ -134,3 +134,35 @@ def test_single_pass_choice_stores_what_the_two_pass_choice_stores(monkeypatch):
     general = run()
     for name, stored in fast.items():
         np.testing.assert_array_equal(stored, general[name], err_msg=name)
+
+
+@pytest.mark.parametrize("case", ["discrete", "two groups", "shared, agent id, soft"])
+def test_one_hots_of_uniform_actions_equal_the_policys_critic_form(case):
+    model = _model(case)
+    actors = NumpyActors(model.policy)
+    env_actions = np.stack([model.action_space.sample() for _ in range(7)])
+    expected = model.policy.to_critic_form(th.as_tensor(env_actions)).numpy()
+    ours = actors.one_hots(env_actions)
+    assert ours.dtype == np.float32
+    np.testing.assert_array_equal(ours, expected)
+    with pytest.raises(ValueError, match="integer actions within each agent's Discrete space"):
+        actors.one_hots(env_actions + 5)
+
+
+def test_one_hots_need_discrete_groups():
+    with pytest.raises(ValueError, match="one_hots needs every group Discrete"):
+        NumpyActors(_model("tanh").policy).one_hots(np.zeros((1, 3), dtype=np.int64))
+
+
+def test_warm_up_stores_what_the_torch_critic_form_stores():
+    def run(numpy_actors):
+        model = MADDPGK(
+            "MlpPolicy", make_mpe_env("simple_tag_v4", seed=0), seed=0, learning_starts=300, numpy_actors=numpy_actors
+        )
+        model.learn(120)  # uniform actions only
+        assert (model._actor_copy is not None) == numpy_actors
+        return model.replay_buffer.storage
+
+    fast, general = run(True), run(False)
+    for name, stored in fast.items():
+        np.testing.assert_array_equal(stored, general[name], err_msg=name)

@@ -377,7 +377,13 @@ class MADDPGK(OffPolicyAlgorithm):
         ``action_noise`` on ``tanh`` groups only, clamped to [-1, 1].
         """
         if self.num_timesteps < learning_starts:
-            env_actions = np.stack([self.action_space.sample() for _ in range(n_envs)])
+            if n_envs == 1:  # what np.stack makes of one sample, without its cost
+                env_actions = self.action_space.sample()[None]
+            else:
+                env_actions = np.stack([self.action_space.sample() for _ in range(n_envs)])
+            actors = self._numpy_actors()
+            if actors is not None and actors.all_discrete:
+                return env_actions, actors.one_hots(env_actions)
             with th.no_grad():
                 critic_actions = self.policy.to_critic_form(th.as_tensor(env_actions, device=self.device))
             return env_actions, critic_actions.cpu().numpy()

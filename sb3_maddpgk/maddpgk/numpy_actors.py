@@ -119,6 +119,15 @@ class NumpyActors:
             )
         # every group samples one-hots (hard Gumbel): the env's integers are the sampled indices themselves
         self.all_hard = all(isinstance(g.head, GumbelSoftmaxHead) and g.head.hard for g in self.groups)
+        # for one_hots: each agent's one-hot rows (padded to action_max), the number its actions start from
+        self._agents = np.arange(self.n_agents)
+        self._one_hot_rows = np.zeros((self.n_agents, self.action_max, self.action_max), dtype=np.float32)
+        self._start = np.zeros(self.n_agents, dtype=np.int64)
+        self._width = np.zeros(self.n_agents, dtype=np.int64)
+        for group in self.groups:
+            self._one_hot_rows[group.indices, : group.action_dim, : group.action_dim] = group.one_hot
+            self._start[group.indices] = group.head.start if isinstance(group.head, GumbelSoftmaxHead) else 0
+            self._width[group.indices] = group.action_dim
 
     def _current_versions(self) -> tuple[int, ...]:
         return tuple(p._version for p in self._parameters)
@@ -174,6 +183,21 @@ class NumpyActors:
         if isinstance(head, (GumbelSoftmaxHead, SoftmaxHead)):
             return _softmax(noisy / head.temperature)
         raise TypeError(f"No numpy form for {head!r}")
+
+    def one_hots(self, env_actions: np.ndarray) -> np.ndarray:
+        """As :meth:`MADDPGKPolicy.to_critic_form` where every group is ``Discrete``: ``[B, n]`` integers to
+        ``[B, n, action_max]`` float32 one-hots (the uniform actions before ``learning_starts``).
+
+        :raises ValueError: if a group is not ``Discrete``, or an action is out of its range
+        """
+        if not self.all_discrete:
+            raise ValueError("one_hots needs every group Discrete; use the policy's to_critic_form")
+        choice = np.asarray(env_actions) - self._start
+        if choice.ndim != 2 or choice.shape[1] != self.n_agents or choice.min() < 0 or (choice >= self._width).any():
+            raise ValueError(
+                f"Expected [B, {self.n_agents}] integer actions within each agent's Discrete space, got {env_actions!r}"
+            )
+        return self._one_hot_rows[self._agents, choice]
 
     def env_actions(self, critic_actions: np.ndarray) -> np.ndarray:
         """As :meth:`MADDPGKPolicy.to_env_form`: ``[B, n]`` int64 when every group is ``Discrete``, else
