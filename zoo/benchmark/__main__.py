@@ -12,6 +12,7 @@ import sys
 BENCHMARKS = {
     "throughput": "learn() steps/s against bare mpe2 stepping (N = 3, 9, 24, 48)",
     "breakdown": "where learn()'s time goes per env step, beside bare mpe2",
+    "flame": "the top of learn()'s call tree under pyinstrument's sampling profiler",
     "update": "one update of all agents against its FLOP bound, MADDPG-K vs MADDPG, n = 3 ... 96",
     "runtime": "the paper's runtime figure: seconds per 100 episodes, n = 10 ... 60",
     "neighbors": "neighbour search strategies against brute force, gather cost, buffer memory",

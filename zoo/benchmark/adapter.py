@@ -1,21 +1,23 @@
 """Overhead of the multi-agent vec env over bare mpe2 parallel stepping, and the subprocess speed-up.
 
-    python -m zoo.benchmark.adapter --repeats 7
+    python -m zoo.benchmark adapter --repeats 7
 
 Both sides step simple_spread with the same pre-drawn random actions and reset when the episode
 ends; the vec env side also reads positions (``AgentPositions``), stacks arrays and keeps episode
 statistics. Rounds are interleaved (bare, adapter, bare, adapter, ...) and the ratio is taken per round.
+Writes ``docs/benchmarks/adapter.csv``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
 import numpy as np
 
-from zoo.benchmark.common import interleaved, machine_line, set_single_thread, summary
+from zoo.benchmark.common import BENCHMARK_DIR, interleaved, machine_line, set_single_thread, summary
 from zoo.tables import write_csv
 
 GOALS = {3: 1.15, 24: 1.05}
@@ -57,7 +59,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--agents", type=int, nargs="+", default=[3, 24])
     parser.add_argument("--steps", type=int, default=None, help="steps per round (default: 3000 at N=3, scaled by 3/N)")
     parser.add_argument("--subproc-steps", type=int, default=1500)
-    parser.add_argument("--out", default="docs/results/adapter.csv")
+    parser.add_argument("--out", default=os.path.join(BENCHMARK_DIR, "adapter.csv"))
     args = parser.parse_args(argv)
     set_single_thread()
     print(machine_line())
