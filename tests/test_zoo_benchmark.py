@@ -67,3 +67,13 @@ def test_flame_rows_open_our_frames_join_pass_through_ones_and_stop_at_libraries
     rows = flame.top_frames(root, min_share=0.02, max_depth=6)
     assert [(r["depth"], r["frame"]) for r in rows] == [(0, "learn"), (1, "VecEnv.step > Adapter.step"), (2, "step")]
     assert [r["share"] for r in rows] == pytest.approx([1.0, 0.66, 0.6])
+
+
+def test_flame_rows_keep_a_sibling_that_makes_a_row_of_its_own():
+    from zoo.benchmark import flame
+
+    env = _frame("step", "site-packages/pettingzoo/conversions.py", 9.6)
+    store = _frame("store", "sb3_maddpgk/maddpgk/maddpgk.py", 0.3)
+    loop = _frame("collect", "stable_baselines3/common/off_policy_algorithm.py", 9.9, env, store)
+    rows = flame.top_frames(_frame("learn", "x.py", 10.0, loop), min_share=0.02, max_depth=6)
+    assert [r["frame"] for r in rows] == ["learn", "collect", "step", "store"]

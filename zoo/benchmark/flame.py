@@ -39,8 +39,9 @@ def _opened(frame) -> bool:
 def top_frames(root, min_share: float, max_depth: int) -> list[dict]:
     """Rows ``depth, frame, where, seconds, share`` of the tree below ``root`` (share: of ``root``'s time).
 
-    A frame of ours that only passes its time on (one child holds :data:`PASS_ON` of it) is shown with that child
-    in one row, ``outer > inner``, with the outer frame's time and the inner frame's place.
+    A frame of ours that only passes its time on (one child holds :data:`PASS_ON` of it, and the rest would not make
+    a row) is shown with that child in one row, ``outer > inner``, with the outer frame's time and the inner
+    frame's place.
     """
     total = root.time
     rows: list[dict] = []
@@ -52,7 +53,8 @@ def top_frames(root, min_share: float, max_depth: int) -> list[dict]:
         names = [_name(frame)]
         while _opened(frame) and frame.children:
             inner = max(frame.children, key=lambda c: c.time)
-            if inner.is_synthetic or inner.time < PASS_ON * frame.time:
+            rest = frame.time - inner.time  # what the other children and the frame itself hold
+            if inner.is_synthetic or inner.time < PASS_ON * frame.time or rest >= min_share * total:
                 break
             frame = inner
             names.append(_name(frame))
