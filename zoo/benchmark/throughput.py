@@ -67,6 +67,7 @@ def plot(rows: list[dict], path: str, machine: str) -> str:
         speed.plot(agents, [row[key] for row in rows], marker="o", label=label)
     speed.set(xscale="log", yscale="log", xlabel="agents N", ylabel="env steps / s", title="simple_spread, one env")
     speed.set_xticks(agents, [str(n) for n in agents])
+    speed.set_xticks([], minor=True)
     speed.legend()
     medians = [row["ratio"] for row in rows]
     errors = [[m - row["min"] for m, row in zip(medians, rows)], [row["max"] - m for m, row in zip(medians, rows)]]
@@ -75,6 +76,7 @@ def plot(rows: list[dict], path: str, machine: str) -> str:
     ratio.plot([n for n, _ in goals], [g for _, g in goals], "k_", markersize=14, mew=2, label="goal")
     ratio.set(xscale="log", xlabel="agents N", ylabel="steps/s ratio", ylim=(0, 1.05), title="learn() / bare mpe2")
     ratio.set_xticks(agents, [str(n) for n in agents])
+    ratio.set_xticks([], minor=True)
     ratio.legend(loc="lower right")
     return save_figure(figure, path, machine)
 
