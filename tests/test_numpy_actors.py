@@ -100,3 +100,69 @@ def test_seeded_collection_is_reproducible():
     second.learn(200)
     for name, stored in first.replay_buffer.storage.items():
         np.testing.assert_array_equal(stored, second.replay_buffer.storage[name], err_msg=name)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("explore", [True, False])
+def test_one_choice_gives_the_env_form_of_the_critic_actions_with_the_same_draws(case, explore):
+    model = _model(case)
+    actors = NumpyActors(model.policy)
+    obs = model.env.reset() + np.random.default_rng(1).normal(size=model.observation_space.shape).astype(np.float32)
+    for batch in (obs[:1], obs):  # one env takes the single-pass path where it applies
+        np.random.seed(3)
+        env_actions, critic_actions = actors.act(batch, explore=explore)
+        np.random.seed(3)
+        expected = actors.critic_actions(batch, explore=explore)
+        np.testing.assert_array_equal(critic_actions, expected)
+        np.testing.assert_array_equal(env_actions, actors.env_actions(expected))
+        assert env_actions.dtype == actors.env_actions(expected).dtype
+        assert critic_actions.dtype == np.float32
+
+
+def test_single_pass_choice_stores_what_the_two_pass_choice_stores(monkeypatch):
+    def run():
+        model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=3, seed=0), seed=0, learning_starts=50)
+        model.learn(250)
+        copy = model._numpy_actors()
+        assert copy.all_hard and copy.groups[0].whole  # simple_spread with one env: the single-pass case
+        return model.replay_buffer.storage
+
+    fast = run()
+    monkeypatch.setattr(
+        NumpyActors, "act", lambda self, obs, explore=True: (self.env_actions(a := self.critic_actions(obs)), a)
+    )
+    general = run()
+    for name, stored in fast.items():
+        np.testing.assert_array_equal(stored, general[name], err_msg=name)
+
+
+@pytest.mark.parametrize("case", ["discrete", "two groups", "shared, agent id, soft"])
+def test_one_hots_of_uniform_actions_equal_the_policys_critic_form(case):
+    model = _model(case)
+    actors = NumpyActors(model.policy)
+    env_actions = np.stack([model.action_space.sample() for _ in range(7)])
+    expected = model.policy.to_critic_form(th.as_tensor(env_actions)).numpy()
+    ours = actors.one_hots(env_actions)
+    assert ours.dtype == np.float32
+    np.testing.assert_array_equal(ours, expected)
+    with pytest.raises(ValueError, match="integer actions within each agent's Discrete space"):
+        actors.one_hots(env_actions + 5)
+
+
+def test_one_hots_need_discrete_groups():
+    with pytest.raises(ValueError, match="one_hots needs every group Discrete"):
+        NumpyActors(_model("tanh").policy).one_hots(np.zeros((1, 3), dtype=np.int64))
+
+
+def test_warm_up_stores_what_the_torch_critic_form_stores():
+    def run(numpy_actors):
+        model = MADDPGK(
+            "MlpPolicy", make_mpe_env("simple_tag_v4", seed=0), seed=0, learning_starts=300, numpy_actors=numpy_actors
+        )
+        model.learn(120)  # uniform actions only
+        assert (model._actor_copy is not None) == numpy_actors
+        return model.replay_buffer.storage
+
+    fast, general = run(True), run(False)
+    for name, stored in fast.items():
+        np.testing.assert_array_equal(stored, general[name], err_msg=name)
