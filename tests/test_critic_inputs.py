@@ -290,3 +290,29 @@ def test_own_action_columns_none_where_a_row_does_not_put_the_agent_first():
     rows = th.tensor([[[0, 1], [1, 0], [2, 0]], [[0, 1], [0, 1], [2, 1]]])
     assert own_action_columns(rows, group, groups, layout) is None
     assert own_action_columns(rows[:1], group, groups, layout).tolist() == [[2, 3, 4]] * 3
+
+
+@pytest.mark.parametrize(
+    "spec, k, name", [([("agent", 4, 2, 3)], 2, "agent"), ([("adversary", 2, 3, 2), ("agent", 2, 2, 3)], 1, "agent")]
+)
+def test_a_workspace_gives_the_same_inputs_and_reuses_its_memory(spec, k, name):
+    groups = _groups(spec)
+    group = groups[name]
+    layout = critic_layout(groups, k)[name]
+    search = NeighborSearch(k, groups)
+    rng = np.random.default_rng(0)
+    workspace = {}
+    results = []
+    for _ in range(2):
+        obs, act = _batch(groups, 5)
+        obs = obs + th.as_tensor(rng.normal(size=obs.shape), dtype=th.float32)
+        rows = _neighbors(search, rng.uniform(-1, 1, size=(5, groups.n_agents, 2)), group)
+        expected = gather_critic_input(obs, act, rows, group, groups, layout)
+        got = gather_critic_input(obs, act, rows, group, groups, layout, workspace=workspace)
+        assert th.equal(got, expected)
+        results.append({key: tensor.data_ptr() for key, tensor in workspace.items()})
+    assert set(results[0]) == {"features", "slots"} and results[0] == results[1]
+    # Where gradients are recorded the workspace is left alone.
+    own = th.rand(group.size, 5, group.action_dim, requires_grad=True)
+    got = gather_critic_input(obs, act, rows, group, groups, layout, own_actions=own, workspace={})
+    assert got.requires_grad

@@ -99,6 +99,7 @@ def gather_critic_input(
     groups: AgentGroups,
     layout: tuple[SlotBlock, ...],
     own_actions: th.Tensor | None = None,
+    workspace: dict | None = None,
 ) -> th.Tensor:
     """Critic inputs of every agent of one group, for a whole batch, by indexing only.
 
@@ -114,6 +115,10 @@ def gather_critic_input(
     :param own_actions: ``[m, B, action_dim]`` actions that replace, in each agent's own input,
         only its own action (the slot whose agent is itself); the neighbours' actions stay as
         given. Gradients flow to them (MADDPG's actor update).
+    :param workspace: a dict the caller keeps between calls, where the gather keeps its large intermediate
+        tensors and writes into them again next time instead of allocating (fresh memory of this size is
+        paged in at every allocation: about as costly as the gather itself). The result may then be a view of
+        the workspace, valid until the next call with the same dict. Ignored where gradients are recorded.
     :return: ``[m, B, critic_input_dim(groups, layout)]``; for ``neighbors=None`` without
         ``own_actions`` every agent's input is the same, and this is one ``[B, D]`` input
         expanded (a view, not a copy)
@@ -147,11 +152,20 @@ def gather_critic_input(
         )
     rows = neighbors[:, :, :total].transpose(0, 1).long()
     obs_max, action_max = groups.obs_max, groups.action_max
-    features = th.cat([observations, actions.to(observations.dtype)], dim=-1).reshape(batch * n, -1)
+    if own_actions is not None or (th.is_grad_enabled() and (observations.requires_grad or actions.requires_grad)):
+        workspace = None
+    width = obs_max + action_max
+    features = th.cat(
+        [observations, actions.to(observations.dtype)],
+        dim=-1,
+        out=_scratch(workspace, "features", (batch, n, width), observations),
+    ).reshape(batch * n, width)
     # Row r of sample b is features[b * n + r]: one flat take instead of two index tensors.
     flat = (rows + (th.arange(batch, device=device) * n)[None, :, None]).reshape(-1)
     # index_select on a contiguous table is several times faster than advanced indexing on CPU.
-    slots = features.index_select(0, flat).reshape(*rows.shape, features.shape[-1])
+    slots = th.index_select(
+        features, 0, flat, out=_scratch(workspace, "slots", (flat.shape[0], width), observations)
+    ).reshape(*rows.shape, width)
     if own_actions is not None:
         own = th.tensor(group.indices, device=device)[:, None]
         own_cols = slice(obs_max, obs_max + group.action_dim)
@@ -189,6 +203,16 @@ def gather_critic_input(
         parts.append(block_slots.reshape(m, batch, -1))
         start += block.count
     return parts[0] if len(parts) == 1 else th.cat(parts, dim=-1)
+
+
+def _scratch(workspace: dict | None, key: str, shape: tuple[int, ...], like: th.Tensor) -> th.Tensor | None:
+    """The workspace's tensor ``key`` of this shape (made on first use), or None without a workspace."""
+    if workspace is None:
+        return None
+    tensor = workspace.get(key)
+    if tensor is None or tuple(tensor.shape) != shape or tensor.dtype != like.dtype or tensor.device != like.device:
+        tensor = workspace[key] = th.empty(shape, dtype=like.dtype, device=like.device)
+    return tensor
 
 
 def own_action_columns(

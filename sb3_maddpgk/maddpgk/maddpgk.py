@@ -343,6 +343,7 @@ class MADDPGK(OffPolicyAlgorithm):
             "_static_neighbors",
             "_last_neighbors",
             "_actor_copy",
+            "_gather_workspace",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -480,6 +481,8 @@ class MADDPGK(OffPolicyAlgorithm):
         policy = self.policy
         policy.set_training_mode(True)
         self._update_learning_rate(policy.optimizers)
+        # Large gather intermediates, written again at every update instead of allocated (not saved).
+        workspace = self.__dict__.setdefault("_gather_workspace", {})
         actor_losses: dict[str, list[float]] = {name: [] for name in self.agent_groups.names}
         critic_losses: dict[str, list[float]] = {name: [] for name in self.agent_groups.names}
         for _ in range(gradient_steps):
@@ -494,7 +497,13 @@ class MADDPGK(OffPolicyAlgorithm):
 
                 with th.no_grad():
                     next_input = gather_critic_input(
-                        data.next_observations, next_actions, next_neighbors, group, self.agent_groups, layout
+                        data.next_observations,
+                        next_actions,
+                        next_neighbors,
+                        group,
+                        self.agent_groups,
+                        layout,
+                        workspace=workspace.setdefault(("next", name), {}),
                     )
                     next_q = policy.critic_targets[name](next_input)  # [m, B]
                     rewards = data.rewards.index_select(1, rows).T
@@ -503,7 +512,13 @@ class MADDPGK(OffPolicyAlgorithm):
 
                 # Each agent's loss is its own mean; summing keeps per-agent gradients (and their clipping) separate.
                 critic_input = gather_critic_input(
-                    data.observations, data.actions, neighbors, group, self.agent_groups, layout
+                    data.observations,
+                    data.actions,
+                    neighbors,
+                    group,
+                    self.agent_groups,
+                    layout,
+                    workspace=workspace.setdefault(("now", name), {}),
                 )
                 q = policy.critics[name](critic_input)
                 critic_loss = F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum()
