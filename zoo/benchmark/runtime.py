@@ -6,8 +6,9 @@ simple_spread with n agents, the zoo's hyperparameters (the paper's settings: an
 100 steps, batch 1024, 64x64 networks for both algorithms), one env, one thread. Per n, MADDPG-K (k=2),
 MADDPG and mpe2 stepping alone with random actions are timed over ``--episodes`` episodes each, after a
 warm-up past one batch, interleaved ``--repeats`` times (:func:`zoo.reproduce.runtime`), and scaled to 100
-episodes. The paper measured MADDPG-K slower than MADDPG below n = 45; the goal here is MADDPG-K faster at
-every n >= 10.
+episodes. By default the episodes timed fall with n (``max(4, 160 // n)``: 16 at n=10, 4 from n=40 on), so
+that every n times a similar stretch of work. The paper measured MADDPG-K slower than MADDPG below n = 45;
+the goal here is MADDPG-K faster at every n >= 10.
 """
 
 from __future__ import annotations
@@ -62,18 +63,21 @@ def main(argv: list[str] | None = None) -> None:
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--agents", type=int, nargs="+", default=[10, 20, 30, 40, 50, 60])
-    parser.add_argument("--episodes", type=int, default=4, help="episodes timed per repeat (25 steps each)")
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="episodes timed per repeat (25 steps each; default max(4, 160 // n))"
+    )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=f"{BENCHMARK_DIR}/runtime", help="writes OUT.csv and OUT.png")
     args = parser.parse_args(argv)
+    episodes = {n: args.episodes or max(4, 160 // n) for n in args.agents}
     try:
-        _check_runtime(args.agents, args.episodes, args.repeats)
+        _check_runtime(args.agents, max(episodes.values()), args.repeats)
     except ValueError as error:
         parser.error(str(error))
     set_single_thread()
     machine = machine_line()
     print(machine)
-    rows = runtime(args.agents, args.episodes, args.repeats)
+    rows = [row for n in args.agents for row in runtime([n], episodes[n], args.repeats)]
     faster = True
     for row in ratios(rows):
         faster &= row["n_agents"] < 10 or row["maddpgk_over_maddpg"] < 1
