@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Mapping
 from typing import Any, ClassVar, TypeVar
@@ -469,6 +470,23 @@ class MADDPGK(OffPolicyAlgorithm):
         source = neighbors if neighbors is not None else self._static_neighbors.expand(batch, -1, -1)
         return source.index_select(1, rows)[:, :, :width]
 
+    def _finite_loss(self, loss: th.Tensor, which: str, group: str, rewards: th.Tensor) -> float:
+        """The loss as a float; a non-finite one stops training before its optimiser step, saying what to try."""
+        value = loss.item()
+        if not math.isfinite(value):
+            finite = rewards[th.isfinite(rewards)]
+            if finite.numel() == rewards.numel():
+                seen = f"this batch's rewards span [{finite.min().item():.3g}, {finite.max().item():.3g}]"
+            else:
+                seen = f"{rewards.numel() - finite.numel()} of this batch's {rewards.numel()} rewards are not finite"
+            raise FloatingPointError(
+                f"The {which} loss of group {group!r} is {value} at timestep {self.num_timesteps} (update "
+                f"{self._n_updates}); training stopped before this loss's optimiser step. Likely causes: a learning "
+                f"rate too large (now {self.lr_schedule(self._current_progress_remaining):.3g}), or rewards of too "
+                f"large a scale or not finite ({seen}): lower learning_rate, or scale the rewards down."
+            )
+        return value
+
     def _clipped_step(self, module: th.nn.Module, loss: th.Tensor) -> None:
         module.optimizer.zero_grad()
         loss.backward(inputs=list(module.parameters()))
@@ -522,6 +540,7 @@ class MADDPGK(OffPolicyAlgorithm):
                 )
                 q = policy.critics[name](critic_input)
                 critic_loss = F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum()
+                critic_value = self._finite_loss(critic_loss, "critic", name, data.rewards)
                 self._clipped_step(policy.critics[name], critic_loss)
 
                 # Only the agent's own action is replaced by its actor's; the neighbours' come from the buffer.
@@ -542,10 +561,11 @@ class MADDPGK(OffPolicyAlgorithm):
                     q_pi = policy.critics[name](critic_input, own_actions - stored, columns)
                 regularizer = policy.actors[name].action_head.regularizer(raw)
                 actor_loss = (-q_pi.mean(dim=1) + self.actor_regularization * regularizer).sum()
+                actor_value = self._finite_loss(actor_loss, "actor", name, data.rewards)
                 self._clipped_step(policy.actors[name], actor_loss)
 
-                critic_losses[name].append(critic_loss.item() / group.size)
-                actor_losses[name].append(actor_loss.item() / group.size)
+                critic_losses[name].append(critic_value / group.size)
+                actor_losses[name].append(actor_value / group.size)
 
             polyak_update(policy.critics.parameters(), policy.critic_targets.parameters(), self.tau)
             polyak_update(policy.actors.parameters(), policy.actor_targets.parameters(), self.tau)
