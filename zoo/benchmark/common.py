@@ -10,9 +10,8 @@ from collections.abc import Callable, Mapping, Sequence
 
 
 def set_single_thread(threads: int = 1) -> None:
-    """Pin torch (and BLAS via the environment) to ``threads`` threads, as the protocol asks."""
-    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
-    os.environ.setdefault("MKL_NUM_THREADS", str(threads))
+    """Pin torch to ``threads`` threads, as the protocol asks (BLAS is pinned by ``zoo.benchmark``'s package,
+    which must act before numpy loads: by the time a script calls this, it has)."""
     import torch as th
 
     th.set_num_threads(threads)
