@@ -35,6 +35,7 @@ import numpy as np
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper, VecEnv, VecEnvIndices, VecEnvWrapper
 
+from sb3_maddpgk.common import env_state
 from sb3_maddpgk.common.agent_groups import AgentGroups, stacked_spaces
 
 POSITION_KEY = "position"
@@ -217,6 +218,43 @@ class MultiAgentVecEnv(VecEnv):
         self.step_async(actions)
         return self.step_wait()
 
+    _VEC_STATE = ("_seeds", "_options", "has_positions", "reset_infos")
+
+    def get_env_state(self) -> dict[str, Any]:
+        """The state of every copy mid-episode (see :mod:`sb3_maddpgk.common.env_state`), for an exact resume.
+
+        :raises TypeError: if a copy's state cannot be pickled
+        """
+        return {
+            "agents": list(self.agent_groups.agents),
+            "vec": {name: getattr(self, name, None) for name in self._VEC_STATE},
+            "copies": self._capture_copies(),
+        }
+
+    def set_env_state(self, state: dict[str, Any]) -> None:
+        """Put back a :meth:`get_env_state` of an env made the same way: each copy goes on from where it was.
+
+        :raises ValueError: if the state is of another number of copies or other environments
+        """
+        copies = state.get("copies") if isinstance(state, dict) else None
+        if not isinstance(copies, list) or len(copies) != self.num_envs:
+            found = len(copies) if isinstance(copies, list) else type(state).__name__
+            raise ValueError(f"The saved environment state holds {found} copies, this env has {self.num_envs}")
+        if state.get("agents") != list(self.agent_groups.agents):
+            raise ValueError(
+                f"The saved environment state is of the agents {state.get('agents')}, "
+                f"this env has {list(self.agent_groups.agents)}"
+            )
+        self._restore_copies(copies)
+        for name, value in state["vec"].items():
+            setattr(self, name, value)
+
+    def _capture_copies(self) -> list[bytes]:
+        raise NotImplementedError(f"{type(self).__name__} cannot save the state of its environments")
+
+    def _restore_copies(self, copies: list[bytes]) -> None:
+        raise NotImplementedError(f"{type(self).__name__} cannot restore the state of its environments")
+
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
         return [self._is_wrapped(env, wrapper_class) for env in self.get_attr("env", indices)]
 
@@ -289,6 +327,15 @@ class PettingZooVecEnv(MultiAgentVecEnv):
     def step_wait(self):
         results = [adapter.step(a) for adapter, a in zip(self.adapters, self._actions)]
         return _stack_step(results)
+
+    def _capture_copies(self) -> list[bytes]:
+        return [env_state.capture(env_state.wrapper_chain(adapter)) for adapter in self.adapters]
+
+    def _restore_copies(self, copies: list[bytes]) -> None:
+        chains = [env_state.wrapper_chain(adapter) for adapter in self.adapters]
+        loaded = [env_state.load(chain, copy, f"env copy {i}") for i, (chain, copy) in enumerate(zip(chains, copies))]
+        for chain, attributes in zip(chains, loaded):
+            env_state.write(chain, attributes)
 
     def _positions(self) -> np.ndarray | None:
         positions = [adapter.positions for adapter in self.adapters]

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
+import pickle
+import random
 import warnings
 from collections.abc import Mapping
 from typing import Any, ClassVar, TypeVar
@@ -16,7 +19,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalC
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, Schedule, TrainFreq
 from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
 
 from sb3_maddpgk import __version__
@@ -263,6 +266,7 @@ class MADDPGK(OffPolicyAlgorithm):
         self._last_neighbors: np.ndarray | None = None
         self.numpy_actors = bool(numpy_actors)
         self._actor_copy: NumpyActors | None = None
+        self._stop_requested = False
         if self.agent_groups is not None:
             self._check_k()
         if _init_setup_model:
@@ -345,6 +349,7 @@ class MADDPGK(OffPolicyAlgorithm):
             "_last_neighbors",
             "_actor_copy",
             "_gather_workspace",
+            "_stop_requested",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -374,6 +379,34 @@ class MADDPGK(OffPolicyAlgorithm):
         if reset or self._last_neighbors is None:
             self._last_neighbors = self._neighbors(self.env.positions()) if self._dynamic_neighbors else None
         return total_timesteps, callback
+
+    def request_stop(self) -> None:
+        """Make :meth:`learn` return at the next point it can continue from exactly: once the current rollout's
+        gradient steps are done (within ``train_freq`` steps and their updates).
+
+        ``learn(..., reset_num_timesteps=False)`` then goes on as if never stopped; with
+        :meth:`save_training_state` (and the model and its replay buffer) a later process does too. Safe to call
+        from a signal handler or another thread; a stop asked for before ``learn`` starts stops it at once.
+        """
+        self._stop_requested = True
+
+    def collect_rollouts(
+        self,
+        env,
+        callback: BaseCallback,
+        train_freq: TrainFreq,
+        replay_buffer: ReplayBuffer,
+        action_noise: ActionNoise | None = None,
+        learning_starts: int = 0,
+        log_interval: int | None = None,
+    ) -> RolloutReturn:
+        """SB3's, stopping before the rollout when :meth:`request_stop` was called."""
+        if self._stop_requested:
+            self._stop_requested = False
+            return RolloutReturn(0, 0, continue_training=False)
+        return super().collect_rollouts(
+            env, callback, train_freq, replay_buffer, action_noise, learning_starts, log_interval
+        )
 
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
@@ -700,3 +733,117 @@ class MADDPGK(OffPolicyAlgorithm):
         if not buffer.agent_groups.same_layout(self.agent_groups):
             self.replay_buffer = previous
             raise ValueError(f"The replay buffer in {path!r} was made for other agents or spaces")
+
+    # the state of a run between two calls of learn -----------------------------------------------------
+
+    TRAINING_STATE_FORMAT: ClassVar[int] = 1
+    _TRAINING_ATTRIBUTES: ClassVar[tuple[str, ...]] = (
+        "_last_obs",
+        "_last_original_obs",
+        "_last_episode_starts",
+        "_last_neighbors",
+        "_episode_num",
+        "_n_updates",
+        "ep_info_buffer",
+        "ep_success_buffer",
+        "action_noise",
+    )
+
+    def get_training_state(self) -> dict[str, Any]:
+        """What the model, its zip and its replay buffer do not hold, and an exact continuation of :meth:`learn`
+        needs: the random generators (python, numpy, torch, the action space's), the last observations and
+        neighbour sets, the episode counters and statistics, the action noise, and the env copies mid-episode
+        (:meth:`MultiAgentVecEnv.get_env_state`; ``None`` for an env that cannot give its state, whose resume
+        then starts new episodes).
+
+        Taken when :meth:`learn` has returned after :meth:`request_stop` (or finished), it continues exactly;
+        taken from inside a rollout (a callback), the rollout's own counters are lost.
+        """
+        env_state = None
+        if self.env is not None:
+            try:
+                env_state = self.env.get_env_state()
+            except (NotImplementedError, TypeError) as error:
+                warnings.warn(f"The env's state is not saved ({error}); a resume starts new episodes", stacklevel=2)
+        return {
+            "format": self.TRAINING_STATE_FORMAT,
+            "sb3_maddpgk_version": __version__,
+            "num_timesteps": self.num_timesteps,
+            "rng": {
+                "python": random.getstate(),
+                "numpy": np.random.get_state(),
+                "torch": th.get_rng_state(),
+                "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() and th.cuda.is_initialized() else None,
+                "action_space": self.action_space.np_random.bit_generator.state,
+                "observation_space": self.observation_space.np_random.bit_generator.state,
+            },
+            "attributes": {name: getattr(self, name, None) for name in self._TRAINING_ATTRIBUTES},
+            "env": env_state,
+        }
+
+    def set_training_state(self, state: Mapping[str, Any]) -> None:
+        """Put back a :meth:`get_training_state`, after loading the model and its replay buffer, so that
+        ``learn(..., reset_num_timesteps=False)`` goes on as the run would have.
+
+        :raises ValueError: if it is not a training state, or one of another step count, or of another env
+            (checked before anything is changed)
+        """
+        if not isinstance(state, Mapping) or state.get("format") != self.TRAINING_STATE_FORMAT:
+            found = state.get("format") if isinstance(state, Mapping) else type(state).__name__
+            raise ValueError(
+                f"Not a training state of format {self.TRAINING_STATE_FORMAT} (found {found!r}): "
+                "save it with MADDPGK.save_training_state"
+            )
+        if state["num_timesteps"] != self.num_timesteps:
+            raise ValueError(
+                f"The training state is of step {state['num_timesteps']}, the model is at step {self.num_timesteps}: "
+                "load the model saved together with it"
+            )
+        if state["env"] is not None:
+            if self.env is None:
+                raise ValueError("The training state holds an env's state: load the model with env=...")
+            self.env.set_env_state(state["env"])
+        rng = state["rng"]
+        random.setstate(rng["python"])
+        np.random.set_state(rng["numpy"])
+        th.set_rng_state(rng["torch"])
+        if rng["cuda"] is not None and th.cuda.is_available():
+            th.cuda.set_rng_state_all(rng["cuda"])
+        self.action_space.np_random.bit_generator.state = rng["action_space"]
+        self.observation_space.np_random.bit_generator.state = rng["observation_space"]
+        for name, value in state["attributes"].items():
+            if state["env"] is None and name in ("_last_obs", "_last_original_obs", "_last_neighbors"):
+                continue  # the env starts anew: learn resets it
+            setattr(self, name, value)
+        if state["env"] is None:
+            self._last_obs = None
+
+    def save_training_state(self, path) -> None:
+        """:meth:`get_training_state`, pickled to ``path`` atomically. A pickle, like the replay buffer: load
+        only files you trust."""
+        state = self.get_training_state()
+        path = os.fspath(path)
+        tmp = f"{path}.tmp"
+        try:
+            _dump_pickle(tmp, state)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    def load_training_state(self, path) -> None:
+        """:meth:`set_training_state` from a file of :meth:`save_training_state`.
+
+        :raises ValueError: see :meth:`set_training_state`; also if the file holds no training state
+        """
+        try:
+            with open(path, "rb") as file:
+                state = pickle.load(file)
+        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError) as error:
+            raise ValueError(f"{path!r} holds no training state: {error}") from error
+        self.set_training_state(state)
+
+
+def _dump_pickle(path, obj: Any) -> None:
+    with open(path, "wb") as file:
+        pickle.dump(obj, file, protocol=pickle.HIGHEST_PROTOCOL)
