@@ -17,6 +17,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import pickle
 import time
 import warnings
 import zipfile
@@ -56,11 +57,44 @@ def replay_buffer_path(checkpoint: Path) -> Path:
     return checkpoint.with_name(f"{stem}_replay_buffer.pkl")
 
 
-def save_checkpoint(model: MADDPGK, path: Path) -> Path:
-    """The model at ``path`` (a ``.zip``) and its replay buffer at :func:`replay_buffer_path`, each atomically;
-    the buffer goes first so that a zip always has its buffer."""
+def training_state_path(checkpoint: Path) -> Path:
+    """``interrupted.zip`` -> ``interrupted_training_state.pkl``: what an exact resume needs beyond the model and
+    its buffer (``MADDPGK.get_training_state``, the evaluation env's state)."""
+    return checkpoint.with_name(f"{checkpoint.stem}_training_state.pkl")
+
+
+def save_checkpoint(model: MADDPGK, path: Path, training_state: Mapping[str, Any] | None = None) -> Path:
+    """The model at ``path`` (a ``.zip``), its replay buffer at :func:`replay_buffer_path` and, when given, the
+    training state at :func:`training_state_path`, each atomically; the zip goes last so that a zip always has
+    its buffer (and its state, or none: a stale one is removed first).
+
+    :raises FloatingPointError: if a parameter of the model is not finite (the previous checkpoints are kept)
+    """
+    check_finite_parameters(model)
+    state_path = training_state_path(path)
+    state_path.unlink(missing_ok=True)
     atomic_save(replay_buffer_path(path), model.save_replay_buffer, ".tmp.pkl")
+    if training_state is not None:
+        atomic_write_bytes(state_path, pickle.dumps(dict(training_state), protocol=pickle.HIGHEST_PROTOCOL))
     return atomic_save_model(model, path)
+
+
+def load_training_state(checkpoint: Path) -> dict[str, Any] | None:
+    """The training state saved with ``checkpoint``, or None (a periodic checkpoint, saved mid-rollout)."""
+    path = training_state_path(checkpoint)
+    if not path.is_file():
+        return None
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+def check_finite_parameters(model: MADDPGK) -> None:
+    """:raises FloatingPointError: naming the first parameter of ``model.policy`` that holds a NaN or an inf"""
+    for name, parameter in model.policy.named_parameters():
+        if not parameter.detach().isfinite().all():
+            raise FloatingPointError(
+                f"The model's parameter {name} is not finite at step {model.num_timesteps}: not saved"
+            )
 
 
 def checkpoint_steps(path: Path) -> int:

@@ -31,6 +31,7 @@ from zoo.callbacks import (
     MonitorCallback,
     atomic_save_model,
     checkpoint_steps,
+    load_training_state,
     newest_checkpoint,
     replay_buffer_path,
     save_checkpoint,
@@ -46,7 +47,7 @@ from zoo.utils import (
     model_name,
     run_dir,
     save_run_config,
-    sigterm_as_keyboard_interrupt,
+    stop_on_signal,
     to_yaml,
 )
 
@@ -171,9 +172,27 @@ class ExperimentManager:
             self.checkpoint, env=self.env, device=args.device, tensorboard_log=args.tensorboard_log
         )
         model.load_replay_buffer(replay_buffer_path(self.checkpoint))
+        state = load_training_state(self.checkpoint)
+        if state is not None:
+            # Stopped between two rollouts: the run goes on exactly (envs mid-episode, random generators).
+            model.set_training_state(state["model"])
+            if self.eval_env is not None and state.get("eval_env") is not None:
+                self.eval_env.set_env_state(state["eval_env"])
         if args.verbose >= 1:
-            print(f"Resuming from {self.checkpoint} at {model.num_timesteps} steps")
+            how = "exactly where it stopped" if state is not None else "with new episodes"
+            print(f"Resuming from {self.checkpoint} at {model.num_timesteps} steps, {how}")
         return model
+
+    def training_state(self, model: MADDPGK) -> dict[str, Any]:
+        """What an exact resume needs beyond the model and its buffer: the model's training state and the
+        evaluation env's state (its episodes go on as they would have)."""
+        eval_state = None
+        if self.eval_env is not None:
+            try:
+                eval_state = self.eval_env.get_env_state()
+            except (NotImplementedError, TypeError):
+                eval_state = None
+        return {"model": model.get_training_state(), "eval_env": eval_state}
 
     def _create_model(self) -> MADDPGK:
         args = self.args
@@ -243,14 +262,19 @@ class ExperimentManager:
     def learn(self, model: MADDPGK) -> bool:
         """Train the steps left to ``n_timesteps``, the step count going on from a resumed checkpoint's.
 
-        A stop (Ctrl-C, or SIGTERM from a sweep or a cluster's time limit) saves ``checkpoints/interrupted.zip``
-        and its replay buffer, which ``--resume`` continues from. The envs are closed either way.
+        The first Ctrl-C or SIGTERM (a sweep, a cluster's time limit) stops training once the current rollout's
+        updates are done, and saves ``checkpoints/interrupted.zip`` with its replay buffer and training state:
+        ``--resume`` goes on from there exactly as if never stopped. A second one stops at once, and the
+        checkpoint then has no training state (the resume starts new episodes). An error in training (a
+        non-finite loss, an env worker that died) saves nothing: the previous checkpoints stay as they were.
+        The envs are closed either way.
 
         :return: True when trained to the end, False when stopped
         """
         remaining = self.n_timesteps - model.num_timesteps
+        interrupted = self.checkpoint_dir / f"{INTERRUPTED}.zip"
         try:
-            with sigterm_as_keyboard_interrupt():
+            with stop_on_signal(model.request_stop):
                 if remaining > 0:
                     model.learn(
                         remaining,
@@ -259,15 +283,22 @@ class ExperimentManager:
                         tb_log_name=self.path.name,
                         progress_bar=self.args.progress,
                     )
+            if model.num_timesteps >= self.n_timesteps:
+                return True
+            self.monitor.close()
+            saved = save_checkpoint(model, interrupted, self.training_state(model))
         except KeyboardInterrupt:
             self.monitor.close()
-            saved = save_checkpoint(model, self.checkpoint_dir / f"{INTERRUPTED}.zip")
-            print(f"Interrupted at {model.num_timesteps} steps; saved {saved}; continue with --resume", file=sys.stderr)
-            return False
+            saved = save_checkpoint(model, interrupted)
         finally:
             self.monitor.close()
             self.close()
-        return True
+        print(f"Interrupted at {model.num_timesteps} steps; saved {saved}; continue with --resume", file=sys.stderr)
+        return False
+
+    def last_good_checkpoint(self) -> Path | None:
+        """The newest checkpoint a ``--resume`` would continue from (None if there is none)."""
+        return newest_checkpoint(self.checkpoint_dir) if self.checkpoint_dir.is_dir() else None
 
     def save_trained_model(self, model: MADDPGK) -> Path:
         """Save the trained model as ``<env id>.zip`` atomically; its existence marks the run as finished."""

@@ -55,7 +55,7 @@ import torch as th
 from wrappers.mpe import VEC_ENV_CLASSES
 from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv
 from zoo.experiment import ExperimentManager
-from zoo.utils import EXIT_INTERRUPTED, check_run_name
+from zoo.utils import EXIT_FAILED, EXIT_INTERRUPTED, check_run_name
 
 # ------------------------------------------------------------------------------------------------ arguments
 
@@ -240,7 +240,8 @@ def prepare(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, Any]]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Train one run, or tune with ``--optimize``; return 0 when finished, :data:`EXIT_INTERRUPTED` when stopped
-    (a run saves a checkpoint that ``--resume`` continues from)."""
+    (a run saves a checkpoint that ``--resume`` continues from), :data:`EXIT_FAILED` on a non-finite loss
+    (nothing saved after it: the previous checkpoints are the good ones)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = make_parser()
     try:
@@ -263,7 +264,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         model = experiment.setup_experiment()
     except (ValueError, TypeError) as error:
         parser.error(str(error))
-    if not experiment.learn(model):
+    try:
+        finished = experiment.learn(model)
+    except Exception as error:
+        # Nothing was saved after the error: the newest checkpoint is the last good one.
+        good = experiment.last_good_checkpoint()
+        where = f"the last good checkpoint is {good} (continue with --resume)" if good else "no checkpoint was saved"
+        if isinstance(error, FloatingPointError):  # its message names the loss, the step and the likely cause
+            print(f"error: {error}\n{where}", file=sys.stderr)
+            return EXIT_FAILED
+        print(f"Training stopped on an error; {where}", file=sys.stderr)
+        raise
+    if not finished:
         return EXIT_INTERRUPTED
     experiment.save_trained_model(model)
     return 0

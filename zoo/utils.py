@@ -19,6 +19,7 @@ import math
 import os
 import re
 import signal
+import sys
 import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -36,6 +37,8 @@ CONFIG_NAME = "config.yml"
 
 EXIT_INTERRUPTED = 130
 """Exit status of a run or a study stopped by Ctrl-C or SIGTERM (128 + SIGINT, as shells report Ctrl-C)."""
+EXIT_FAILED = 1
+"""Exit status of a run that stopped on an error (a non-finite loss, an env worker that died)."""
 
 _RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+=-]*$")
 
@@ -335,6 +338,42 @@ def load_monitor(path: str | Path) -> dict[str, np.ndarray]:
 
 def _raise_keyboard_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+@contextlib.contextmanager
+def stop_on_signal(request_stop: Callable[[], None]) -> Iterator[None]:
+    """Within the block, the first Ctrl-C or SIGTERM (a sweep stopping its runs, a cluster's time limit) calls
+    ``request_stop`` (``MADDPGK.request_stop``: training stops where it can be continued exactly, once the
+    current rollout's updates are done); a second one raises ``KeyboardInterrupt`` at once.
+
+    Outside the main thread signals cannot be handled: there Ctrl-C raises ``KeyboardInterrupt`` as usual.
+    """
+    signals = (signal.SIGINT, signal.SIGTERM)
+    asked = []
+
+    def handler(signum, frame):
+        if asked:
+            raise KeyboardInterrupt(f"signal {signum}")
+        asked.append(signum)
+        request_stop()
+        print(
+            f"{signal.Signals(signum).name}: stopping after the current rollout's updates "
+            "(again to stop at once, without an exact resume)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    previous = {}
+    try:
+        for signum in signals:
+            previous[signum] = signal.signal(signum, handler)
+    except ValueError:  # not the main thread
+        pass
+    try:
+        yield
+    finally:
+        for signum, old in previous.items():
+            signal.signal(signum, old)
 
 
 @contextlib.contextmanager
