@@ -17,3 +17,24 @@ def check_int(name: str, value: Any, minimum: int = 1, *, allow_none: bool = Fal
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}{' or None' if allow_none else ''}, got {value!r}")
     return int(value)
+
+
+def non_finite_message(what: str, values: np.ndarray, agents: Any = None) -> str | None:
+    """None if ``values`` is all finite, else what is wrong, naming ``what``, how many values are NaN or inf and
+    the first one's place: its env copy and agent for arrays laid out ``[n_envs, n_agents, ...]`` (``agents``:
+    their names), its index otherwise."""
+    values = np.asarray(values)
+    if values.dtype.kind not in "fc":
+        return None
+    finite = np.isfinite(values)
+    if finite.all():
+        return None
+    bad = np.argwhere(~finite)
+    first = tuple(int(i) for i in bad[0])
+    place = f"at index {first}"
+    if agents is not None and values.ndim >= 2:
+        place = f"in env copy {first[0]}, agent {agents[first[1]]!r}" + (
+            f", column {first[2]}" if len(first) > 2 else ""
+        )
+    n_nan = int(np.isnan(values).sum())
+    return f"{what} holds {n_nan} NaN and {len(bad) - n_nan} inf of {values.size} values, the first {place}"

@@ -25,7 +25,7 @@ from stable_baselines3.common.utils import check_for_correct_spaces, polyak_upda
 from sb3_maddpgk import __version__
 from sb3_maddpgk.common.agent_groups import AgentGroups, sample_actions
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
-from sb3_maddpgk.common.checks import check_int
+from sb3_maddpgk.common.checks import check_int, non_finite_message
 from sb3_maddpgk.common.critic_inputs import (
     critic_input_dim,
     critic_layout,
@@ -172,6 +172,10 @@ class MADDPGK(OffPolicyAlgorithm):
     :param numpy_actors: choose the collection actions with a numpy copy of the actors where they run on the
         CPU (several times cheaper than torch's per-call cost for networks this small; refreshed whenever the
         weights change); False always uses the torch modules
+    :param check_finite: check every step's observations, rewards, positions and the actors' actions for NaN
+        and inf, as SB3's ``VecCheckNan`` does for a single-agent env, and raise ``FloatingPointError`` naming
+        the step, the env copy and the agent at the first one (a few microseconds a step). The losses are
+        always checked.
     :param _init_setup_model: whether or not to build the networks at the creation of the instance
     """
 
@@ -207,6 +211,7 @@ class MADDPGK(OffPolicyAlgorithm):
         actor_regularization: float = 1e-3,
         stats_window_size: int = 100,
         numpy_actors: bool = True,
+        check_finite: bool = False,
         _init_setup_model: bool = True,
     ):
         if env is not None:
@@ -222,6 +227,8 @@ class MADDPGK(OffPolicyAlgorithm):
             raise ValueError(f"max_grad_norm must be a positive number or None, got {max_grad_norm!r}")
         if not isinstance(actor_regularization, (int, float)) or actor_regularization < 0:
             raise ValueError(f"actor_regularization must be a non-negative number, got {actor_regularization!r}")
+        if not isinstance(check_finite, (bool, np.bool_)):
+            raise TypeError(f"check_finite must be True or False, got {check_finite!r}")
         if action_noise is not None and not isinstance(action_noise, ActionNoise):
             raise TypeError(f"action_noise must be an SB3 ActionNoise or None, got {type(action_noise).__name__}")
         if replay_buffer_class is not None and not (
@@ -265,6 +272,7 @@ class MADDPGK(OffPolicyAlgorithm):
         self.agent_groups: AgentGroups | None = env.agent_groups if env is not None else None
         self._last_neighbors: np.ndarray | None = None
         self.numpy_actors = bool(numpy_actors)
+        self.check_finite = bool(check_finite)
         self._actor_copy: NumpyActors | None = None
         self._stop_requested = False
         if self.agent_groups is not None:
@@ -378,6 +386,12 @@ class MADDPGK(OffPolicyAlgorithm):
             )
         if reset or self._last_neighbors is None:
             self._last_neighbors = self._neighbors(self.env.positions()) if self._dynamic_neighbors else None
+        if self.check_finite and self._last_obs is not None:
+            problem = non_finite_message(
+                "The observation the env's reset returned", self._last_obs, self.agent_groups.agents
+            )
+            if problem is not None:
+                raise FloatingPointError(f"check_finite at step {self.num_timesteps}: {problem}")
         return total_timesteps, callback
 
     def request_stop(self) -> None:
@@ -411,7 +425,23 @@ class MADDPGK(OffPolicyAlgorithm):
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Env actions, and the same actions as critics consume them (the buffer stores the latter).
+        """Env actions, and the same actions as critics consume them (the buffer stores the latter); see
+        :meth:`_choose_action`. With ``check_finite``, checked before the env sees them."""
+        env_actions, critic_actions = self._choose_action(learning_starts, action_noise, n_envs)
+        if self.check_finite:
+            problem = non_finite_message(
+                "The actions the actors chose (their weights or the observations hold NaN or inf)",
+                critic_actions,
+                self.agent_groups.agents,
+            )
+            if problem is not None:
+                raise FloatingPointError(f"check_finite at step {self.num_timesteps}: {problem}")
+        return env_actions, critic_actions
+
+    def _choose_action(
+        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Env actions, and the same actions as critics consume them.
 
         Before ``learning_starts``, uniform random actions; then the actors' exploring actions, with
         ``action_noise`` on ``tanh`` groups only, clamped to [-1, 1].
@@ -469,6 +499,8 @@ class MADDPGK(OffPolicyAlgorithm):
         the next state is its true last one (``terminal_observation``, ``final_positions``), not the reset one,
         and only termination (not truncation) is stored as done."""
         n_envs, n_agents = self.n_envs, self.agent_groups.n_agents
+        if self.check_finite:
+            self._check_step_finite(new_obs, reward, dones, infos)
         next_obs = new_obs
         terminated = np.zeros((n_envs, n_agents), dtype=bool)
         truncated = np.zeros((n_envs, n_agents), dtype=bool)
@@ -492,6 +524,26 @@ class MADDPGK(OffPolicyAlgorithm):
         self._last_obs = new_obs
         if self._dynamic_neighbors:
             self._last_neighbors = next_neighbors if not len(done_envs) else self._neighbors(positions)
+
+    def _check_step_finite(self, new_obs, reward, dones, infos) -> None:
+        """``check_finite``: the first NaN or inf of what the env returned."""
+        agents = self.agent_groups.agents
+        arrays = [
+            ("the observation the env returned", new_obs),
+            ("the reward the env returned", reward),
+        ]
+        if self._dynamic_neighbors:
+            arrays.append(("the agent positions the env reported", self.env.positions()))
+        done_envs = np.flatnonzero(dones)
+        if len(done_envs):
+            last = np.zeros_like(new_obs)
+            for e in done_envs:
+                last[e] = infos[e]["terminal_observation"]
+            arrays.append(("the last observation of an episode the env returned", last))
+        for what, values in arrays:
+            problem = non_finite_message(what.capitalize(), values, agents)
+            if problem is not None:
+                raise FloatingPointError(f"check_finite at step {self.num_timesteps}: {problem}")
 
     # training ----------------------------------------------------------------------------------------
 

@@ -16,7 +16,7 @@ from torch import nn
 
 from sb3_maddpgk.common.action_heads import ActionHead, make_action_head
 from sb3_maddpgk.common.agent_groups import AgentGroup, AgentGroups
-from sb3_maddpgk.common.checks import check_int
+from sb3_maddpgk.common.checks import check_int, non_finite_message
 from sb3_maddpgk.common.torch_layers import BatchedMLP
 
 DEFAULT_NET_ARCH = [64, 64]
@@ -528,6 +528,9 @@ class MADDPGKPolicy(BasePolicy):
                 f"Unexpected observation shape {stacked.shape}: expected {expected} (agents, widest "
                 f"observation) or (n_envs, {expected[0]}, {expected[1]})"
             )
+        problem = non_finite_message("The observation", stacked, self.agent_groups.agents)
+        if problem is not None:
+            raise ValueError(f"{problem}: the actors would choose actions from it. Check the env's observations")
         with th.no_grad():
             actions = self._predict(th.as_tensor(stacked, device=self.device), deterministic=deterministic)
         actions = actions.cpu().numpy()
