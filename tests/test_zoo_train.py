@@ -2,9 +2,11 @@ import json
 
 import numpy as np
 import pytest
+import torch as th
 
 from sb3_maddpgk import MADDPGK
 from tests.zoo_fast import FAST_HYPERPARAMS
+from wrappers.mpe import make_mpe_env
 from zoo import algos, callbacks, train
 from zoo.utils import load_monitor, load_run_config, load_yaml, run_dir
 
@@ -205,3 +207,39 @@ def test_action_noise_has_the_stacked_action_shape():
     noise = algos.make_action_noise({"type": "ornstein-uhlenbeck", "sigma": 0.2, "theta": 0.1}, 2, 4)
     assert noise().shape == (2, 4)
     assert algos.make_action_noise(None, 3, 5) is None
+
+
+def test_a_non_finite_loss_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    run = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "spread_s0")
+    train_step = MADDPGK.train
+
+    def diverge_after_150(self, gradient_steps, batch_size):
+        if self.num_timesteps > 150:
+            self.replay_buffer.storage["rewards"][:] = np.inf
+        return train_step(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(MADDPGK, "train", diverge_after_150)
+    assert train.main(argv(tmp_path, "--save-freq", "100")) == 1
+    err = capsys.readouterr().err
+    good = run / "checkpoints" / "rl_model_100_steps.zip"
+    assert "error: The critic loss of group 'agent' is inf at timestep 175 (update 5)" in err
+    assert f"the last good checkpoint is {good} (continue with --resume)" in err
+    # Nothing was written after the error: no interrupted checkpoint, no final model.
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        "rl_model_100_steps.zip",
+        "rl_model_replay_buffer_100_steps.pkl",
+    ]
+    assert not (run / "simple_spread_v4.zip").exists()
+    assert MADDPGK.load(good).num_timesteps == 100
+
+
+def test_a_checkpoint_of_non_finite_weights_is_refused_and_the_old_one_kept(tmp_path):
+    model = algos.create_model("maddpgk", make_mpe_env("simple_spread_v4"), {"batch_size": 8}, seed=0)
+    path = tmp_path / "rl_model_10_steps.zip"
+    callbacks.save_checkpoint(model, path)
+    saved = path.read_bytes()
+    with th.no_grad():
+        next(model.policy.critics.parameters()).view(-1)[0] = float("nan")
+    with pytest.raises(FloatingPointError, match=r"parameter critics\.\S+ is not finite at step 0: not saved"):
+        callbacks.save_checkpoint(model, path)
+    assert path.read_bytes() == saved
