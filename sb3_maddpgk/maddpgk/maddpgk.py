@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import pickle
 import random
 import warnings
+import zipfile
 from collections.abc import Mapping
+from operator import attrgetter
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -19,6 +22,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalC
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, Schedule, TrainFreq
 from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
 
@@ -269,6 +273,7 @@ class MADDPGK(OffPolicyAlgorithm):
         self.max_grad_norm = max_grad_norm
         self.actor_regularization = float(actor_regularization)
         self.sb3_maddpgk_version = __version__
+        self.sb3_maddpgk_save_format = self.SAVE_FORMAT
         self.agent_groups: AgentGroups | None = env.agent_groups if env is not None else None
         self._last_neighbors: np.ndarray | None = None
         self.numpy_actors = bool(numpy_actors)
@@ -725,6 +730,26 @@ class MADDPGK(OffPolicyAlgorithm):
             self._last_obs = None
             self._last_neighbors = None
 
+    SAVE_FORMAT: ClassVar[int] = 1
+    """Version of what a saved zip holds; a zip of another format is refused (the package version may differ)."""
+
+    @staticmethod
+    def _saved_versions(path) -> tuple[Any, Any]:
+        """``sb3_maddpgk_version`` and ``sb3_maddpgk_save_format`` from a zip's ``data``, without loading it."""
+        file = open_path(path, "r", suffix="zip") if isinstance(path, (str, os.PathLike)) else path
+        position = file.tell() if not isinstance(path, (str, os.PathLike)) else None
+        try:
+            with zipfile.ZipFile(file) as archive:
+                data = json.loads(archive.read("data")) if "data" in archive.namelist() else {}
+        except (zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ValueError(f"{path!r} is not a model zip: {error}") from error
+        finally:
+            if position is None:
+                file.close()
+            else:
+                file.seek(position)
+        return data.get("sb3_maddpgk_version"), data.get("sb3_maddpgk_save_format")
+
     @classmethod
     def load(
         cls: type[SelfMADDPGK],
@@ -736,12 +761,32 @@ class MADDPGK(OffPolicyAlgorithm):
         force_reset: bool = True,
         **kwargs,
     ) -> SelfMADDPGK:
-        """Load a model saved with :meth:`save` (SB3's zip format).
+        """Load a model saved with :meth:`save` (SB3's zip format), all or nothing.
+
+        The networks and optimisers are read with ``torch.load(weights_only=True)``: tensors only. The zip's
+        ``data`` (SB3's class parameters: the policy class, spaces, schedules) is partly cloudpickled, as in any
+        SB3 zip: load only files you trust.
 
         :param path: the zip file
         :param env: env to continue training on (same agents and spaces), or ``None`` to only predict
-        :raises ValueError: if the file is not a model saved by sb3-maddpgk, or the env does not match
+        :raises ValueError: if the file is not a model saved by sb3-maddpgk, of this save format, with exactly
+            the tensors of its networks and optimisers (none missing, none extra, of the right shapes), or the
+            env does not match
         """
+        version, save_format = cls._saved_versions(path)
+        if version is None:
+            raise ValueError(
+                f"{path!r} was not saved by sb3-maddpgk (its data has no sb3_maddpgk_version): "
+                "load an SB3 model with its own class (e.g. stable_baselines3.DDPG.load)"
+            )
+        if save_format is None:
+            save_format = 1  # the first format did not record itself
+        if save_format != cls.SAVE_FORMAT:
+            raise ValueError(
+                f"{path!r} was saved by sb3-maddpgk {version} in save format {save_format}; this is sb3-maddpgk "
+                f"{__version__}, which reads format {cls.SAVE_FORMAT}: load it with sb3-maddpgk {version} "
+                f"(pip install sb3-maddpgk=={version})"
+            )
         if env is not None:
             env = as_multi_agent_vec_env(env)
         try:
@@ -754,6 +799,12 @@ class MADDPGK(OffPolicyAlgorithm):
                 force_reset=force_reset,
                 **kwargs,
             )
+        except pickle.UnpicklingError as error:
+            lines = [line.strip() for line in str(error).splitlines() if "Unsupported global" in line]
+            raise ValueError(
+                f"Could not load an sb3-maddpgk model from {path!r}: a .pth file holds objects other than tensors, "
+                f"which torch.load(weights_only=True) does not run ({lines[0] if lines else type(error).__name__})"
+            ) from error
         except (ValueError, KeyError, EOFError, RuntimeError) as error:
             raise ValueError(f"Could not load an sb3-maddpgk model from {path!r}: {error}") from error
         if env is not None and not model.agent_groups.same_layout(env.agent_groups):
@@ -761,10 +812,37 @@ class MADDPGK(OffPolicyAlgorithm):
                 f"The env's agents or spaces differ from those of the model saved in {path!r}: "
                 f"{list(env.agent_groups.agents)} vs {list(model.agent_groups.agents)}"
             )
-        saved = getattr(model, "sb3_maddpgk_version", None)
-        if saved != __version__:
-            warnings.warn(f"{path!r} was saved by sb3-maddpgk {saved}, this is {__version__}", stacklevel=2)
+        if version != __version__:
+            warnings.warn(f"{path!r} was saved by sb3-maddpgk {version}, this is {__version__}", stacklevel=2)
         return model
+
+    def set_parameters(
+        self,
+        load_path_or_dict,
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``, all or nothing: every state dict is checked against the model's (its
+        objects, keys and shapes, and each optimiser's parameter groups and moments) before any is loaded.
+
+        :raises RuntimeError: naming what is missing, extra or of another shape (the model is left unchanged)
+        """
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+        else:
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        objects = self._get_torch_save_params()[0]
+        unknown = sorted(set(params) - set(objects))
+        missing = sorted(set(objects) - set(params))
+        if unknown or (exact_match and missing):
+            raise RuntimeError(
+                f"The saved parameters hold the objects {sorted(params)}, this model has {sorted(objects)}: "
+                f"{'missing ' + str(missing) if missing else ''}{', ' if missing and unknown else ''}"
+                f"{'unknown ' + str(unknown) if unknown else ''}"
+            )
+        for name, state in params.items():
+            _check_state_dict(name, attrgetter(name)(self), state, exact_match)
+        super().set_parameters(params, exact_match=exact_match, device=device)
 
     def load_replay_buffer(self, path, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer``, which also checks that the buffer holds this model's agents.
@@ -894,6 +972,40 @@ class MADDPGK(OffPolicyAlgorithm):
         except (pickle.UnpicklingError, EOFError, AttributeError, ImportError) as error:
             raise ValueError(f"{path!r} holds no training state: {error}") from error
         self.set_training_state(state)
+
+
+def _check_state_dict(name: str, target: Any, state: Any, exact_match: bool) -> None:
+    """:raises RuntimeError: if ``state`` cannot be loaded into ``target`` (a module or an optimiser) whole"""
+    if not isinstance(state, Mapping):
+        raise RuntimeError(f"The saved {name} is a {type(state).__name__}, not a state dict")
+    if isinstance(target, th.optim.Optimizer):
+        ours = [len(group["params"]) for group in target.param_groups]
+        theirs = [len(group.get("params", ())) for group in state.get("param_groups", ())]
+        if ours != theirs:
+            raise RuntimeError(f"The saved {name} optimises parameter groups of sizes {theirs}, this model's {ours}")
+        parameters = [p for group in target.param_groups for p in group["params"]]
+        for index, moments in (state.get("state") or {}).items():
+            if not isinstance(index, int) or not 0 <= index < len(parameters):
+                raise RuntimeError(f"The saved {name} holds the state of parameter {index!r}, it has {len(parameters)}")
+            for key, value in moments.items():
+                if th.is_tensor(value) and value.dim() > 0 and value.shape != parameters[index].shape:
+                    raise RuntimeError(
+                        f"The saved {name} holds {key} of shape {tuple(value.shape)} for a parameter of shape "
+                        f"{tuple(parameters[index].shape)}"
+                    )
+        return
+    own = target.state_dict()
+    missing = sorted(set(own) - set(state)) if exact_match else []
+    unknown = sorted(set(state) - set(own)) if exact_match else []
+    shapes = [
+        f"{key} {tuple(state[key].shape)} (the model's {tuple(value.shape)})"
+        for key, value in own.items()
+        if key in state and th.is_tensor(state[key]) and state[key].shape != value.shape
+    ]
+    if missing or unknown or shapes:
+        parts = [f"missing {missing}" if missing else "", f"unknown {unknown}" if unknown else ""]
+        parts.append(f"other shapes: {', '.join(shapes)}" if shapes else "")
+        raise RuntimeError(f"The saved {name} does not fit the model: {'; '.join(p for p in parts if p)}")
 
 
 def _dump_pickle(path, obj: Any) -> None:
