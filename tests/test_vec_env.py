@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sb3_maddpgk.common.vec_env import PettingZooVecEnv, SubprocPettingZooVecEnv
+from sb3_maddpgk.common.vec_env import EnvWorkerError, PettingZooVecEnv, SubprocPettingZooVecEnv
 from tests.toy_envs import LineWorld
 from wrappers import make_mpe_env
 
@@ -169,7 +169,7 @@ def test_subprocess_worker_error_is_raised_in_parent():
     venv = SubprocPettingZooVecEnv([lambda: LineWorld(n_agents=2, leave_at=1)])
     try:
         venv.reset(seed=0)
-        with pytest.raises(ValueError, match="black_death"):
+        with pytest.raises(EnvWorkerError, match=r"Env worker 0 \(line_world_v0\) raised ValueError .*black_death"):
             venv.step(np.ones((1, 2), dtype=np.int64))
     finally:
         venv.close()

@@ -26,9 +26,14 @@ Truncation (a time limit such as MPE's ``max_cycles``) is reported as truncation
 from __future__ import annotations
 
 import contextlib
+import math
 import multiprocessing as mp
+import pickle
+import signal
 import time
+import traceback
 from collections.abc import Callable, Mapping, Sequence
+from multiprocessing import connection as mp_connection
 from typing import Any
 
 import numpy as np
@@ -323,48 +328,160 @@ class PettingZooVecEnv(MultiAgentVecEnv):
         return [adapter.env.render() for adapter in self.adapters]
 
 
+class EnvWorkerError(RuntimeError):
+    """An env worker of :class:`SubprocPettingZooVecEnv` failed: its env raised, its process died, or it did not
+    answer in time.
+
+    The worker's exception itself is the ``__cause__`` where it survives pickling; its traceback text is always
+    kept, in the message and in :attr:`worker_traceback`.
+
+    :param message: what happened, naming the worker, its env and the command
+    :param index: the worker's index (the env copy it runs)
+    :param env_name: its env's ``metadata["name"]`` (None if the worker failed before it made its env)
+    :param command: the command it was answering (``"start"``, ``"reset"``, ``"step"``, ``"get_attr"``, ...)
+    :param exception_type: the type name of the exception its env raised (None if it raised none)
+    :param worker_traceback: the formatted traceback of that exception in the worker
+    """
+
+    def __init__(
+        self,
+        message: str,
+        index: int,
+        env_name: str | None = None,
+        command: str | None = None,
+        exception_type: str | None = None,
+        worker_traceback: str | None = None,
+    ):
+        super().__init__(message)
+        self.index = index
+        self.env_name = env_name
+        self.command = command
+        self.exception_type = exception_type
+        self.worker_traceback = worker_traceback
+
+    def __reduce__(self):
+        fields = (self.index, self.env_name, self.command, self.exception_type, self.worker_traceback)
+        return type(self), (self.args[0], *fields)
+
+
+_ENV_STATE_COMMANDS = frozenset({"start", "reset", "step"})
+"""Commands whose failure leaves the env copies out of step with each other, so the vec env is shut down."""
+
+_POLL_S = 0.1
+"""Longest wait on pipes and process sentinels between checks that the workers are alive: a process forked by
+a worker keeps the worker's pipe (and, with ``spawn``, its sentinel) open after the worker has died."""
+
+
+def _env_name(env) -> str:
+    try:
+        metadata = env_attr(env, "metadata")
+    except AttributeError:
+        metadata = None
+    name = metadata.get("name") if isinstance(metadata, Mapping) else None
+    return name if isinstance(name, str) and name else type(env).__name__
+
+
+def _error_payload(error: BaseException) -> tuple[str, str, str, bytes | None]:
+    """What the parent needs to report an exception raised in a worker. The traceback goes as text and the
+    exception as bytes that may not unpickle (a required constructor argument, a class the parent cannot
+    import) or may be None (an attribute that does not pickle)."""
+    try:
+        pickled = pickle.dumps(error)
+    except Exception:
+        pickled = None
+    return type(error).__qualname__, str(error), traceback.format_exc(), pickled
+
+
+def _answer(adapter: ParallelEnvAdapter, cmd: str, data) -> tuple[str, Any]:
+    if cmd == "step":
+        return "ok", (adapter.step(data), adapter.positions)
+    if cmd == "reset":
+        return "ok", (adapter.reset(seed=data[0], options=data[1]), adapter.positions)
+    if cmd in ("get_attr", "env_method"):
+        name = data if cmd == "get_attr" else data[0]
+        try:
+            attr = env_attr(adapter.env, name)
+        except AttributeError as error:  # re-raised as AttributeError: VecEnv.has_attr and callers catch it
+            return "missing", str(error)
+        return "ok", attr if cmd == "get_attr" else attr(*data[1], **data[2])
+    if cmd == "set_attr":
+        setattr(adapter.env, data[0], data[1])
+        return "ok", None
+    if cmd == "is_wrapped":
+        return "ok", MultiAgentVecEnv._is_wrapped(adapter.env, data)
+    if cmd == "render":
+        return "ok", adapter.env.render()
+    raise NotImplementedError(f"Unknown command {cmd!r}")
+
+
 def _worker(remote, parent_remote, env_fn_wrapper: CloudpickleWrapper, group_of) -> None:
     parent_remote.close()
-    adapter = ParallelEnvAdapter(env_fn_wrapper.var(), group_of=group_of)
+    try:
+        adapter = ParallelEnvAdapter(env_fn_wrapper.var(), group_of=group_of)
+        remote.send(("ok", (_env_name(adapter.env), adapter.agent_groups)))
+    except Exception as error:
+        remote.send(("error", _error_payload(error)))
+        remote.close()
+        return
     while True:
         try:
             cmd, data = remote.recv()
         except (EOFError, KeyboardInterrupt):
             break
-        try:
-            if cmd == "step":
-                remote.send(("ok", (adapter.step(data), adapter.positions)))
-            elif cmd == "reset":
-                remote.send(("ok", (adapter.reset(seed=data[0], options=data[1]), adapter.positions)))
-            elif cmd == "groups":
-                remote.send(("ok", adapter.agent_groups))
-            elif cmd == "env_method":
-                remote.send(("ok", env_attr(adapter.env, data[0])(*data[1], **data[2])))
-            elif cmd == "get_attr":
-                remote.send(("ok", env_attr(adapter.env, data)))
-            elif cmd == "set_attr":
-                setattr(adapter.env, data[0], data[1])
-                remote.send(("ok", None))
-            elif cmd == "is_wrapped":
-                remote.send(("ok", MultiAgentVecEnv._is_wrapped(adapter.env, data)))
-            elif cmd == "render":
-                remote.send(("ok", adapter.env.render()))
-            elif cmd == "close":
+        if cmd == "close":
+            try:
                 adapter.close()
+            finally:
                 remote.close()
-                break
-            else:
-                raise NotImplementedError(f"Unknown command {cmd!r}")
-        except Exception as error:  # sent back so the parent raises it with the worker's message
-            remote.send(("error", error))
+            break
+        try:
+            remote.send(_answer(adapter, cmd, data))
+        except Exception as error:  # sent back so the parent raises it naming this worker
+            remote.send(("error", _error_payload(error)))
+
+
+def _check_timeout(timeout: Any) -> float | None:
+    if timeout is None:
+        return None
+    if (
+        isinstance(timeout, bool)
+        or not isinstance(timeout, (int, float, np.integer, np.floating))
+        or not math.isfinite(timeout)
+        or timeout <= 0
+    ):
+        raise ValueError(f"timeout must be a positive number of seconds or None (wait forever), got {timeout!r}")
+    return float(timeout)
+
+
+def _how_it_ended(exitcode: int | None) -> str:
+    if exitcode is None:
+        return "closed its end of the pipe but is still running"
+    if exitcode < 0:
+        try:
+            return f"was killed by signal {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"was killed by signal {-exitcode}"
+    return f"exited with code {exitcode}"
 
 
 class SubprocPettingZooVecEnv(MultiAgentVecEnv):
     """Like :class:`PettingZooVecEnv`, with each copy stepping in its own process (like SB3's ``SubprocVecEnv``).
 
+    A worker that fails raises :class:`EnvWorkerError` at the next call that waits for it, naming the worker's
+    index, its env and what happened: the exception its env raised (with the worker's traceback), how its
+    process ended (exit code or signal), or, with ``timeout``, that it did not answer in time. Death is seen
+    from the process itself, not only from its pipe, so a worker whose pipe outlives it (a forked child holds
+    it open) is caught too. A failure in ``reset`` or ``step`` (or while making an env) shuts every worker down
+    before the error is raised, and any later call raises again; an env that raises in ``get_attr``,
+    ``env_method``, ``set_attr`` or ``render`` raises :class:`EnvWorkerError` and the vec env goes on. A missing
+    attribute raises ``AttributeError``, as SB3's ``VecEnv.has_attr`` expects.
+
     :param env_fns: one function per copy, each returning a ``ParallelEnv``
     :param group_of: optional agent -> group mapping
     :param start_method: multiprocessing start method (default: ``forkserver`` where available, else ``spawn``)
+    :param timeout: seconds to wait for a worker's answer to a command before raising :class:`EnvWorkerError`
+        and terminating the workers; None (default) waits as long as the worker lives. Start-up, which imports
+        modules and makes the env, always waits as long as the workers live.
     """
 
     def __init__(
@@ -372,14 +489,21 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
         env_fns: Sequence[Callable[[], Any]],
         group_of: Mapping[str, str] | None = None,
         start_method: str | None = None,
+        timeout: float | None = None,
     ):
         if len(env_fns) == 0:
             raise ValueError("Expected at least one env function, got none")
+        self.timeout = _check_timeout(timeout)
         if start_method is None:
             start_method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
         ctx = mp.get_context(start_method)
         self.remotes, self.work_remotes = zip(*[ctx.Pipe() for _ in env_fns])
         self.processes = []
+        self.env_names: list[str | None] = [None] * len(env_fns)
+        self.closed = False
+        self.waiting = False
+        self._failure: EnvWorkerError | None = None
+        self._positions_cache: list[np.ndarray | None] = [None] * len(env_fns)
         for work_remote, remote, fn in zip(self.work_remotes, self.remotes, env_fns):
             process = ctx.Process(
                 target=_worker, args=(work_remote, remote, CloudpickleWrapper(fn), group_of), daemon=True
@@ -387,35 +511,157 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
             process.start()
             self.processes.append(process)
             work_remote.close()
-        self.closed = False
-        self.waiting = False
-        self._positions_cache: list[np.ndarray | None] = [None] * len(env_fns)
-        groups = self._call_all("groups", None)
+        started = self._receive("start", range(len(env_fns)))
+        self.env_names = [name for name, _ in started]
+        groups = [groups for _, groups in started]
         for i, other in enumerate(groups[1:], start=1):
             if not groups[0].same_layout(other):
+                self.close()
                 raise ValueError(f"Env copy {i} has other agents or spaces than copy 0")
         super().__init__(len(env_fns), groups[0])
 
-    def _receive_all(self, remotes) -> list[Any]:
-        """Read one answer from each remote, then raise the first worker error (so no answer is left unread)."""
-        answers = []
-        for remote in remotes:
+    # talking to the workers -------------------------------------------------------------------------
+
+    def _describe(self, i: int) -> str:
+        return f"Env worker {i} ({self.env_names[i] or 'its env not made yet'})"
+
+    def _check_usable(self) -> None:
+        if self._failure is not None:
+            failure = self._failure
+            raise EnvWorkerError(
+                f"{type(self).__name__} was shut down when {self._describe(failure.index)} failed in "
+                f"{failure.command!r}; make a new one. The failure: {failure.args[0].splitlines()[0]}",
+                failure.index,
+                failure.env_name,
+                failure.command,
+                failure.exception_type,
+                failure.worker_traceback,
+            )
+        if self.closed:
+            raise RuntimeError(f"{type(self).__name__} is closed; make a new one")
+
+    def _fail(self, error: EnvWorkerError):
+        """Shut every worker down, remember why, and raise ``error``."""
+        self._failure = error
+        self.waiting = False
+        self._shut_down(grace=1.0)
+        raise error from error.__cause__
+
+    def _death(self, i: int, cmd: str) -> EnvWorkerError:
+        process = self.processes[i]
+        process.join(timeout=1.0)
+        return EnvWorkerError(
+            f"{self._describe(i)} {_how_it_ended(process.exitcode)} (pid {process.pid}) before it answered {cmd!r}; "
+            "anything it printed is on stderr",
+            i,
+            self.env_names[i],
+            cmd,
+        )
+
+    def _env_error(self, i: int, cmd: str, payload: tuple[str, str, str, bytes | None]) -> EnvWorkerError:
+        type_name, message, worker_traceback, pickled = payload
+        doing = "while making its env" if cmd == "start" else f"in {cmd!r}"
+        error = EnvWorkerError(
+            f"{self._describe(i)} raised {type_name} {doing}: {message}\n\nTraceback in the worker:\n"
+            f"{worker_traceback.rstrip()}",
+            i,
+            self.env_names[i],
+            cmd,
+            type_name,
+            worker_traceback,
+        )
+        # an exception whose class cannot be imported or rebuilt here leaves only the text above
+        with contextlib.suppress(Exception):
+            error.__cause__ = None if pickled is None else pickle.loads(pickled)
+        error.__suppress_context__ = True
+        return error
+
+    def _send(self, indices: Sequence[int], cmd: str, data: Sequence[Any]) -> None:
+        for i, item in zip(indices, data):
             try:
-                answers.append(remote.recv())
-            except (EOFError, ConnectionError) as error:
-                raise RuntimeError(
-                    f"A worker process of {type(self).__name__} died ({error!r}); its traceback is above"
-                ) from error
-        for status, payload in answers:
+                self.remotes[i].send((cmd, item))
+            except OSError:  # the pipe broke: the worker is gone
+                self._fail(self._death(i, cmd))
+
+    def _receive(self, cmd: str, indices: Sequence[int]) -> list[Any]:
+        """One answer from each of the workers ``indices``, raising the first failure (after all answers are read,
+        so that none is left in a pipe for the next command)."""
+        pending = list(indices)
+        answers = {}
+        deadline = None if self.timeout is None or cmd == "start" else time.monotonic() + self.timeout
+        while pending:
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                i = pending[0]
+                self._fail(
+                    EnvWorkerError(
+                        f"{self._describe(i)} did not answer {cmd!r} within timeout={self.timeout:g} s; its "
+                        f"process (pid {self.processes[i].pid}) was still running and is terminated",
+                        i,
+                        self.env_names[i],
+                        cmd,
+                    )
+                )
+            waitables = [self.remotes[i] for i in pending] + [self.processes[i].sentinel for i in pending]
+            mp_connection.wait(waitables, timeout=_POLL_S if remaining is None else min(remaining, _POLL_S))
+            for i in list(pending):
+                if self.remotes[i].poll():  # an answer, even from a worker that exited after sending it
+                    try:
+                        answers[i] = self.remotes[i].recv()
+                    except (EOFError, OSError):
+                        self._fail(self._death(i, cmd))
+                    pending.remove(i)
+                elif not self.processes[i].is_alive():
+                    self._fail(self._death(i, cmd))
+        results = []
+        for i in indices:
+            status, payload = answers[i]
+            if status == "missing":
+                raise AttributeError(f"{self._describe(i)}: {payload}")
             if status == "error":
-                raise payload
-        return [payload for _, payload in answers]
+                error = self._env_error(i, cmd, payload)
+                if cmd in _ENV_STATE_COMMANDS:
+                    self._fail(error)
+                raise error
+            results.append(payload)
+        return results
 
     def _call_all(self, cmd: str, data, indices: VecEnvIndices = None) -> list[Any]:
-        targets = [self.remotes[i] for i in self._get_indices(indices)] if indices is not None else self.remotes
-        for remote in targets:
-            remote.send((cmd, data))
-        return self._receive_all(targets)
+        self._check_usable()
+        targets = self._get_indices(indices)
+        self._send(targets, cmd, [data] * len(targets))
+        return self._receive(cmd, targets)
+
+    def _shut_down(self, grace: float) -> None:
+        """Ask every worker to close, read and drop what they still send for up to ``grace`` seconds, then
+        terminate (and if need be kill) the ones still running."""
+        running = [i for i, process in enumerate(self.processes) if process.is_alive()]
+        for i in running:
+            with contextlib.suppress(OSError):
+                self.remotes[i].send(("close", None))
+        readable = set(running)
+        deadline = time.monotonic() + grace
+        while running and (remaining := deadline - time.monotonic()) > 0:
+            waitables = [self.remotes[i] for i in running if i in readable]
+            sentinels = [self.processes[i].sentinel for i in running]
+            mp_connection.wait(waitables + sentinels, timeout=min(remaining, _POLL_S))
+            for i in running:
+                try:
+                    while i in readable and self.remotes[i].poll():
+                        self.remotes[i].recv()
+                except (EOFError, OSError):
+                    readable.discard(i)
+            running = [i for i in running if self.processes[i].is_alive()]
+        for process in self.processes:
+            if process.is_alive():
+                process.terminate()
+                process.join(timeout=1.0)
+            if process.is_alive():
+                process.kill()
+                process.join(timeout=1.0)
+        for remote in self.remotes:
+            remote.close()
+        self.closed = True
 
     def _get_indices(self, indices: VecEnvIndices) -> list[int]:
         if indices is None:
@@ -424,11 +670,14 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
             return [indices]
         return list(indices)
 
+    # the VecEnv interface ---------------------------------------------------------------------------
+
     def reset(self, seed: int | None = None, options: dict | None = None) -> np.ndarray:
+        self._check_usable()
         seeds = self._seeds_for(seed)
-        for i, (remote, s) in enumerate(zip(self.remotes, seeds)):
-            remote.send(("reset", (s, options or self._options[i] or None)))
-        results = self._receive_all(self.remotes)
+        indices = range(self.num_envs)
+        self._send(indices, "reset", [(s, options or self._options[i] or None) for i, s in enumerate(seeds)])
+        results = self._receive("reset", indices)
         self._reset_seeds()
         self._reset_options()
         self._positions_cache = [positions for _, positions in results]
@@ -437,34 +686,31 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
         return np.stack([obs for (obs, _), _ in results])
 
     def step_async(self, actions: np.ndarray) -> None:
+        self._check_usable()
         actions = self.check_actions(actions)
-        for remote, action in zip(self.remotes, actions):
-            remote.send(("step", action))
+        self._send(range(self.num_envs), "step", actions)
         self.waiting = True
 
     def step_wait(self):
+        self._check_usable()
         self.waiting = False
-        results = self._receive_all(self.remotes)
+        results = self._receive("step", range(self.num_envs))
         self._positions_cache = [positions for _, positions in results]
         return _stack_step([step for step, _ in results])
 
     def _positions(self) -> np.ndarray | None:
+        self._check_usable()
         if any(p is None for p in self._positions_cache):
             return None
         return np.stack(self._positions_cache)
 
     def close(self) -> None:
+        """Close every env and end the workers: those that have not ended within 10 s are terminated. Closing a
+        closed (or shut down) vec env does nothing."""
         if self.closed:
             return
-        if self.waiting:
-            for remote in self.remotes:
-                remote.recv()
-        for remote in self.remotes:
-            with contextlib.suppress(BrokenPipeError, EOFError):
-                remote.send(("close", None))
-        for process in self.processes:
-            process.join(timeout=10)
-        self.closed = True
+        self.waiting = False
+        self._shut_down(grace=10.0)
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         return self._call_all("get_attr", attr_name, indices)
