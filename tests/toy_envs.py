@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import threading
+import time
+
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -152,3 +156,68 @@ class TeamLineWorld(ParallelEnv):
         infos = self._infos()
         self.agents = [a for a in self.agents if not (terms[a] or truncs[a])]
         return obs, rewards, terms, truncs, infos
+
+
+class LockedError(Exception):
+    """An exception that does not pickle: it holds a lock."""
+
+    def __init__(self, message):
+        super().__init__(message)
+        self.lock = threading.Lock()
+
+
+class TwoPartError(Exception):
+    """An exception that pickles but does not unpickle: its constructor takes two arguments."""
+
+    def __init__(self, part, whole):
+        super().__init__(f"{part} of {whole}")
+
+
+BROKEN_ERRORS = {
+    "value": lambda: ValueError("the wheel came off"),
+    "locked": lambda: LockedError("the wheel came off"),
+    "two_part": lambda: TwoPartError("the wheel came off", "the cart"),
+}
+
+
+class BrokenLineWorld(LineWorld):
+    """Copy ``copy`` of a two-agent LineWorld (``max_cycles=50``) for a subprocess vec env's worker. Copy
+    ``broken`` misbehaves in ``step`` (or in ``reset``) from its second call on: it raises
+    ``BROKEN_ERRORS[error]``, sleeps ``sleep`` seconds, or forks a child that keeps the worker's pipe open for
+    4 s (its pid written to ``child_pid_file``) and exits with code 3."""
+
+    def __init__(self, copy, broken=1, fail_in="step", error="value", sleep=None, child_pid_file=None):
+        super().__init__(n_agents=2, max_cycles=50)
+        self.misbehaves = copy == broken
+        self.fail_in, self.error, self.sleep, self.child_pid_file = fail_in, error, sleep, child_pid_file
+        self.calls = 0
+
+    def _maybe_fail(self, where):
+        if where != self.fail_in or not self.misbehaves:
+            return
+        self.calls += 1
+        if self.calls < 2:
+            return
+        if self.sleep is not None:
+            time.sleep(self.sleep)
+        elif self.child_pid_file is not None:
+            pid = os.fork()
+            if pid == 0:
+                time.sleep(4)
+                os._exit(0)
+            with open(self.child_pid_file, "w") as file:
+                file.write(str(pid))
+            os._exit(3)
+        else:
+            raise BROKEN_ERRORS[self.error]()
+
+    def reset(self, seed=None, options=None):
+        self._maybe_fail("reset")
+        return super().reset(seed=seed, options=options)
+
+    def step(self, actions):
+        self._maybe_fail("step")
+        return super().step(actions)
+
+    def explode(self):
+        raise ValueError("asked to explode")
