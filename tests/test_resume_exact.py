@@ -198,3 +198,26 @@ def test_training_state_of_another_step_is_refused(tmp_path):
         pickle.dump({"format": 99}, f)
     with pytest.raises(ValueError, match="Not a training state of format 1"):
         model.load_training_state(tmp_path / "other.pkl")
+
+
+def test_subprocess_env_state_is_captured_and_restored_in_the_workers():
+    rng = np.random.default_rng(1)
+    source = make_mpe_env("simple_spread_v4", n_envs=2, seed=0, vec="subproc")
+    target = make_mpe_env("simple_spread_v4", n_envs=2, seed=9, vec="subproc")
+    same_process = make_mpe_env("simple_spread_v4", n_envs=2, seed=9)
+    try:
+        source.reset(), target.reset(), same_process.reset()
+        for _ in range(10):
+            source.step(rng.integers(0, 5, (2, 3)))
+        state = source.get_env_state()
+        with pytest.raises(ValueError, match="state of env copy 1 cannot be read"):
+            target.set_env_state({**state, "copies": [state["copies"][0], b"junk"]})
+        target.set_env_state(state)
+        same_process.set_env_state(state)  # a state moves between the two kinds of vec env
+        for _ in range(20):
+            actions = rng.integers(0, 5, (2, 3))
+            obs = source.step(actions)[0]
+            np.testing.assert_array_equal(target.step(actions)[0], obs)
+            np.testing.assert_array_equal(same_process.step(actions)[0], obs)
+    finally:
+        source.close(), target.close()

@@ -439,6 +439,10 @@ def _error_payload(error: BaseException) -> tuple[str, str, str, bytes | None]:
     return type(error).__qualname__, str(error), traceback.format_exc(), pickled
 
 
+_PENDING_STATE: list = []
+"""In a worker: the env state ``load_state`` read and ``write_state`` writes."""
+
+
 def _answer(adapter: ParallelEnvAdapter, cmd: str, data) -> tuple[str, Any]:
     if cmd == "step":
         return "ok", (adapter.step(data), adapter.positions)
@@ -458,6 +462,19 @@ def _answer(adapter: ParallelEnvAdapter, cmd: str, data) -> tuple[str, Any]:
         return "ok", MultiAgentVecEnv._is_wrapped(adapter.env, data)
     if cmd == "render":
         return "ok", adapter.env.render()
+    if cmd == "get_state":
+        return "ok", env_state.capture(env_state.wrapper_chain(adapter))
+    if cmd == "load_state":  # read and checked, kept until write_state: every copy is checked before any changes
+        state, what = data
+        _PENDING_STATE.clear()
+        try:
+            _PENDING_STATE.append(env_state.load(env_state.wrapper_chain(adapter), state, what))
+        except ValueError as error:
+            return "invalid", str(error)
+        return "ok", None
+    if cmd == "write_state":
+        env_state.write(env_state.wrapper_chain(adapter), _PENDING_STATE.pop())
+        return "ok", None
     raise NotImplementedError(f"Unknown command {cmd!r}")
 
 
@@ -665,6 +682,8 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
             status, payload = answers[i]
             if status == "missing":
                 raise AttributeError(f"{self._describe(i)}: {payload}")
+            if status == "invalid":
+                raise ValueError(payload)
             if status == "error":
                 error = self._env_error(i, cmd, payload)
                 if cmd in _ENV_STATE_COMMANDS:
@@ -758,6 +777,16 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
             return
         self.waiting = False
         self._shut_down(grace=10.0)
+
+    def _capture_copies(self) -> list[bytes]:
+        return self._call_all("get_state", None)
+
+    def _restore_copies(self, copies: list[bytes]) -> None:
+        self._check_usable()
+        targets = self._get_indices(None)
+        self._send(targets, "load_state", [(copy, f"env copy {i}") for i, copy in zip(targets, copies)])
+        self._receive("load_state", targets)
+        self._call_all("write_state", None)
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         return self._call_all("get_attr", attr_name, indices)
