@@ -35,3 +35,12 @@ def test_markdown_table_formats_floats_and_leaves_missing_cells_empty():
     assert tables.markdown_table(rows, ["n"], ["agents"]).splitlines()[0] == "| agents |"
     with pytest.raises(ValueError, match=r"headers \['a', 'b'\] must name the 1 columns \['n'\]"):
         tables.markdown_table(rows, ["n"], ["a", "b"])
+
+
+def test_markdown_table_escapes_pipes_and_line_breaks_in_cells():
+    rows = [{"error": "TypeError: expected int | None\nhint", "n": 3}]
+    assert tables.markdown_table(rows).splitlines() == [
+        "| error | n |",
+        "|---|---|",
+        "| TypeError: expected int \\| None hint | 3 |",
+    ]

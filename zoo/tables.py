@@ -45,7 +45,8 @@ def format_cell(value: Any) -> str:
 def markdown_table(
     rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None, headers: Sequence[str] | None = None
 ) -> str:
-    """``rows`` as a Markdown table, cells by :func:`format_cell` (a missing value is an empty cell).
+    """``rows`` as a Markdown table, cells by :func:`format_cell` (a missing value is an empty cell, ``|`` is
+    escaped, a line break becomes a space).
 
     :param columns: the columns, in order (default: :func:`columns_of` the rows)
     :param headers: the header line's names of the columns (default: the columns)
@@ -55,5 +56,9 @@ def markdown_table(
     if len(headers) != len(columns):
         raise ValueError(f"headers {headers} must name the {len(columns)} columns {columns}")
     lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in columns) + "|"]
-    lines += ["| " + " | ".join(format_cell(row.get(column, "")) for column in columns) + " |" for row in rows]
+    # A "|" would end its cell and a line break its row: an error message in a cell may hold either.
+    cells = [
+        [format_cell(row.get(column, "")).replace("|", "\\|").replace("\n", " ") for column in columns] for row in rows
+    ]
+    lines += ["| " + " | ".join(row) + " |" for row in cells]
     return "\n".join(lines)
