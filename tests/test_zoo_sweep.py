@@ -1,12 +1,17 @@
 import csv
 import os
 import shlex
+import signal
+import subprocess
 import sys
+import threading
+import time
 
 import pytest
 
+from tests.zoo_fast import FAST_HYPERPARAMS
 from zoo import sweep
-from zoo.utils import atomic_write_text, get_latest_run_id, model_name, run_dir
+from zoo.utils import EXIT_INTERRUPTED, atomic_write_text, get_latest_run_id, model_name, run_dir
 
 # Stands in for zoo.train: prints, then writes the model, except for seed 1 (fails) and seed 9 (hangs).
 FAKE_TRAIN = """
@@ -21,6 +26,50 @@ path = pathlib.Path(args["--log-folder"]) / args["--algo"] / args["--run-name"]
 (path / (args["--env"] + ".zip")).write_bytes(b"model")
 """
 FAKE = (sys.executable, "-c", FAKE_TRAIN)
+
+# Stands in for zoo.train, each call noted in <log folder>/calls.txt as "<seed> <pid>": a seed in
+# $FAKE_RAISE raises (a traceback), in $FAKE_KILL kills itself with SIGKILL, in $FAKE_HANG sleeps.
+FAULTY_TRAIN = """
+import os, pathlib, signal, sys, time
+args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
+seed, log_folder = args["--seed"], pathlib.Path(args["--log-folder"])
+with open(log_folder / "calls.txt", "a") as calls:
+    calls.write(f"{seed} {os.getpid()}\\n")
+print("training", args["--run-name"], flush=True)
+
+def update(seed):
+    if seed in os.environ.get("FAKE_RAISE", "").split():
+        raise RuntimeError(f"seed {seed} diverged")
+    if seed in os.environ.get("FAKE_KILL", "").split():
+        os.kill(os.getpid(), signal.SIGKILL)
+    if seed in os.environ.get("FAKE_HANG", "").split():
+        time.sleep(30)
+
+update(seed)
+(log_folder / args["--algo"] / args["--run-name"] / (args["--env"] + ".zip")).write_bytes(b"model")
+"""
+FAULTY = (sys.executable, "-c", FAULTY_TRAIN)
+
+
+def calls(log_folder):
+    """The seeds FAULTY_TRAIN was called with, sorted, and its process ids; both emptied."""
+    path = log_folder / "calls.txt"
+    if not path.is_file():
+        return [], []
+    lines = [line.split() for line in path.read_text().splitlines()]
+    path.unlink()
+    return sorted(int(seed) for seed, _ in lines), [int(pid) for _, pid in lines]
+
+
+def running(pids):
+    alive = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        alive.append(pid)
+    return alive
 
 
 def fake_runs(log_folder, seeds=(0, 1, 2), **kwargs):
@@ -99,6 +148,7 @@ def test_local_backend_reports_the_failed_run_and_finishes_the_others(tmp_path):
     assert len(seen) == 3
     failed = results[1]
     assert failed.returncode == 1 and failed.error == "exit code 1"
+    assert failed.tail == "training simple_spread_v4_s1\ndiverged" and failed.message == "exit code 1: diverged"
     log = failed.log.read_text()
     assert failed.log == runs[1].path / "sweep.log"
     assert "training simple_spread_v4_s1" in log and "diverged" in log and log.startswith("$ ")
@@ -142,7 +192,7 @@ def test_main_runs_the_sweep_writes_csv_and_fails_if_a_run_failed(tmp_path, caps
     argv += ["--jobs", "2", "--train-command", shlex.join(FAKE)]
     assert sweep.main(argv) == 1
     out = capsys.readouterr().out
-    assert "2 runs: 1 finished, 0 skipped, 1 failed" in out
+    assert "2 runs: 1 finished, 0 skipped (finished before), 1 failed" in out
     with open(tmp_path / "sweep.csv") as f:
         assert [row["status"] for row in csv.DictReader(f)] == ["finished", "failed"]
 
@@ -169,28 +219,163 @@ def test_evaluation_and_checkpoint_flags_reach_every_run(tmp_path, capsys):
         assert command[command.index("--eval-freq") + 1] == "500"
         assert command[command.index("--eval-episodes") + 1] == "3"
         assert command[command.index("--save-freq") + 1] == "1000"
-    with pytest.raises(ValueError, match="--eval-episodes must be >= 1, got 0"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
         sweep.main([*argv[:7], "--eval-episodes", "0"])
+    assert exit_info.value.code == 2
+    assert "--eval-episodes must be >= 1, got 0" in capsys.readouterr().err
 
 
-def test_main_checks_hyperparameters_before_running(tmp_path):
-    with pytest.raises(ValueError, match="Unknown hyperparameter 'k' for maddpg"):
+def test_main_checks_hyperparameters_before_running(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
         sweep.main(["--algos", "maddpg", "--envs", "simple_spread_v4", "-f", str(tmp_path), "--hyperparams", "k:1"])
+    assert exit_info.value.code == 2
+    assert "Unknown hyperparameter 'k' for maddpg" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--jobs", "0"], "--jobs must be >= 1, got 0"),
+        (["--threads", "0"], "--threads must be >= 1, got 0"),
+        (["--timeout", "0"], "--timeout must be a number of seconds > 0, got 0.0"),
+        (["--train-command", ""], "--train-command must name a program, got ''"),
+        (["--train-command", "python '-m"], '--train-command "python \'-m": No closing quotation'),
+        (["--seeds", "0", "0"], r"seeds repeats a value: [0, 0]"),
+    ],
+)
+def test_bad_arguments_exit_with_status_2_before_any_run(tmp_path, capsys, extra, message):
+    with pytest.raises(SystemExit) as exit_info:
+        sweep.main(["--envs", "simple_spread_v4", "-f", str(tmp_path), *extra])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.slow
-def test_ray_backend_runs_each_run_as_a_task(tmp_path):
+def test_ray_backend_runs_each_run_as_a_task(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")
-    runs = fake_runs(tmp_path, seeds=(0, 1))
-    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    runs = sweep.expand(["maddpgk"], ["simple_spread_v4"], [0, 1, 2], tmp_path, prefix=FAULTY)
+    # The workers of the cluster started here inherit this environment.
+    monkeypatch.setenv("FAKE_RAISE", "1")
+    monkeypatch.setenv("FAKE_KILL", "2")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         results = sweep.run_ray(runs)
+        assert calls(tmp_path)[0] == [0, 1, 2]
         again = sweep.run_ray(runs)
     finally:
         ray.shutdown()
-    assert [r.status for r in results] == ["finished", "failed"]
-    assert results[1].log == runs[1].path / "sweep.log" and "diverged" in results[1].log.read_text()
-    assert [r.status for r in again] == ["skipped", "failed"]
+    assert [r.status for r in results] == ["finished", "failed", "failed"]
+    assert results[1].log == runs[1].path / "sweep.log"
+    assert results[1].message == "exit code 1: RuntimeError: seed 1 diverged"
+    assert results[1].tail.startswith("Traceback (most recent call last):")
+    assert results[2].message == "killed by SIGKILL"
+    assert [r.status for r in again] == ["skipped", "failed", "failed"]
+    assert calls(tmp_path)[0] == [1, 2]
+
+
+def interrupt_sweep(argv, started, env=None, timeout=120):
+    """Run ``python -m zoo.sweep argv``, send it SIGINT once ``started()`` holds, and return its exit status
+    and output."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "zoo.sweep", *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=sweep.REPO_ROOT,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + timeout
+        while not started() and process.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        process.send_signal(signal.SIGINT)
+        out, _ = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    return process.returncode, out
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_the_tasks_of_the_ray_backend(tmp_path):
+    pytest.importorskip("ray")
+    argv = ["--envs", "simple_spread_v4", "--seeds", "0", "1", "2", "-f", str(tmp_path), "--backend", "ray"]
+    argv += ["--jobs", "2", "--train-command", shlex.join(FAULTY)]
+    env = {**os.environ, "FAKE_HANG": "1 2"}
+
+    def two_hang():
+        path = tmp_path / "calls.txt"
+        return path.is_file() and len(path.read_text().splitlines()) == 3
+
+    code, out = interrupt_sweep(argv, two_hang, env)
+    assert code == EXIT_INTERRUPTED, out
+    seeds, pids = calls(tmp_path)
+    assert seeds == [0, 1, 2] and running(pids) == []
+    assert "3 runs: 1 finished, 0 skipped (finished before), 0 failed, 2 stopped" in out
+    assert "not finished: maddpgk/simple_spread_v4_s1 (stopped), maddpgk/simple_spread_v4_s2 (stopped)" in out
+
+
+# A tiny real training: 400 steps, updates from step 50, a checkpoint at step 100.
+REAL = ["--envs", "simple_spread_v4", "-n", "400", *FAST_HYPERPARAMS, "--eval-freq", "-1", "--save-freq", "100"]
+
+
+@pytest.mark.slow
+def test_a_real_run_that_fails_is_named_with_its_error_and_retried_from_scratch(tmp_path, capsys):
+    """Four real zoo.train runs; tests.sweep_faults gives seed 1 NaN rewards from step 100, after its checkpoint
+    there, so that the algorithm's FloatingPointError ends it at its next update."""
+    argv = [*REAL, "--seeds", "0", "1", "2", "3", "-f", str(tmp_path), "--jobs", "2"]
+    faults = ["--train-command", f"{shlex.quote(sys.executable)} -m tests.sweep_faults --nan-seeds 1"]
+    assert sweep.main([*argv, *faults]) == 1
+    out = capsys.readouterr().out
+    assert "4 runs: 3 finished, 0 skipped (finished before), 1 failed" in out
+    assert "| 1 | failed |" in out
+    assert " | exit code 1: FloatingPointError: The critic loss of group 'agent' is nan at timestep " in out
+    with open(tmp_path / "sweep.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [row["status"] for row in rows] == ["finished", "failed", "finished", "finished"]
+    tail = rows[1]["log_tail"].splitlines()
+    assert tail[-1].startswith("FloatingPointError: The critic loss") and "rewards are not finite" in tail[-1]
+    assert any("in _finite_loss" in line for line in tail) and f"    {tail[-1]}" in out
+    run = tmp_path / "maddpgk" / "simple_spread_v4_s1"
+    assert (run / "checkpoints" / "rl_model_100_steps.zip").is_file()
+    models = sorted(tmp_path.glob("maddpgk/*/simple_spread_v4.zip"))
+    written = [model.stat().st_mtime_ns for model in models]
+    assert len(models) == 3
+
+    # The same command: the three finished are skipped, the failed one fails again.
+    assert sweep.main([*argv, *faults]) == 1
+    assert "4 runs: 0 finished, 3 skipped (finished before), 1 failed" in capsys.readouterr().out
+    # Without the fault it finishes, from scratch: one command line in command.txt, not a resumed run's two.
+    assert sweep.main(argv) == 0
+    assert "4 runs: 1 finished, 3 skipped (finished before), 0 failed" in capsys.readouterr().out
+    assert (run / "simple_spread_v4.zip").is_file()
+    assert len((run / "command.txt").read_text().splitlines()) == 1
+    assert [model.stat().st_mtime_ns for model in models] == written
+
+
+@pytest.mark.slow
+def test_ctrl_c_of_a_real_sweep_lets_the_run_save_its_checkpoint(tmp_path):
+    argv = [*REAL, "--seeds", "0", "-f", str(tmp_path)]
+    argv += ["--train-command", f"{shlex.quote(sys.executable)} -m tests.sweep_faults --hang-seeds 0 --fault-step 100"]
+    log = tmp_path / "maddpgk" / "simple_spread_v4_s0" / "sweep.log"
+    hanging_since = []
+
+    def hanging():
+        # The run hangs at step 100, right after its checkpoint there.
+        if not hanging_since and (log.parent / "checkpoints" / "rl_model_100_steps.zip").is_file():
+            hanging_since.append(time.monotonic())
+        return bool(hanging_since) and time.monotonic() - hanging_since[0] > 1
+
+    code, out = interrupt_sweep(argv, hanging)
+    assert code == EXIT_INTERRUPTED, out
+    assert "1 runs: 0 finished, 0 skipped (finished before), 0 failed, 1 stopped" in out
+    # Only the sweep got the SIGINT; the run got one SIGTERM, on which it saved where it was.
+    assert (log.parent / "checkpoints" / "interrupted.zip").is_file()
+    assert "Interrupted at 100 steps" in log.read_text()
 
 
 def test_run_dir_takes_the_next_free_id(tmp_path):
@@ -211,3 +396,150 @@ def test_atomic_write_replaces_whole_and_leaves_no_temporary(tmp_path):
     atomic_write_text(path, "new")
     assert path.read_text() == "new"
     assert os.listdir(path.parent) == ["table.csv"]
+
+
+def test_log_tail_is_the_last_traceback_else_the_last_lines():
+    output = (
+        "Using cpu device\n"
+        "Traceback (most recent call last):\n"
+        '  File "a.py", line 1, in <module>\n'
+        "KeyError: 'x'\n"
+        "\n"
+        "During handling of the above exception, another exception occurred:\n"
+        "\n"
+        "Traceback (most recent call last):\n"
+        '  File "a.py", line 3, in <module>\n'
+        "    train(seed)\n"
+        "    ^^^^^^^^^^^\n"
+        "ValueError: seed 3 diverged\n"
+    )
+    assert sweep.log_tail(output) == (
+        'Traceback (most recent call last):\n  File "a.py", line 3, in <module>\n    train(seed)\n'
+        "ValueError: seed 3 diverged"
+    )
+    assert sweep.log_tail(output, max_lines=2) == "    train(seed)\nValueError: seed 3 diverged"
+    assert sweep.log_tail("one\n\ntwo\nthree\n", max_lines=2) == "two\nthree"
+    assert sweep.log_tail("") == ""
+    with pytest.raises(ValueError, match="max_lines"):
+        sweep.log_tail(output, max_lines=0)
+
+
+def test_exit_error_names_the_signal_of_a_killed_run():
+    assert sweep.exit_error(1) == "exit code 1"
+    assert sweep.exit_error(-signal.SIGKILL) == "killed by SIGKILL"
+    assert sweep.exit_error(-signal.SIGSEGV) == "killed by SIGSEGV"
+    assert sweep.exit_error(EXIT_INTERRUPTED) == "exit code 130 (stopped by Ctrl-C or SIGTERM)"
+
+
+def test_a_sweep_of_20_names_its_3_failed_runs_with_tracebacks_and_a_rerun_retries_only_them(
+    tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(sweep, "TRAIN_COMMAND", FAULTY)
+    monkeypatch.setenv("FAKE_RAISE", "3 7 11")
+    argv = ["--envs", "simple_spread_v4", "--seeds", *map(str, range(20)), "-f", str(tmp_path), "--jobs", "4"]
+    assert sweep.main(argv) == 1
+    out = capsys.readouterr().out
+    assert calls(tmp_path)[0] == list(range(20))
+    assert "20 runs: 17 finished, 0 skipped (finished before), 3 failed" in out
+    with open(tmp_path / "sweep.csv") as f:
+        rows = {int(row["seed"]): row for row in csv.DictReader(f)}
+    folder = tmp_path.resolve() / "maddpgk"
+    for seed in (3, 7, 11):
+        name = f"simple_spread_v4_s{seed}"
+        assert f"| maddpgk | simple_spread_v4 | {{}} | {seed} | failed |" in out
+        assert f" | exit code 1: RuntimeError: seed {seed} diverged |" in out
+        # Below the table, the run's log and the traceback it ends with, as in the csv.
+        tail = rows[seed]["log_tail"].splitlines()
+        assert tail[0] == "Traceback (most recent call last):" and "in update" in tail[-2]
+        assert tail[-1] == f"RuntimeError: seed {seed} diverged"
+        assert (
+            "\n".join(
+                [f"failed: maddpgk/{name}: exit code 1; log: {folder / name / 'sweep.log'}"]
+                + [f"    {line}" for line in tail]
+            )
+            in out
+        )
+    assert out.count("Traceback (most recent call last):") == 3
+    assert "3 runs not finished: the same command runs them again, from scratch, and skips the 17 finished" in out
+    assert sorted(seed for seed, row in rows.items() if row["status"] == "failed") == [3, 7, 11]
+    assert all(rows[seed]["status"] == "finished" for seed in set(range(20)) - {3, 7, 11})
+    assert rows[7]["error"] == "exit code 1: RuntimeError: seed 7 diverged" and rows[7]["returncode"] == "1"
+    assert rows[7]["log_tail"].startswith("Traceback (most recent call last):\n")
+    assert rows[7]["log_tail"].endswith("\nRuntimeError: seed 7 diverged")
+    assert rows[7]["log"] == str(folder / "simple_spread_v4_s7" / "sweep.log")
+    assert rows[0]["error"] == rows[0]["log_tail"] == ""
+
+    # The same command again runs only the three, and says the others were finished before.
+    assert sweep.main(argv) == 1
+    out = capsys.readouterr().out
+    assert calls(tmp_path)[0] == [3, 7, 11]
+    assert "20 runs: 0 finished, 17 skipped (finished before), 3 failed" in out
+    assert out.count("Traceback (most recent call last):") == 3
+    # Once what failed is fixed, the three finish and nothing else runs.
+    monkeypatch.delenv("FAKE_RAISE")
+    assert sweep.main(argv) == 0
+    assert calls(tmp_path)[0] == [3, 7, 11]
+    assert "20 runs: 3 finished, 17 skipped (finished before), 0 failed" in capsys.readouterr().out
+    with open(tmp_path / "sweep.csv") as f:
+        assert {row["status"] for row in csv.DictReader(f)} == {"finished", "skipped"}
+
+
+def test_every_kind_of_failure_is_a_failed_result_and_the_others_finish(tmp_path, monkeypatch):
+    runs = sweep.expand(["maddpgk"], ["simple_spread_v4"], [0, 1, 2, 3, 4], tmp_path, prefix=FAULTY)
+    monkeypatch.setenv("FAKE_RAISE", "1")
+    monkeypatch.setenv("FAKE_KILL", "2")
+    monkeypatch.setenv("FAKE_HANG", "3")
+    runs[4].path.parent.mkdir(parents=True)
+    runs[4].path.write_text("a file where the run's folder goes")
+    results = sweep.run_local(runs, jobs=5, timeout=1.0)
+    assert [r.status for r in results] == ["finished", "failed", "failed", "failed", "failed"]
+    raised, killed, hung, blocked = results[1:]
+    assert raised.message == "exit code 1: RuntimeError: seed 1 diverged"
+    assert killed.returncode == -signal.SIGKILL and killed.message == "killed by SIGKILL"
+    assert killed.tail == "training simple_spread_v4_s2"
+    assert hung.message == "timed out after 1 s" and hung.returncode == -signal.SIGTERM
+    assert blocked.message.startswith("cannot start: [Errno") and str(runs[4].path) in blocked.message
+    assert blocked.log is None
+    assert calls(tmp_path)[0] == [0, 1, 2, 3]
+    summary = sweep.summary_table(results)
+    assert "5 runs: 1 finished, 0 skipped (finished before), 4 failed" in summary
+    assert "| killed by SIGKILL |" in summary and "| timed out after 1 s |" in summary
+    assert summary.splitlines()[-1] == f"failed: maddpgk/simple_spread_v4_s4: {blocked.error}"
+
+
+def test_ctrl_c_stops_the_running_runs_and_reports_those_not_finished(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(sweep, "TRAIN_COMMAND", FAULTY)
+    monkeypatch.setenv("FAKE_HANG", "1 2 3")
+    argv = ["--envs", "simple_spread_v4", "--seeds", "0", "1", "2", "3", "-f", str(tmp_path), "--jobs", "2"]
+
+    def interrupt_once_two_hang():
+        # Seed 0 finishes at once; the interrupt comes while seeds 1 and 2 run and 3 waits.
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            text = (tmp_path / "calls.txt").read_text() if (tmp_path / "calls.txt").is_file() else ""
+            if len(text.splitlines()) == 3:
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.05)
+
+    trigger = threading.Thread(target=interrupt_once_two_hang)
+    trigger.start()
+    try:
+        code = sweep.main(argv)
+    finally:
+        trigger.join()
+    assert code == EXIT_INTERRUPTED
+    seeds, pids = calls(tmp_path)
+    assert seeds == [0, 1, 2] and running(pids) == []
+    out = capsys.readouterr().out
+    assert "4 runs: 1 finished, 0 skipped (finished before), 0 failed, 2 stopped, 1 not started" in out
+    assert (
+        "not finished: maddpgk/simple_spread_v4_s1 (stopped), maddpgk/simple_spread_v4_s2 (stopped), "
+        "maddpgk/simple_spread_v4_s3 (not started)"
+    ) in out
+    with open(tmp_path / "sweep.csv") as f:
+        assert [row["status"] for row in csv.DictReader(f)] == ["finished", "stopped", "stopped", "pending"]
+    # The same command runs the three left.
+    monkeypatch.delenv("FAKE_HANG")
+    assert sweep.main(argv) == 0
+    assert calls(tmp_path)[0] == [1, 2, 3]

@@ -1,9 +1,22 @@
 """Run many trainings: algorithms x environments x environment arguments x seeds (``python -m zoo.sweep``).
 
 Each run is ``python -m zoo.train ...`` in its own process, so runs are isolated and can be killed;
-its output goes to ``<run dir>/sweep.log``. A sweep can be stopped and started again: a run whose
-model (``<run dir>/<env id>.zip``) exists is skipped. A failed run does not stop the others; the
-sweep ends with a table, writes ``sweep.csv`` and exits non-zero if any run failed.
+its output goes to ``<run dir>/sweep.log``. A failed run does not stop the others, whatever its failure:
+an exit status other than 0 (a Python error), a signal (``killed by SIGKILL``, as the kernel's OOM killer
+sends), ``--timeout``, or a command that cannot start. The sweep ends with a table of every run, also
+written to ``sweep.csv``; a failed run's row has its ``log_tail``, the Python traceback its log ends with
+(else its last lines of output), also printed below the table.
+
+Running the same command again skips the runs whose model (``<run dir>/<env id>.zip``) exists and
+starts every other one over, a failed one from scratch: ``zoo.train`` without ``--resume`` removes the
+checkpoints of an earlier attempt, so each finished run is its seed trained straight through. (To
+continue a stopped run from its checkpoint instead, run the command in the first line of its
+``sweep.log`` with ``--resume`` before running the sweep again.)
+
+Ctrl-C or SIGTERM stops the sweep: its runs get SIGTERM (``zoo.train`` then saves a checkpoint and
+exits), then SIGKILL after a grace period; the table names the runs stopped and those not started.
+Exit status: 0 every run finished (now or before), 1 some run failed, 2 bad arguments (nothing
+run), 130 stopped.
 
 Example, three sizes of simple_spread, two algorithms, three seeds, two at a time::
 
@@ -22,6 +35,7 @@ import concurrent.futures
 import itertools
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import threading
@@ -33,6 +47,7 @@ from typing import Any
 
 from zoo import tables
 from zoo.utils import (
+    EXIT_INTERRUPTED,
     check_int,
     check_ints,
     check_run_name,
@@ -41,6 +56,7 @@ from zoo.utils import (
     load_yaml,
     model_name,
     run_dir,
+    sigterm_as_keyboard_interrupt,
     to_yaml,
 )
 
@@ -58,6 +74,11 @@ CSV_NAME = "sweep.csv"
 
 BACKENDS = ("local", "ray")
 
+TAIL_LINES = 12
+"""A failed run's log tail: at most this many of its last lines."""
+
+_TAIL_BYTES = 64 * 1024
+_CELL_CHARS = 100
 _POLL_S = 0.2
 _GRACE_S = 10.0
 
@@ -80,10 +101,15 @@ class Run:
         return is_finished(self.path, self.env_id)
 
 
+STATUSES = ("finished", "skipped", "failed", "stopped", "pending")
+"""What can become of a run (see :class:`RunResult`)."""
+
+
 @dataclass
 class RunResult:
     """What became of a run: ``status`` is ``finished``, ``skipped`` (finished before), ``failed``
-    (see ``error`` and the log) or ``pending`` (not yet done)."""
+    (see ``error``, ``tail`` and the log), ``stopped`` (by Ctrl-C or SIGTERM of the sweep: while it ran, or
+    on Ray, while it ran or waited) or ``pending`` (not started)."""
 
     run: Run
     status: str
@@ -91,6 +117,16 @@ class RunResult:
     returncode: int | None = None
     error: str = ""
     log: Path | None = field(default=None)
+    tail: str = ""
+    """Of a failed run, the end of its output: its last Python traceback, else its last lines (:func:`log_tail`)."""
+    error_line: str = ""
+    """Of a run that exited with an error status of its own, the last line of its output, e.g. a Python
+    exception's type and message (empty when the run was killed, timed out or stopped)."""
+
+    @property
+    def message(self) -> str:
+        """``error``, then ``error_line`` if any: ``exit code 1: ValueError: ...``."""
+        return f"{self.error}: {self.error_line}" if self.error_line else self.error
 
 
 def parse_grid(specs: Sequence[str]) -> list[dict[str, Any]]:
@@ -202,6 +238,39 @@ def expand(
     return runs
 
 
+def log_tail(output: str, max_lines: int = TAIL_LINES) -> str:
+    """The end of a run's output that says why it ended: from its last ``Traceback (most recent call last):``
+    on, else its last lines; at most ``max_lines`` (the last), leaving out blank lines and the lines of
+    ``^`` or ``~`` marks under a traceback's source lines."""
+    check_int("max_lines", max_lines)
+    lines = output.splitlines()
+    starts = [i for i, line in enumerate(lines) if line.startswith("Traceback (most recent call last):")]
+    lines = [line.rstrip() for line in lines[starts[-1] if starts else 0 :] if line.strip(" \t^~")]
+    return "\n".join(lines[-max_lines:])
+
+
+def _read_output(log: Path, start: int) -> str:
+    """The last ``_TAIL_BYTES`` of what the run wrote to its log after ``start`` ("" if it cannot be read)."""
+    try:
+        with open(log, "rb") as f:
+            size = f.seek(0, os.SEEK_END)
+            f.seek(max(start, size - _TAIL_BYTES))
+            return f.read().decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def exit_error(returncode: int) -> str:
+    """What a process's return code says: ``exit code 1``, ``killed by SIGKILL`` (a negative code), ..."""
+    if returncode >= 0:
+        interrupted = " (stopped by Ctrl-C or SIGTERM)" if returncode == EXIT_INTERRUPTED else ""
+        return f"exit code {returncode}{interrupted}"
+    try:
+        return f"killed by {signal.Signals(-returncode).name}"
+    except ValueError:
+        return f"killed by signal {-returncode}"
+
+
 def _child_env(command: Sequence[str]) -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
@@ -214,29 +283,44 @@ def _child_env(command: Sequence[str]) -> dict[str, str]:
 
 
 def _stop(process: subprocess.Popen) -> None:
+    """SIGTERM, on which ``zoo.train`` saves a checkpoint and exits; after the grace period SIGKILL to
+    the run's process group, which holds any processes it started."""
     process.terminate()
     try:
         process.wait(_GRACE_S)
     except subprocess.TimeoutExpired:
-        process.kill()
+        try:
+            os.killpg(process.pid, signal.SIGKILL)
+        except (AttributeError, ProcessLookupError, PermissionError):
+            process.kill()
         process.wait()
 
 
 def run_one(run: Run, timeout: float | None = None, stop: threading.Event | None = None) -> RunResult:
-    """Execute one run (unless finished) with its output in ``<run dir>/sweep.log``.
+    """Execute one run (unless finished) with its output in ``<run dir>/sweep.log``; a run that fails,
+    whichever way, gives a ``failed`` result rather than an exception (an interrupt is raised again).
+
+    The run's process gets a session of its own, so that Ctrl-C at the terminal reaches only the sweep,
+    which stops the run once: a run sent SIGINT by the terminal and then SIGTERM by the sweep while it
+    saves its checkpoint would die without it.
 
     :param timeout: seconds after which the run is stopped and counted as failed
-    :param stop: when set, the run is stopped and counted as failed
+    :param stop: when set, the run is stopped and counted as ``stopped``
     """
     if run.finished:
         return RunResult(run, "skipped")
-    run.path.mkdir(parents=True, exist_ok=True)
     log = run.path / LOG_NAME
     start = time.monotonic()
-    error = ""
-    with open(log, "w") as out:
+    try:
+        run.path.mkdir(parents=True, exist_ok=True)
+        out = open(log, "w")  # noqa: SIM115
+    except OSError as error:
+        return RunResult(run, "failed", time.monotonic() - start, None, f"cannot start: {error}")
+    error, status = "", "failed"
+    with out:
         out.write(f"$ {shlex.join(run.command)}\n")
         out.flush()
+        output_start = out.tell()
         try:
             process = subprocess.Popen(
                 run.command,
@@ -245,6 +329,7 @@ def run_one(run: Run, timeout: float | None = None, stop: threading.Event | None
                 stdin=subprocess.DEVNULL,
                 cwd=REPO_ROOT,
                 env=_child_env(run.command),
+                start_new_session=True,
             )
         except OSError as error:
             out.write(f"# cannot start: {error}\n")
@@ -252,7 +337,7 @@ def run_one(run: Run, timeout: float | None = None, stop: threading.Event | None
         try:
             while process.poll() is None:
                 if stop is not None and stop.is_set():
-                    error = "stopped"
+                    error, status = "stopped", "stopped"
                 elif timeout is not None and time.monotonic() - start > timeout:
                     error = f"timed out after {timeout:g} s"
                 if error:
@@ -265,12 +350,16 @@ def run_one(run: Run, timeout: float | None = None, stop: threading.Event | None
             raise
         seconds = time.monotonic() - start
         returncode = process.returncode
+        # Only a run that exited with an error of its own has had its last word.
+        exited_in_error = not error and returncode > 0
         if not error and returncode != 0:
-            error = f"exit code {returncode}"
+            error = exit_error(returncode)
         if not error and not run.finished:
             error = f"exit code 0 but no {model_name(run.env_id)}"
+        tail = log_tail(_read_output(log, output_start)) if error else ""
+        error_line = tail.rsplit("\n", 1)[-1] if exited_in_error else ""
         out.write(f"\n# {error or 'finished'} after {seconds:.1f} s\n")
-    return RunResult(run, "failed" if error else "finished", seconds, returncode, error, log)
+    return RunResult(run, status if error else "finished", seconds, returncode, error, log, tail, error_line)
 
 
 def _pending(runs: Sequence[Run]) -> tuple[list[RunResult | None], list[int]]:
@@ -286,6 +375,9 @@ def run_local(
 ) -> list[RunResult]:
     """Execute runs ``jobs`` at a time on this machine; results in the order of ``runs``.
 
+    On an interrupt (Ctrl-C) the runs that have not started are not started, the running ones are
+    stopped (``stopped`` results, given to ``on_result``), and the interrupt is raised again.
+
     :param on_result: called with each result as it comes (skipped runs first)
     """
     check_int("jobs", jobs)
@@ -294,18 +386,30 @@ def run_local(
         if result is not None and on_result is not None:
             on_result(result)
     stop = threading.Event()
+
+    def collect(future: concurrent.futures.Future) -> None:
+        i = futures.pop(future)
+        try:
+            results[i] = future.result()
+        except Exception as error:
+            # A fault of the sweep's own with one run must not end the others.
+            results[i] = RunResult(runs[i], "failed", error=f"{type(error).__name__}: {error}")
+        if on_result is not None:
+            on_result(results[i])
+
     # Threads suffice: each only waits on its run's process.
     with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
         futures = {pool.submit(run_one, runs[i], timeout, stop): i for i in todo}
         try:
-            for future in concurrent.futures.as_completed(futures):
-                results[futures[future]] = future.result()
-                if on_result is not None:
-                    on_result(results[futures[future]])
+            for future in concurrent.futures.as_completed(list(futures)):
+                collect(future)
         except BaseException:
             stop.set()
-            for future in futures:
-                future.cancel()
+            for future in list(futures):
+                if future.cancel():
+                    del futures[future]
+            for future in concurrent.futures.as_completed(list(futures)):
+                collect(future)
             raise
     return results  # type: ignore[return-value]
 
@@ -321,7 +425,9 @@ def run_ray(
     """Execute runs as Ray tasks of ``cpus_per_run`` CPUs; results in the order of ``runs``.
 
     Connects with ``ray.init(address=address, **init_kwargs)`` unless Ray is already initialised
-    (``address=None`` starts a local cluster), and shuts down only what it started.
+    (``address=None`` starts a local cluster), and shuts down only what it started. On an interrupt
+    (Ctrl-C) the tasks are cancelled, which stops their runs, and the interrupt is raised again once
+    they have ended (or after the grace period); each gives a ``stopped`` result, started or not.
     """
     import ray
 
@@ -348,12 +454,23 @@ def run_ray(
                     try:
                         results[i] = ray.get(ref)
                     except ray.exceptions.RayError as error:
-                        results[i] = RunResult(runs[i], "failed", error=f"ray: {error}")
+                        # E.g. its worker died: the run's own log may say nothing of it.
+                        results[i] = RunResult(
+                            runs[i], "failed", error=f"ray: {type(error).__name__}", tail=log_tail(str(error))
+                        )
                     if on_result is not None:
                         on_result(results[i])
         except BaseException:
             for ref in pending:
                 ray.cancel(ref)
+            # A cancelled task stops its run; wait for that rather than shut the cluster down under it.
+            if pending:
+                ray.wait(pending, num_returns=len(pending), timeout=2 * _GRACE_S)
+            for ref in pending:
+                # Ray does not tell a cancelled task that was running from one still queued.
+                results[refs[ref]] = RunResult(runs[refs[ref]], "stopped", error="stopped: its Ray task was cancelled")
+                if on_result is not None:
+                    on_result(results[refs[ref]])
             raise
     finally:
         if started:
@@ -361,11 +478,24 @@ def run_ray(
     return results  # type: ignore[return-value]
 
 
-CSV_COLUMNS = ("algo", "env", "env_kwargs", "seed", "status", "seconds", "run_dir", "returncode", "error", "log")
+CSV_COLUMNS = (
+    "algo",
+    "env",
+    "env_kwargs",
+    "seed",
+    "status",
+    "seconds",
+    "run_dir",
+    "returncode",
+    "error",
+    "log",
+    "log_tail",
+)
 
 
 def result_rows(results: Sequence[RunResult]) -> list[dict[str, Any]]:
-    """One row per run, with :data:`CSV_COLUMNS`."""
+    """One row per run, with :data:`CSV_COLUMNS`; ``error`` is :attr:`RunResult.message`, ``log_tail``
+    the lines of :attr:`RunResult.tail`."""
     return [
         {
             "algo": r.run.algo,
@@ -376,8 +506,9 @@ def result_rows(results: Sequence[RunResult]) -> list[dict[str, Any]]:
             "seconds": f"{r.seconds:.1f}",
             "run_dir": str(r.run.path),
             "returncode": "" if r.returncode is None else r.returncode,
-            "error": r.error,
+            "error": r.message,
             "log": "" if r.log is None else str(r.log),
+            "log_tail": r.tail,
         }
         for r in results
     ]
@@ -388,15 +519,30 @@ def write_csv(path: str | Path, results: Sequence[RunResult]) -> Path:
     return tables.write_csv(path, result_rows(results), CSV_COLUMNS)
 
 
+def _cell(text: str) -> str:
+    return text if len(text) <= _CELL_CHARS else text[: _CELL_CHARS - 3] + "..."
+
+
 def summary_table(results: Sequence[RunResult]) -> str:
-    """The results as a Markdown table, with counts and the logs of failed runs below."""
-    lines = [
-        tables.markdown_table(result_rows(results), ("algo", "env", "env_kwargs", "seed", "status", "seconds", "error"))
+    """The results as a Markdown table, then the counts, each failed run with its log and its log's tail,
+    and the runs not finished (stopped or not started)."""
+    rows = [{**row, "error": _cell(row["error"])} for row in result_rows(results)]
+    lines = [tables.markdown_table(rows, ("algo", "env", "env_kwargs", "seed", "status", "seconds", "error")), ""]
+    counts = {status: sum(r.status == status for r in results) for status in STATUSES}
+    words = {"skipped": "skipped (finished before)", "pending": "not started"}
+    shown = [f"{n} {words.get(status, status)}" for status, n in counts.items() if n or status in STATUSES[:3]]
+    lines.append(f"{len(results)} runs: " + ", ".join(shown))
+    for r in results:
+        if r.status == "failed":
+            lines.append(f"failed: {r.run.algo}/{r.run.name}: {r.error}" + (f"; log: {r.log}" if r.log else ""))
+            lines += [f"    {line}" for line in r.tail.splitlines()]
+    unfinished = [
+        f"{r.run.algo}/{r.run.name} ({words[r.status] if r.status == 'pending' else r.status})"
+        for r in results
+        if r.status in ("stopped", "pending")
     ]
-    counts = {status: sum(r.status == status for r in results) for status in ("finished", "skipped", "failed")}
-    lines.append("")
-    lines.append(f"{len(results)} runs: " + ", ".join(f"{n} {status}" for status, n in counts.items()))
-    lines += [f"failed: {r.run.algo}/{r.run.name}: {r.error}; log: {r.log}" for r in results if r.status == "failed"]
+    if unfinished:
+        lines.append("not finished: " + ", ".join(unfinished))
     return "\n".join(lines)
 
 
@@ -457,15 +603,25 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """The command line; returns the exit status (1 if any run failed)."""
+def _plan_runs(args: argparse.Namespace) -> list[Run]:
+    """The runs of the parsed command line, every argument and hyperparameter checked.
+
+    :raises ValueError: a bad argument or hyperparameter, named in the message
+    """
     from zoo.config import parse_kv
 
-    args = make_parser().parse_args(argv)
-    if args.threads < 1:
-        raise ValueError(f"--threads must be >= 1, got {args.threads}")
-    if args.eval_episodes is not None and args.eval_episodes < 1:
-        raise ValueError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+    for flag, least in (("threads", 1), ("eval_episodes", 1), ("jobs", 1)):
+        value = getattr(args, flag)
+        if value is not None and value < least:
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= {least}, got {value}")
+    if args.timeout is not None and not args.timeout > 0:
+        raise ValueError(f"--timeout must be a number of seconds > 0, got {args.timeout}")
+    try:
+        prefix = shlex.split(args.train_command)
+    except ValueError as error:
+        raise ValueError(f"--train-command {args.train_command!r}: {error}") from None
+    if not prefix:
+        raise ValueError(f"--train-command must name a program, got {args.train_command!r}")
     train_args = []
     for flag in ("eval_freq", "eval_episodes", "save_freq"):
         if getattr(args, flag) is not None:
@@ -480,10 +636,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.n_timesteps,
         args.hyperparams,
         args.threads,
-        shlex.split(args.train_command),
+        prefix,
         train_args,
     )
     check_hyperparams(runs, args.hyperparams)
+    return runs
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The command line; returns the exit status: 0 when every run is finished, 1 when a run failed,
+    :data:`~zoo.utils.EXIT_INTERRUPTED` (130) when Ctrl-C or SIGTERM stopped the sweep. Bad arguments
+    exit with status 2 (``SystemExit``, as argparse's), before any run starts."""
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    try:
+        runs = _plan_runs(args)
+    except (ValueError, TypeError) as error:
+        parser.error(str(error))
     if args.dry_run:
         for run in runs:
             print(f"# finished, skipped: {shlex.join(run.command)}" if run.finished else shlex.join(run.command))
@@ -497,23 +666,38 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def report(result: RunResult) -> None:
         results[index[result.run.path]] = result
-        where = f"  log: {result.log}" if result.status == "failed" else ""
+        why = f"  {_cell(result.message)}" if result.status in ("failed", "stopped") else ""
+        why += f"; log: {result.log}" if why and result.log is not None else ""
         print(
             f"[{next(done)}/{len(runs)}] {result.status:8} {result.run.algo}/{result.run.name} "
-            f"{result.seconds:.1f} s{where}",
+            f"{result.seconds:.1f} s{why}",
             flush=True,
         )
         write_csv(csv_path, results)
 
-    if args.backend == "ray":
-        init_kwargs = {"num_cpus": args.jobs} if args.address is None and args.jobs is not None else {}
-        final = run_ray(runs, args.address, args.timeout, report, cpus_per_run=args.threads, **init_kwargs)
-    else:
-        final = run_local(runs, jobs, args.timeout, report)
-    write_csv(csv_path, final)
-    print(summary_table(final))
+    interrupted = False
+    try:
+        with sigterm_as_keyboard_interrupt():
+            if args.backend == "ray":
+                init_kwargs = {"num_cpus": args.jobs} if args.address is None and args.jobs is not None else {}
+                run_ray(runs, args.address, args.timeout, report, cpus_per_run=args.threads, **init_kwargs)
+            else:
+                run_local(runs, jobs, args.timeout, report)
+    except KeyboardInterrupt:
+        interrupted = True
+    write_csv(csv_path, results)
+    print(summary_table(results))
     print(f"table: {csv_path}")
-    return 1 if any(r.status == "failed" for r in final) else 0
+    retry = [r for r in results if r.status in ("failed", "stopped", "pending")]
+    if retry:
+        skipped = len(results) - len(retry)
+        print(
+            f"{'interrupted: ' if interrupted else ''}{len(retry)} runs not finished: the same command runs them "
+            f"again, from scratch, and skips the {skipped} finished"
+        )
+    if interrupted:
+        return EXIT_INTERRUPTED
+    return 1 if any(r.status == "failed" for r in results) else 0
 
 
 if __name__ == "__main__":
