@@ -690,10 +690,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"table: {csv_path}")
     retry = [r for r in results if r.status in ("failed", "stopped", "pending")]
     if retry:
-        skipped = len(results) - len(retry)
+        finished = len(results) - len(retry)
         print(
             f"{'interrupted: ' if interrupted else ''}{len(retry)} runs not finished: the same command runs them "
-            f"again, from scratch, and skips the {skipped} finished"
+            f"again, from scratch, and skips the {finished} finished"
         )
     if interrupted:
         return EXIT_INTERRUPTED
