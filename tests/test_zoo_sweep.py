@@ -339,8 +339,11 @@ def test_a_real_run_that_fails_is_named_with_its_error_and_retried_from_scratch(
     assert [row["status"] for row in rows] == ["finished", "failed", "finished", "finished"]
     tail = rows[1]["log_tail"].splitlines()
     assert tail[-1].startswith("FloatingPointError: The critic loss") and "rewards are not finite" in tail[-1]
-    assert any("in _finite_loss" in line for line in tail) and f"    {tail[-1]}" in out
     run = tmp_path / "maddpgk" / "simple_spread_v4_s1"
+    # zoo.train ends a non-finite loss without a traceback: its message says what and where.
+    good = run / "checkpoints" / "rl_model_100_steps.zip"
+    assert tail[-2] == f"Training stopped on a non-finite value; the last good checkpoint is {good} (continue with --resume)"
+    assert f"    {tail[-1]}" in out
     assert (run / "checkpoints" / "rl_model_100_steps.zip").is_file()
     models = sorted(tmp_path.glob("maddpgk/*/simple_spread_v4.zip"))
     written = [model.stat().st_mtime_ns for model in models]

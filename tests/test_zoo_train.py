@@ -222,7 +222,7 @@ def test_a_non_finite_loss_keeps_the_last_good_checkpoint(tmp_path, monkeypatch,
     assert train.main(argv(tmp_path, "--save-freq", "100")) == 1
     err = capsys.readouterr().err
     good = run / "checkpoints" / "rl_model_100_steps.zip"
-    assert "error: The critic loss of group 'agent' is inf at timestep 175 (update 5)" in err
+    assert "\nFloatingPointError: The critic loss of group 'agent' is inf at timestep 175 (update 5)" in err
     assert f"the last good checkpoint is {good} (continue with --resume)" in err
     # Nothing was written after the error: no interrupted checkpoint, no final model.
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [

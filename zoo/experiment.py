@@ -274,6 +274,8 @@ class ExperimentManager:
         remaining = self.n_timesteps - model.num_timesteps
         interrupted = self.checkpoint_dir / f"{INTERRUPTED}.zip"
         try:
+            # The handler stays on while the checkpoint is written: a second signal then stops the save at
+            # once (the files are written atomically, so the previous ones stay) and saves again without state.
             with stop_on_signal(model.request_stop):
                 if remaining > 0:
                     model.learn(
@@ -283,10 +285,10 @@ class ExperimentManager:
                         tb_log_name=self.path.name,
                         progress_bar=self.args.progress,
                     )
-            if model.num_timesteps >= self.n_timesteps:
-                return True
-            self.monitor.close()
-            saved = save_checkpoint(model, interrupted, self.training_state(model))
+                if model.num_timesteps >= self.n_timesteps:
+                    return True
+                self.monitor.close()
+                saved = save_checkpoint(model, interrupted, self.training_state(model))
         except KeyboardInterrupt:
             self.monitor.close()
             saved = save_checkpoint(model, interrupted)

@@ -13,8 +13,9 @@ checkpoints of an earlier attempt, so each finished run is its seed trained stra
 continue a stopped run from its checkpoint instead, run the command in the first line of its
 ``sweep.log`` with ``--resume`` before running the sweep again.)
 
-Ctrl-C or SIGTERM stops the sweep: its runs get SIGTERM (``zoo.train`` then saves a checkpoint and
-exits), then SIGKILL after a grace period; the table names the runs stopped and those not started.
+Ctrl-C or SIGTERM stops the sweep: its runs get SIGTERM (``zoo.train`` then stops after its current
+rollout's updates and saves a checkpoint it resumes from exactly), a second SIGTERM after half a grace
+period (it stops at once), then SIGKILL; the table names the runs stopped and those not started.
 Exit status: 0 every run finished (now or before), 1 some run failed, 2 bad arguments (nothing
 run), 130 stopped.
 
@@ -283,17 +284,22 @@ def _child_env(command: Sequence[str]) -> dict[str, str]:
 
 
 def _stop(process: subprocess.Popen) -> None:
-    """SIGTERM, on which ``zoo.train`` saves a checkpoint and exits; after the grace period SIGKILL to
-    the run's process group, which holds any processes it started."""
-    process.terminate()
-    try:
-        process.wait(_GRACE_S)
-    except subprocess.TimeoutExpired:
+    """SIGTERM, on which ``zoo.train`` stops after its current rollout's updates and saves a checkpoint it
+    resumes from exactly; after half the grace period a second SIGTERM, on which it stops at once and saves
+    a checkpoint without its training state (a run stuck inside a step); after the other half SIGKILL to the
+    run's process group, which holds any processes it started."""
+    for _ in range(2):
+        process.terminate()
         try:
-            os.killpg(process.pid, signal.SIGKILL)
-        except (AttributeError, ProcessLookupError, PermissionError):
-            process.kill()
-        process.wait()
+            process.wait(_GRACE_S / 2)
+            return
+        except subprocess.TimeoutExpired:
+            pass
+    try:
+        os.killpg(process.pid, signal.SIGKILL)
+    except (AttributeError, ProcessLookupError, PermissionError):
+        process.kill()
+    process.wait()
 
 
 def run_one(run: Run, timeout: float | None = None, stop: threading.Event | None = None) -> RunResult:

@@ -271,7 +271,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         good = experiment.last_good_checkpoint()
         where = f"the last good checkpoint is {good} (continue with --resume)" if good else "no checkpoint was saved"
         if isinstance(error, FloatingPointError):  # its message names the loss, the step and the likely cause
-            print(f"error: {error}\n{where}", file=sys.stderr)
+            # The error last, as a traceback ends, where a sweep's summary reads it.
+            print(f"Training stopped on a non-finite value; {where}\nFloatingPointError: {error}", file=sys.stderr)
             return EXIT_FAILED
         print(f"Training stopped on an error; {where}", file=sys.stderr)
         raise
