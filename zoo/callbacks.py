@@ -30,7 +30,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_maddpgk import MADDPGK, TeamReward
 from wrappers.benchmark import BenchmarkRecorder, benchmark_metrics, reported_benchmark
-from zoo.utils import atomic_save, atomic_write_bytes, atomic_write_text
+from zoo.utils import atomic_write_bytes, atomic_write_text
 
 CHECKPOINT_DIR = "checkpoints"
 """A run's checkpoints, in its folder."""
@@ -39,12 +39,6 @@ INTERRUPTED = "interrupted"
 
 
 # ------------------------------------------------------------------------------------------------ files
-
-
-def atomic_save_model(model: MADDPGK, path: Path) -> Path:
-    """Save ``model`` to ``path`` (a ``.zip``) atomically."""
-    # SB3 adds ".zip" to a path without that suffix, so the temporary name keeps it.
-    return atomic_save(path, model.save, ".tmp.zip")
 
 
 def replay_buffer_path(checkpoint: Path) -> Path:
@@ -57,10 +51,11 @@ def replay_buffer_path(checkpoint: Path) -> Path:
 
 
 def save_checkpoint(model: MADDPGK, path: Path) -> Path:
-    """The model at ``path`` (a ``.zip``) and its replay buffer at :func:`replay_buffer_path`, each atomically;
-    the buffer goes first so that a zip always has its buffer."""
-    atomic_save(replay_buffer_path(path), model.save_replay_buffer, ".tmp.pkl")
-    return atomic_save_model(model, path)
+    """The model at ``path`` (a ``.zip``) and its replay buffer at :func:`replay_buffer_path`, each atomically
+    (:meth:`MADDPGK.save`); the buffer goes first so that a zip always has its buffer."""
+    model.save_replay_buffer(replay_buffer_path(path))
+    model.save(path)
+    return path
 
 
 def checkpoint_steps(path: Path) -> int:
@@ -251,7 +246,7 @@ class EvalCallback(callbacks.EvalCallback):
             if self.verbose >= 1:
                 print("New best mean reward!")
             if self.best_model_save_path is not None:
-                atomic_save_model(self.model, Path(self.best_model_save_path) / "best_model.zip")
+                self.model.save(Path(self.best_model_save_path) / "best_model.zip")
             self.best_mean_reward = mean_reward
             if self.callback_on_new_best is not None:
                 continue_training = self.callback_on_new_best.on_step()

@@ -29,7 +29,6 @@ from zoo.callbacks import (
     CheckpointCallback,
     EvalCallback,
     MonitorCallback,
-    atomic_save_model,
     checkpoint_steps,
     newest_checkpoint,
     replay_buffer_path,
@@ -271,7 +270,8 @@ class ExperimentManager:
 
     def save_trained_model(self, model: MADDPGK) -> Path:
         """Save the trained model as ``<env id>.zip`` atomically; its existence marks the run as finished."""
-        path = atomic_save_model(model, self.path / model_name(self.args.env))
+        path = self.path / model_name(self.args.env)
+        model.save(path)
         if self.args.verbose >= 1:
             print(f"Saved {path} after {model.num_timesteps} steps")
         return path

@@ -16,11 +16,9 @@ import contextlib
 import csv
 import json
 import math
-import os
 import re
 import signal
-import tempfile
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +26,7 @@ import numpy as np
 import yaml
 
 from sb3_maddpgk.common.checks import check_int
+from sb3_maddpgk.common.save_util import atomic_write
 
 MONITOR_NAME = "monitor.csv"
 """Episode statistics of a run, in Stable-Baselines3's monitor format."""
@@ -67,38 +66,10 @@ def is_finished(run_path: str | Path, env_id: str) -> bool:
     return (Path(run_path) / model_name(env_id)).is_file()
 
 
-def atomic_save(path: str | Path, save: Callable[[str], object], suffix: str = ".tmp") -> Path:
-    """Call ``save(temporary path)`` beside ``path``, then move the file into place.
-
-    Readers see the old file or the whole new one, never a part: the temporary file is in the same
-    folder (same file system) and replaces ``path`` with :func:`os.replace`. Missing parent folders
-    are created; on any error the temporary file is removed.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    os.close(fd)
-    try:
-        save(tmp)
-        # mkstemp makes the file private; results are meant to be read by others.
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (see :func:`atomic_save`), flushed to disk first."""
-
-    def write(tmp: str) -> None:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-
-    return atomic_save(path, write)
+    """Write ``data`` to ``path`` atomically, flushed to disk first (:func:`sb3_maddpgk.common.save_util.atomic_write`:
+    readers see the old file or the whole new one; missing folders are created)."""
+    return atomic_write(path, lambda file: file.write(data))
 
 
 def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8") -> Path:

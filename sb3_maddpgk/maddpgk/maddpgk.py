@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -30,6 +30,7 @@ from sb3_maddpgk.common.critic_inputs import (
     own_action_columns,
 )
 from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
+from sb3_maddpgk.common.save_util import atomic_sb3_save
 from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
 from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, TeamReward
 from sb3_maddpgk.maddpgk.numpy_actors import NumpyActors
@@ -639,6 +640,31 @@ class MADDPGK(OffPolicyAlgorithm):
         if force_reset:
             self._last_obs = None
             self._last_neighbors = None
+
+    def save(self, path, exclude: Iterable[str] | None = None, include: Iterable[str] | None = None) -> None:
+        """SB3's ``save`` (its zip format, ``.zip`` added to a name without a suffix), written atomically.
+
+        The zip goes to a temporary file beside ``path`` that is synced to disk and then renamed over it
+        (:func:`~sb3_maddpgk.common.save_util.atomic_write`): a reader, or a run resumed after ``kill -9``, finds
+        the old file or the whole new one. A file object is written as it is.
+
+        :param path: the zip file, or a binary file object
+        :param exclude: attributes to leave out, besides SB3's
+        :param include: attributes to save that SB3 would leave out
+        """
+        save = super().save
+        atomic_sb3_save(path, lambda file: save(file, exclude, include), "zip")
+
+    def save_replay_buffer(self, path) -> None:
+        """SB3's ``save_replay_buffer`` (a pickle, ``.pkl`` added to a name without a suffix), written atomically
+        as :meth:`save` writes the model.
+
+        :param path: the pickle file, or a binary file object
+        :raises ValueError: if the model has no replay buffer
+        """
+        if self.replay_buffer is None:
+            raise ValueError(f"The model has no replay buffer to save to {path!r}")
+        atomic_sb3_save(path, super().save_replay_buffer, "pkl")
 
     @classmethod
     def load(
