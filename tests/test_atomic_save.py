@@ -204,3 +204,26 @@ def test_newest_checkpoint_ignores_what_a_killed_save_left(tmp_path, env):
     _temporary(tmp_path, "rl_model_40_steps.zip", 0)
     _temporary(tmp_path, "rl_model_replay_buffer_40_steps.pkl", 0)
     assert newest_checkpoint(tmp_path) == path
+
+
+def test_kill_save_checks_its_arguments_and_its_status_is_the_exit_status(monkeypatch, capsys):
+    from zoo.benchmark import __main__ as entry
+    from zoo.benchmark import kill_save
+
+    with pytest.raises(SystemExit):
+        entry.main(["kill_save", "--trials", "0"])
+    assert "--trials must be >= 1, got 0" in capsys.readouterr().err
+    monkeypatch.setattr(kill_save, "main", lambda argv: 1)
+    assert entry.main(["kill_save"]) == 1
+
+
+@pytest.mark.slow
+def test_saves_killed_mid_write_leave_the_old_or_the_new_file(tmp_path):
+    from zoo.benchmark.kill_save import run_trials, summarize
+
+    rows, reference = run_trials(tmp_path, trials=5, seed=0, plain=False, buffer_size=20_000, timed_saves=1)
+    assert [row["target"] for row in rows] == ["model", "buffer", "model", "buffer", "model"]
+    assert all(row["loads"] and row["holds"] in ("before", "after") for row in rows), rows
+    assert summarize(rows)[-1]["failures"] == 0
+    assert reference["save_s"]["buffer"] > 0
+    assert temporaries_of(tmp_path / "model.zip") == temporaries_of(tmp_path / "buffer.pkl") == []
