@@ -342,7 +342,9 @@ def test_a_real_run_that_fails_is_named_with_its_error_and_retried_from_scratch(
     run = tmp_path / "maddpgk" / "simple_spread_v4_s1"
     # zoo.train ends a non-finite loss without a traceback: its message says what and where.
     good = run / "checkpoints" / "rl_model_100_steps.zip"
-    assert tail[-2] == f"Training stopped on a non-finite value; the last good checkpoint is {good} (continue with --resume)"
+    assert tail[-2] == (
+        f"Training stopped on a non-finite value; the last good checkpoint is {good} (continue with --resume)"
+    )
     assert f"    {tail[-1]}" in out
     assert (run / "checkpoints" / "rl_model_100_steps.zip").is_file()
     models = sorted(tmp_path.glob("maddpgk/*/simple_spread_v4.zip"))

@@ -31,7 +31,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_maddpgk import MADDPGK, TeamReward
 from wrappers.benchmark import BenchmarkRecorder, benchmark_metrics, reported_benchmark
-from zoo.utils import atomic_save, atomic_write_bytes, atomic_write_text
+from zoo.utils import atomic_write_bytes, atomic_write_text
 
 CHECKPOINT_DIR = "checkpoints"
 """A run's checkpoints, in its folder."""
@@ -40,12 +40,6 @@ INTERRUPTED = "interrupted"
 
 
 # ------------------------------------------------------------------------------------------------ files
-
-
-def atomic_save_model(model: MADDPGK, path: Path) -> Path:
-    """Save ``model`` to ``path`` (a ``.zip``) atomically."""
-    # SB3 adds ".zip" to a path without that suffix, so the temporary name keeps it.
-    return atomic_save(path, model.save, ".tmp.zip")
 
 
 def replay_buffer_path(checkpoint: Path) -> Path:
@@ -73,10 +67,11 @@ def save_checkpoint(model: MADDPGK, path: Path, training_state: Mapping[str, Any
     check_finite_parameters(model)
     state_path = training_state_path(path)
     state_path.unlink(missing_ok=True)
-    atomic_save(replay_buffer_path(path), model.save_replay_buffer, ".tmp.pkl")
+    model.save_replay_buffer(replay_buffer_path(path))
     if training_state is not None:
         atomic_write_bytes(state_path, pickle.dumps(dict(training_state), protocol=pickle.HIGHEST_PROTOCOL))
-    return atomic_save_model(model, path)
+    model.save(path)
+    return path
 
 
 def load_training_state(checkpoint: Path) -> dict[str, Any] | None:
@@ -285,7 +280,7 @@ class EvalCallback(callbacks.EvalCallback):
             if self.verbose >= 1:
                 print("New best mean reward!")
             if self.best_model_save_path is not None:
-                atomic_save_model(self.model, Path(self.best_model_save_path) / "best_model.zip")
+                self.model.save(Path(self.best_model_save_path) / "best_model.zip")
             self.best_mean_reward = mean_reward
             if self.callback_on_new_best is not None:
                 continue_training = self.callback_on_new_best.on_step()

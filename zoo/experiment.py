@@ -29,7 +29,6 @@ from zoo.callbacks import (
     CheckpointCallback,
     EvalCallback,
     MonitorCallback,
-    atomic_save_model,
     checkpoint_steps,
     load_training_state,
     newest_checkpoint,
@@ -173,6 +172,10 @@ class ExperimentManager:
         )
         model.load_replay_buffer(replay_buffer_path(self.checkpoint))
         state = load_training_state(self.checkpoint)
+        if state is not None and state["model"].get("num_timesteps") != model.num_timesteps:
+            # A stop killed between the state's save and the zip's: the zip is the older one.
+            print(f"The training state beside {self.checkpoint} is of another step: not used", file=sys.stderr)
+            state = None
         if state is not None:
             # Stopped between two rollouts: the run goes on exactly (envs mid-episode, random generators).
             model.set_training_state(state["model"])
@@ -304,7 +307,8 @@ class ExperimentManager:
 
     def save_trained_model(self, model: MADDPGK) -> Path:
         """Save the trained model as ``<env id>.zip`` atomically; its existence marks the run as finished."""
-        path = atomic_save_model(model, self.path / model_name(self.args.env))
+        path = self.path / model_name(self.args.env)
+        model.save(path)
         if self.args.verbose >= 1:
             print(f"Saved {path} after {model.num_timesteps} steps")
         return path

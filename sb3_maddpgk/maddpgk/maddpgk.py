@@ -9,7 +9,7 @@ import pickle
 import random
 import warnings
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from operator import attrgetter
 from typing import Any, ClassVar, TypeVar
 
@@ -37,6 +37,7 @@ from sb3_maddpgk.common.critic_inputs import (
     own_action_columns,
 )
 from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
+from sb3_maddpgk.common.save_util import atomic_sb3_save, atomic_write
 from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
 from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, TeamReward
 from sb3_maddpgk.maddpgk.numpy_actors import NumpyActors
@@ -730,6 +731,31 @@ class MADDPGK(OffPolicyAlgorithm):
             self._last_obs = None
             self._last_neighbors = None
 
+    def save(self, path, exclude: Iterable[str] | None = None, include: Iterable[str] | None = None) -> None:
+        """SB3's ``save`` (its zip format, ``.zip`` added to a name without a suffix), written atomically.
+
+        The zip goes to a temporary file beside ``path`` that is synced to disk and then renamed over it
+        (:func:`~sb3_maddpgk.common.save_util.atomic_write`): a reader, or a run resumed after ``kill -9``, finds
+        the old file or the whole new one. A file object is written as it is.
+
+        :param path: the zip file, or a binary file object
+        :param exclude: attributes to leave out, besides SB3's
+        :param include: attributes to save that SB3 would leave out
+        """
+        save = super().save
+        atomic_sb3_save(path, lambda file: save(file, exclude, include), "zip")
+
+    def save_replay_buffer(self, path) -> None:
+        """SB3's ``save_replay_buffer`` (a pickle, ``.pkl`` added to a name without a suffix), written atomically
+        as :meth:`save` writes the model.
+
+        :param path: the pickle file, or a binary file object
+        :raises ValueError: if the model has no replay buffer
+        """
+        if self.replay_buffer is None:
+            raise ValueError(f"The model has no replay buffer to save to {path!r}")
+        atomic_sb3_save(path, super().save_replay_buffer, "pkl")
+
     SAVE_FORMAT: ClassVar[int] = 1
     """Version of what a saved zip holds; a zip of another format is refused (the package version may differ)."""
 
@@ -952,14 +978,7 @@ class MADDPGK(OffPolicyAlgorithm):
         """:meth:`get_training_state`, pickled to ``path`` atomically. A pickle, like the replay buffer: load
         only files you trust."""
         state = self.get_training_state()
-        path = os.fspath(path)
-        tmp = f"{path}.tmp"
-        try:
-            _dump_pickle(tmp, state)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_write(path, lambda file: pickle.dump(state, file, protocol=pickle.HIGHEST_PROTOCOL))
 
     def load_training_state(self, path) -> None:
         """:meth:`set_training_state` from a file of :meth:`save_training_state`.
@@ -1006,8 +1025,3 @@ def _check_state_dict(name: str, target: Any, state: Any, exact_match: bool) -> 
         parts = [f"missing {missing}" if missing else "", f"unknown {unknown}" if unknown else ""]
         parts.append(f"other shapes: {', '.join(shapes)}" if shapes else "")
         raise RuntimeError(f"The saved {name} does not fit the model: {'; '.join(p for p in parts if p)}")
-
-
-def _dump_pickle(path, obj: Any) -> None:
-    with open(path, "wb") as file:
-        pickle.dump(obj, file, protocol=pickle.HIGHEST_PROTOCOL)
