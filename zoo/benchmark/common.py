@@ -63,13 +63,27 @@ BENCHMARK_DIR = "docs/benchmarks"
 """Where ``python -m zoo.benchmark NAME`` writes ``NAME.csv`` and ``NAME.png``."""
 
 
+def least_squares_slope(xs: Sequence[float], ys: Sequence[float], name: str = "least_squares_slope") -> float:
+    """Slope of the least-squares line through the points ``(xs[i], ys[i])``.
+
+    :param name: what the error message calls the caller
+    :raises ValueError: fewer than two pairs, unequal lengths, or a single distinct x
+    """
+    import numpy as np
+
+    if len(xs) != len(ys) or len(xs) < 2:
+        raise ValueError(f"{name} needs two or more (x, y) pairs, got {len(xs)} x and {len(ys)} y")
+    if len(set(xs)) < 2:
+        raise ValueError(f"{name} needs two or more distinct x, got {list(xs)}")
+    return float(np.polyfit(np.asarray(xs, float), np.asarray(ys, float), 1)[0])
+
+
 def loglog_slope(xs: Sequence[float], ys: Sequence[float]) -> float:
     """Least-squares slope of log(y) against log(x): the exponent of a power law ``y ~ x^slope``."""
     import numpy as np
 
-    if len(xs) != len(ys) or len(xs) < 2:
-        raise ValueError(f"loglog_slope needs two or more (x, y) pairs, got {len(xs)} x and {len(ys)} y")
-    return float(np.polyfit(np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float)), 1)[0])
+    logs = np.log(np.asarray(xs, float)).tolist(), np.log(np.asarray(ys, float)).tolist()
+    return least_squares_slope(*logs, name="loglog_slope")
 
 
 def new_figure(n_axes: int = 1, width: float = 6.0, height: float = 4.2):
