@@ -1,7 +1,8 @@
 """``python -m zoo.benchmark NAME [options]``: run one benchmark; ``NAME --help`` lists its options.
 
 Each benchmark prints the machine line and its table, and writes ``docs/benchmarks/NAME.csv`` and
-``docs/benchmarks/NAME.png`` unless told otherwise (``--out``).
+``docs/benchmarks/NAME.png`` unless told otherwise (``--out``). The exit status is the benchmark's own where it
+has one (``leak``: 1 when memory grows), else 0.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ BENCHMARKS = {
     "vmas": "collection inside learn() on VMAS against VMAS stepping alone",
     "peers": "learn() steps/s beside AgileRL's MADDPG, in the same run",
     "gpu": "the throughput and update figures on a CUDA device",
+    "leak": "RSS over a million training steps, the replay buffer's filling set apart",
 }
 
 
@@ -36,8 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module = importlib.import_module(f"zoo.benchmark.{name}")
     sys.argv = [f"python -m zoo.benchmark {name}", *rest]
-    module.main(rest)
-    return 0
+    return module.main(rest) or 0
 
 
 if __name__ == "__main__":
