@@ -10,15 +10,21 @@ all into a temporary folder removed at the end.
 
 An SB3 callback samples the RSS at the start of training, each time the step count passes a multiple of
 ``--every`` (at the end of that rollout, once its transitions are stored) and at the end, after a garbage
-collection, so that only what is still referenced counts. Beside it, each row holds the replay buffer's
-preallocated bytes (its arrays' ``nbytes``) and the share of them written so far: ``np.zeros`` maps pages
-lazily, so RSS climbs while the buffer fills and the flat region starts once it holds ``buffer_size``
-transitions. The verdict is on the least-squares slope of RSS over the samples from that point on, in MiB per
-100k steps (the slope over all samples, buffer filling included, is printed beside it). The exit status is 1
-when ``|slope| >= --threshold``.
+collection, so that only what is still referenced counts. On Linux each sample splits the RSS into anonymous
+pages (what the process allocated) and file-backed ones (the code of torch and the other libraries, mapped from
+their files): the kernel drops clean file-backed pages when it wants memory and maps them again when they are
+next used, so they move RSS up and down whatever the program does. The verdict is on the anonymous part there,
+on the whole RSS elsewhere.
 
-Writes ``docs/benchmarks/leak.csv`` (one row per sample) and ``leak.png``: RSS against steps with the RSS the
-buffer's writes alone would give, and RSS less the written buffer bytes.
+Beside it, each row holds the replay buffer's preallocated bytes (its arrays' ``nbytes``) and the share of them
+written so far: ``np.zeros`` maps pages lazily, so RSS climbs while the buffer fills and the flat region starts
+once it holds ``buffer_size`` transitions. The verdict is on the least-squares slope over the samples from that
+point on, in MiB per 100k steps (the slope over all samples, buffer filling included, is printed beside it). The
+exit status is 1 when ``|slope| >= --threshold``.
+
+Writes ``docs/benchmarks/leak.csv`` (one row per sample) and ``leak.png``: RSS and its anonymous part against steps
+with what the buffer's writes alone would add, the anonymous part less the written buffer bytes, and the
+file-backed part.
 """
 
 from __future__ import annotations
@@ -62,21 +68,23 @@ PER = 100_000
 """Slopes are given in MiB per this many steps."""
 
 
-def rss_reader() -> tuple[str, Callable[[], int]]:
-    """How this process's resident set size is read here, and a function returning it in bytes.
+def rss_reader() -> tuple[str, Callable[[], tuple[int, int | None]]]:
+    """How this process's resident set size is read here, and a function returning it and its anonymous part in
+    bytes (``None`` where the platform does not tell them apart).
 
-    Linux: ``/proc/self/statm`` (resident pages times the page size), no dependency. Elsewhere psutil's
-    ``memory_info().rss`` where psutil is installed, else ``resource``'s ``ru_maxrss``: the *peak* RSS, which shows
-    growth but never a fall (bytes on macOS, kilobytes elsewhere).
+    Linux: ``/proc/self/statm``, no dependency: resident pages, and resident less shared (file-backed) pages for the
+    anonymous part. Elsewhere psutil's ``memory_info().rss`` where psutil is installed, else ``resource``'s
+    ``ru_maxrss``: the *peak* RSS, which shows growth but never a fall (bytes on macOS, kilobytes elsewhere).
 
     :raises SystemExit: where none of the three is available (Windows without psutil)
     """
     if os.path.exists("/proc/self/statm"):
         page = os.sysconf("SC_PAGE_SIZE")
 
-        def statm() -> int:
+        def statm() -> tuple[int, int]:
             with open("/proc/self/statm") as f:
-                return int(f.read().split()[1]) * page
+                resident, shared = (int(field) for field in f.read().split()[1:3])
+            return resident * page, (resident - shared) * page
 
         return "/proc/self/statm", statm
     try:
@@ -85,7 +93,7 @@ def rss_reader() -> tuple[str, Callable[[], int]]:
         pass
     else:
         process = psutil.Process()
-        return "psutil", lambda: int(process.memory_info().rss)
+        return "psutil (file-backed pages not told apart)", lambda: (int(process.memory_info().rss), None)
     try:
         import resource
     except ImportError:
@@ -95,22 +103,23 @@ def rss_reader() -> tuple[str, Callable[[], int]]:
         ) from None
     unit = 1 if sys.platform == "darwin" else 1024
     print("no /proc/self/statm and no psutil: sampling the peak RSS (ru_maxrss), which never falls")
-    return "ru_maxrss (peak)", lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * unit
+    return "ru_maxrss (peak)", lambda: (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * unit, None)
 
 
 class MemorySampler(BaseCallback):
     """One row per sample in :attr:`rows`: at the start of training, at the end of each rollout in which the step
     count passes a multiple of ``every``, and at the end of training.
 
-    A row: ``steps``, ``seconds`` since the start, ``rss_mib`` after ``gc.collect()``, the replay buffer's
-    preallocated ``buffer_mib`` and written ``buffer_written_mib`` (its share of transitions stored), ``buffer_full``,
-    and ``rss_minus_buffer_mib`` (RSS less the written buffer bytes).
+    A row, after ``gc.collect()``: ``steps``, ``seconds`` since the start, ``rss_mib``, its anonymous part
+    ``anon_mib`` and file-backed part ``file_mib`` (None where the platform does not tell them apart), the replay
+    buffer's preallocated ``buffer_mib`` and written ``buffer_written_mib`` (its share of transitions stored),
+    ``buffer_full``, and ``beyond_buffer_mib``: the anonymous part (else the RSS) less the written buffer bytes.
 
     :param every: steps between samples (of all env copies together)
-    :param read_rss: returns the RSS in bytes (:func:`rss_reader`)
+    :param read_rss: returns the RSS and its anonymous part in bytes (:func:`rss_reader`)
     """
 
-    def __init__(self, every: int, read_rss: Callable[[], int], verbose: int = 0):
+    def __init__(self, every: int, read_rss: Callable[[], tuple[int, int | None]], verbose: int = 0):
         super().__init__(verbose)
         self.schedule = StepSchedule(every)
         self.read_rss = read_rss
@@ -137,7 +146,7 @@ class MemorySampler(BaseCallback):
     def sample(self) -> dict:
         seconds = time.perf_counter() - self.start
         gc.collect()
-        rss = self.read_rss()
+        rss, anon = self.read_rss()
         buffer = self.model.replay_buffer
         capacity = buffer.buffer_size * buffer.n_envs
         stored = buffer.size() * buffer.n_envs
@@ -146,16 +155,19 @@ class MemorySampler(BaseCallback):
             "steps": self.num_timesteps,
             "seconds": seconds,
             "rss_mib": rss / MIB,
+            "anon_mib": None if anon is None else anon / MIB,
+            "file_mib": None if anon is None else (rss - anon) / MIB,
             "buffer_mib": buffer.nbytes / MIB,
             "buffer_written_mib": written / MIB,
             "buffer_full": stored >= capacity,
-            "rss_minus_buffer_mib": (rss - written) / MIB,
+            "beyond_buffer_mib": (rss if anon is None else anon) / MIB - written / MIB,
         }
         self.rows.append(row)
         if self.verbose >= 1:
+            parts = "" if anon is None else f" (anonymous {row['anon_mib']:.1f}, file-backed {row['file_mib']:.1f})"
             print(
-                f"{row['steps']:>9,d} steps  {row['seconds']:7.0f} s  RSS {row['rss_mib']:7.1f} MiB  "
-                f"buffer written {row['buffer_written_mib']:6.1f} of {row['buffer_mib']:.1f} MiB",
+                f"{row['steps']:>9,d} steps  {row['seconds']:6.0f} s  RSS {row['rss_mib']:.1f} MiB{parts}  "
+                f"buffer written {row['buffer_written_mib']:.1f} of {row['buffer_mib']:.1f} MiB",
                 flush=True,
             )
         return row
@@ -181,9 +193,9 @@ def slope_per_100k(steps: Sequence[float], rss_mib: Sequence[float]) -> float:
     return least_squares_slope(steps, rss_mib, name="slope_per_100k") * PER
 
 
-def summarize(rows: Sequence[Mapping]) -> dict[str, float]:
-    """RSS at the start, at the first sample with the buffer full and at the end (MiB), and the slopes of RSS in MiB
-    per 100k steps over all samples and over those from the buffer's filling on.
+def summarize(rows: Sequence[Mapping], key: str = "anon_mib") -> dict[str, float]:
+    """The column ``key`` (MiB) at the start, at the first sample with the buffer full and at the end, and its slopes
+    in MiB per 100k steps over all samples and over those from the buffer's filling on.
 
     :raises ValueError: fewer than two samples with the buffer full
     """
@@ -194,21 +206,24 @@ def summarize(rows: Sequence[Mapping]) -> dict[str, float]:
             f"of {len(rows)}"
         )
     return {
-        "rss_start_mib": rows[0]["rss_mib"],
-        "rss_full_mib": full[0]["rss_mib"],
-        "rss_end_mib": rows[-1]["rss_mib"],
+        "start_mib": rows[0][key],
+        "full_mib": full[0][key],
+        "end_mib": rows[-1][key],
         "full_at_steps": full[0]["steps"],
-        "slope_all": slope_per_100k([r["steps"] for r in rows], [r["rss_mib"] for r in rows]),
-        "slope_full": slope_per_100k([r["steps"] for r in full], [r["rss_mib"] for r in full]),
+        "slope_all": slope_per_100k([r["steps"] for r in rows], [r[key] for r in rows]),
+        "slope_full": slope_per_100k([r["steps"] for r in full], [r[key] for r in full]),
     }
 
 
-def verdict(slope: float, threshold: float = THRESHOLD) -> tuple[bool, str]:
-    """Whether RSS is flat after the buffer filled (``|slope| < threshold``), and the line that says so."""
+def verdict(slope: float, threshold: float = THRESHOLD, what: str = "anonymous pages") -> tuple[bool, str]:
+    """Whether RSS is flat after the buffer filled (``|slope| < threshold``), and the line that says so.
+
+    :param what: the part of the RSS the slope is of
+    """
     flat = abs(slope) < threshold
     line = (
         f"RSS slope after the buffer filled: {slope:+.3f} MiB per 100k steps "
-        f"(flat: |X| < {threshold:g}): {'PASS' if flat else 'FAIL'}"
+        f"(flat: |X| < {threshold:g}; {what}): {'PASS' if flat else 'FAIL'}"
     )
     return flat, line
 
@@ -244,20 +259,33 @@ def train(hyperparams: Mapping, steps: int, every: int, eval_freq: int, eval_epi
     return sampler.rows
 
 
-def plot(rows: Sequence[Mapping], summary: Mapping, path: str, machine: str) -> str:
-    """RSS against steps with the start's RSS plus the buffer's written bytes, the buffer-full line and the fit
-    after it; and RSS less the written buffer bytes."""
+MEASURES = {"rss_mib": "RSS", "anon_mib": "anonymous", "file_mib": "file-backed"}
+"""The columns summarized, and their names in the printed table."""
+
+
+def judged(rows: Sequence[Mapping]) -> str:
+    """The column the verdict is on: the anonymous part of the RSS where it was read, else the RSS."""
+    return "rss_mib" if rows[0]["anon_mib"] is None else "anon_mib"
+
+
+def plot(rows: Sequence[Mapping], path: str, machine: str) -> str:
+    """The anonymous part of the RSS against steps, with its value at the start plus the buffer's written bytes, the
+    buffer-full line and the fit after it; the anonymous part less the written buffer bytes; and the file-backed part
+    (the RSS in the first two, and no third, where the parts are not told apart)."""
     import numpy as np
 
-    figure, (rss, rest) = new_figure(2)
+    key = judged(rows)
+    summary = summarize(rows, key)
+    figure, axes = new_figure(3 if key == "anon_mib" else 2, width=5.0)
     steps = np.array([row["steps"] for row in rows], float)
     thousands = steps / 1000
-    rss_mib = np.array([row["rss_mib"] for row in rows])
-    written = np.array([row["buffer_written_mib"] for row in rows])
-    full = np.array([bool(row["buffer_full"]) for row in rows])
-    rss.plot(thousands, rss_mib, "o-", ms=3, label="RSS")
-    rss.plot(thousands, rows[0]["rss_mib"] + written, "--", label="RSS at start + buffer bytes written")
-    fit = np.polyfit(steps[full], rss_mib[full], 1)
+    column = {name: np.array([np.nan if row[name] is None else row[name] for row in rows], float) for name in rows[0]}
+    full = column["buffer_full"].astype(bool)
+    rss = axes[0]
+    rss.plot(thousands, column[key], "o-", ms=3, label=MEASURES[key])
+    start = f"{MEASURES[key]} at the start"
+    rss.plot(thousands, column[key][0] + column["buffer_written_mib"], "--", label=f"{start} + buffer bytes written")
+    fit = np.polyfit(steps[full], column[key][full], 1)
     rss.plot(
         thousands[full],
         np.polyval(fit, steps[full]),
@@ -266,17 +294,19 @@ def plot(rows: Sequence[Mapping], summary: Mapping, path: str, machine: str) -> 
         alpha=0.6,
         label=f"fit after the buffer filled: {summary['slope_full']:+.2f} MiB / 100k steps",
     )
-    rest.plot(thousands, rss_mib - written, "o-", ms=3, color="C3")
-    for ax in (rss, rest):
+    part = "anonymous part of the RSS" if key == "anon_mib" else "resident set size"
+    rss.set_title(f"{ALGO} on {ENV_ID} N={ENV_KWARGS['N']}: {part}", fontsize=9)
+    axes[1].plot(thousands, column["beyond_buffer_mib"], "o-", ms=3, color="C3")
+    axes[1].set_title(f"{MEASURES[key]} less the buffer bytes written", fontsize=9)
+    if key == "anon_mib":
+        axes[2].plot(thousands, column["file_mib"], "o-", ms=3, color="C4")
+        axes[2].set_title("file-backed part (library code the kernel drops and maps again)", fontsize=9)
+    for ax in axes:
         ax.axvline(summary["full_at_steps"] / 1000, color="0.5", ls=":", label="buffer full")
         ax.set_xlabel("env steps (thousands)")
+        ax.set_ylabel("MiB")
         ax.grid(alpha=0.3)
-    rss.set_ylabel("MiB")
-    rss.set_title(f"{ALGO} on {ENV_ID} N={ENV_KWARGS['N']}: resident set size", fontsize=9)
-    rss.legend(fontsize=7)
-    rest.set_ylabel("MiB")
-    rest.set_title("RSS less the buffer bytes written", fontsize=9)
-    rest.legend(fontsize=7)
+        ax.legend(fontsize=7)
     return save_figure(figure, path, machine)
 
 
@@ -319,18 +349,31 @@ def main(argv: list[str] | None = None) -> int:
     machine = machine_line()
     print(machine)
     rows = train(hyperparams, args.steps, args.every, args.eval_freq, args.eval_episodes, args.save_freq, args.seed)
-    summary = summarize(rows)
     print(markdown_table(rows))
+    measures = [name for name in MEASURES if rows[0][name] is not None]
+    summaries = {name: summarize(rows, name) for name in measures}
     print(
-        f"RSS at the start {summary['rss_start_mib']:.1f} MiB, with the buffer full ({summary['full_at_steps']:,d} "
-        f"steps) {summary['rss_full_mib']:.1f} MiB, at the end {summary['rss_end_mib']:.1f} MiB; "
-        f"buffer {rows[0]['buffer_mib']:.1f} MiB preallocated"
+        f"buffer: {rows[0]['buffer_mib']:.1f} MiB preallocated, full from {summaries['rss_mib']['full_at_steps']:,d} "
+        f"steps on; MiB, and slopes in MiB per 100k steps:"
     )
-    print(f"RSS slope over all samples: {summary['slope_all']:+.3f} MiB per 100k steps (buffer filling included)")
-    flat, line = verdict(summary["slope_full"], args.threshold)
+    table = [
+        {
+            "": MEASURES[name],
+            "start": summary["start_mib"],
+            "buffer full": summary["full_mib"],
+            "end": summary["end_mib"],
+            "slope, all samples": summary["slope_all"],
+            "slope after the buffer filled": summary["slope_full"],
+        }
+        for name, summary in summaries.items()
+    ]
+    print(markdown_table(table))
+    key = judged(rows)
+    what = "anonymous pages" if key == "anon_mib" else "the whole RSS: file-backed pages not told apart here"
+    flat, line = verdict(summaries[key]["slope_full"], args.threshold, what)
     print(line)
     write_csv(f"{out}.csv", rows)
-    print(f"wrote {out}.csv and {plot(rows, summary, f'{out}.png', machine)}")
+    print(f"wrote {out}.csv and {plot(rows, f'{out}.png', machine)}")
     return 0 if flat else 1
 
 
