@@ -77,3 +77,162 @@ def test_flame_rows_keep_a_sibling_that_makes_a_row_of_its_own():
     loop = _frame("collect", "stable_baselines3/common/off_policy_algorithm.py", 9.9, env, store)
     rows = flame.top_frames(_frame("learn", "x.py", 10.0, loop), min_share=0.02, max_depth=6)
     assert [r["frame"] for r in rows] == ["learn", "collect", "step", "store"]
+
+
+def _leak_rows(steps, rss_mib, capacity):
+    return [{"steps": s, "anon_mib": r, "buffer_full": s >= capacity} for s, r in zip(steps, rss_mib)]
+
+
+def test_leak_slope_is_the_least_squares_line_in_mib_per_100k_steps():
+    from zoo.benchmark import leak
+
+    # 0.5 MiB per 50k steps: 1 MiB per 100k. Residuals (0, +0.2, 0, +0.2, 0) are even about the middle step, so
+    # they move the intercept only; (0, +0.2, 0, -0.2, 0) tilt the line by sum(x r) / sum(x^2) = -0.4 / 10 per 50k.
+    steps = [0, 50_000, 100_000, 150_000, 200_000]
+    assert leak.slope_per_100k(steps, [300.0, 300.5, 301.0, 301.5, 302.0]) == pytest.approx(1.0)
+    assert leak.slope_per_100k(steps, [300.0, 300.7, 301.0, 301.7, 302.0]) == pytest.approx(1.0)
+    assert leak.slope_per_100k(steps, [300.0, 300.7, 301.0, 301.3, 302.0]) == pytest.approx(1.0 - 0.08)
+    assert leak.slope_per_100k(steps, [300.0] * 5) == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="two or more"):
+        leak.slope_per_100k([0], [300.0])
+    with pytest.raises(ValueError, match="distinct"):
+        leak.slope_per_100k([5, 5], [300.0, 301.0])
+
+
+def test_leak_summary_sets_the_buffer_filling_apart():
+    from zoo.benchmark import leak
+
+    # The buffer fills at 100k steps (+50 MiB), then RSS is flat but for residuals (0, +0.2, -0.2, 0) at x = (-1.5,
+    # -0.5, 0.5, 1.5) x 50k steps about the middle: sum(x r) / sum(x^2) = -0.2 / 5 per 50k, -0.08 per 100k.
+    steps = [0, 50_000, 100_000, 150_000, 200_000, 250_000]
+    rows = _leak_rows(steps, [300.0, 325.0, 350.0, 350.2, 349.8, 350.0], capacity=100_000)
+    summary = leak.summarize(rows)
+    assert summary["start_mib"] == 300.0 and summary["full_mib"] == 350.0 and summary["end_mib"] == 350.0
+    assert summary["full_at_steps"] == 100_000
+    assert summary["slope_full"] == pytest.approx(-0.08)
+    assert summary["slope_all"] > 10
+    assert leak.verdict(summary["slope_full"])[0]
+    flat, line = leak.verdict(1.5, threshold=1.0)
+    assert not flat
+    assert line == "RSS slope after the buffer filled: +1.500 MiB per 100k steps (flat: |X| < 1; anonymous pages): FAIL"
+    with pytest.raises(ValueError, match="two or more samples with the buffer full, got 1"):
+        leak.summarize(rows[:3])
+
+
+def test_leak_samples_are_planned_on_multiples_of_every_and_the_end():
+    from zoo.benchmark import leak
+
+    assert leak.planned_samples(1000, 500) == [0, 500, 1000]
+    assert leak.planned_samples(1200, 500) == [0, 500, 1000, 1200]
+
+
+def test_leak_refuses_a_run_too_short_for_a_slope_before_any_work(tmp_path, capsys):
+    from zoo.benchmark import leak
+
+    out = ["--out", str(tmp_path / "leak")]
+    # Samples at 0, 500, 1000 and 1400: only the last comes after the 1001st transition.
+    with pytest.raises(SystemExit):
+        leak.main(["--steps", "1400", "--every", "500", "--hyperparams", "buffer_size:1001", *out])
+    assert (
+        "--steps 1400 with --every 500 leaves 1 sample(s) after the buffer's 1001 transitions"
+        in capsys.readouterr().err
+    )
+    with pytest.raises(SystemExit):
+        leak.main(["--every", "0", *out])
+    assert "--every must be an integer >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        leak.main(["--threshold", "-1", *out])
+    assert "--threshold must be a number > 0" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_leak_rss_reader_sees_memory_this_process_writes():
+    from zoo.benchmark import leak
+
+    source, read_rss = leak.rss_reader()
+    rss, anon = read_rss()
+    block = bytearray(64 << 20)  # zero-filled, so written and resident
+    rss_after, anon_after = read_rss()
+    assert source and rss > 0
+    if source != "ru_maxrss (peak)":
+        assert rss_after - rss >= 48 << 20
+    if anon is not None:
+        assert 0 < anon < rss and anon_after - anon >= 48 << 20
+    del block
+
+
+@pytest.mark.slow
+def test_leak_writes_its_samples_and_exits_by_the_verdict(tmp_path, capsys):
+    import csv
+
+    from zoo.benchmark import __main__ as entry
+
+    out = tmp_path / "leak"
+    hyperparams = ["buffer_size:1000", "learning_starts:200", "batch_size:64"]
+    argv = ["--steps", "3000", "--every", "500", "--eval-freq", "1000", "--save-freq", "1000", "--out", str(out)]
+    status = entry.main(["leak", *argv, "--threshold", "1e9", "--hyperparams", *hyperparams])
+    assert status == 0
+    with open(f"{out}.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == [
+        "steps",
+        "seconds",
+        "rss_mib",
+        "anon_mib",
+        "file_mib",
+        "buffer_mib",
+        "buffer_written_mib",
+        "buffer_full",
+        "beyond_buffer_mib",
+    ]
+    assert [int(row["steps"]) for row in rows] == list(range(0, 3001, 500))
+    assert [row["buffer_full"] for row in rows] == ["False", "False"] + ["True"] * 5
+    buffer = float(rows[0]["buffer_mib"])
+    assert float(rows[0]["buffer_written_mib"]) == 0 and float(rows[1]["buffer_written_mib"]) == pytest.approx(
+        buffer / 2
+    )
+    for row in rows:
+        judged = float(row["anon_mib"] or row["rss_mib"])
+        assert float(row["beyond_buffer_mib"]) == pytest.approx(judged - float(row["buffer_written_mib"]), abs=1e-6)
+        if row["anon_mib"]:
+            parts = float(row["anon_mib"]) + float(row["file_mib"])
+            assert parts == pytest.approx(float(row["rss_mib"]), abs=1e-6)
+    assert (tmp_path / "leak.png").read_bytes()[:4] == b"\x89PNG"
+    printed = capsys.readouterr().out
+    assert "machine:" in printed and "RSS slope after the buffer filled:" in printed and "PASS" in printed
+
+
+def test_leak_exits_non_zero_when_memory_grows_after_the_buffer_filled(tmp_path, capsys, monkeypatch):
+    from zoo.benchmark import __main__ as entry
+    from zoo.benchmark import leak
+
+    def growing(hyperparams, steps, every, *rest):
+        # 2 MiB more anonymous memory every 100k steps once the buffer is full.
+        rows = []
+        for s in leak.planned_samples(steps, every):
+            written = min(s, hyperparams["buffer_size"]) / hyperparams["buffer_size"]
+            anon = 250 + 50 * written + 2 * max(s - hyperparams["buffer_size"], 0) / 100_000
+            rows.append(
+                {
+                    "steps": s,
+                    "seconds": s / 1000,
+                    "rss_mib": anon + 100,
+                    "anon_mib": anon,
+                    "file_mib": 100.0,
+                    "buffer_mib": 50.0,
+                    "buffer_written_mib": 50 * written,
+                    "buffer_full": written == 1,
+                    "beyond_buffer_mib": anon - 50 * written,
+                }
+            )
+        return rows
+
+    monkeypatch.setattr(leak, "train", growing)
+    out = str(tmp_path / "leak")
+    assert entry.main(["leak", "--steps", "400000", "--out", out]) == 1
+    printed = capsys.readouterr().out
+    assert (
+        "RSS slope after the buffer filled: +2.000 MiB per 100k steps (flat: |X| < 1; anonymous pages): FAIL" in printed
+    )
+    assert entry.main(["leak", "--steps", "400000", "--threshold", "2.5", "--out", out]) == 0
+    assert (tmp_path / "leak.png").read_bytes()[:4] == b"\x89PNG"
