@@ -67,6 +67,9 @@ MIB = 1 << 20
 PER = 100_000
 """Slopes are given in MiB per this many steps."""
 
+MEASURES = {"rss_mib": "RSS", "anon_mib": "anonymous", "file_mib": "file-backed"}
+"""The columns summarized, and their names in the printed table."""
+
 
 def rss_reader() -> tuple[str, Callable[[], tuple[int, int | None]]]:
     """How this process's resident set size is read here, and a function returning it and its anonymous part in
@@ -257,10 +260,6 @@ def train(hyperparams: Mapping, steps: int, every: int, eval_freq: int, eval_epi
         env.close()
         eval_env.close()
     return sampler.rows
-
-
-MEASURES = {"rss_mib": "RSS", "anon_mib": "anonymous", "file_mib": "file-backed"}
-"""The columns summarized, and their names in the printed table."""
 
 
 def judged(rows: Sequence[Mapping]) -> str:
