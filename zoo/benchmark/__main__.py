@@ -1,8 +1,9 @@
 """``python -m zoo.benchmark NAME [options]``: run one benchmark; ``NAME --help`` lists its options.
 
 Each benchmark prints the machine line and its table, and writes ``docs/benchmarks/NAME.csv`` and
-``docs/benchmarks/NAME.png`` unless told otherwise (``--out``). The exit status is the benchmark's where it
-checks something (``kill_save``), else 0.
+``docs/benchmarks/NAME.png`` unless told otherwise (``--out``). The exit status is the benchmark's own where it
+checks something (``kill_save``: 1 when a killed save left a file that does not load; ``leak``: 1 when memory
+grows), else 0.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ BENCHMARKS = {
     "peers": "learn() steps/s beside AgileRL's MADDPG, in the same run",
     "gpu": "the throughput and update figures on a CUDA device",
     "kill_save": "saves killed with SIGKILL mid-write: does the target still load, old or new?",
+    "leak": "RSS over a million training steps, the replay buffer's filling set apart",
 }
 
 
