@@ -1,5 +1,6 @@
 """The benchmark scripts' own logic: goals, timed steps and the figures they write (no timing here)."""
 
+import numpy as np
 import pytest
 
 from zoo.benchmark import breakdown, throughput
@@ -151,7 +152,8 @@ def test_leak_rss_reader_sees_memory_this_process_writes():
 
     source, read_rss = leak.rss_reader()
     rss, anon = read_rss()
-    block = bytearray(64 << 20)  # zero-filled, so written and resident
+    # Every page written (calloc'd zeros may stay unmapped until touched, so bytearray(n) is not enough).
+    block = np.ones(64 << 20, dtype=np.uint8)
     rss_after, anon_after = read_rss()
     assert source and rss > 0
     if source != "ru_maxrss (peak)":
