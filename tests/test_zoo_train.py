@@ -1,4 +1,6 @@
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -243,3 +245,25 @@ def test_a_checkpoint_of_non_finite_weights_is_refused_and_the_old_one_kept(tmp_
     with pytest.raises(FloatingPointError, match=r"parameter critics\.\S+ is not finite at step 0: not saved"):
         callbacks.save_checkpoint(model, path)
     assert path.read_bytes() == saved
+
+
+def test_an_env_worker_that_dies_ends_the_run_with_its_model_and_buffer_saved(tmp_path, monkeypatch, capsys):
+    from sb3_maddpgk.common.vec_env import EnvWorkerError, SubprocPettingZooVecEnv
+
+    step_wait = SubprocPettingZooVecEnv.step_wait
+
+    def kill_worker_at_120(self):
+        if getattr(self, "_steps", 0) == 120:
+            os.kill(self.processes[0].pid, signal.SIGKILL)
+        self._steps = getattr(self, "_steps", 0) + 1
+        return step_wait(self)
+
+    monkeypatch.setattr(SubprocPettingZooVecEnv, "step_wait", kill_worker_at_120)
+    with pytest.raises(EnvWorkerError, match=r"Env worker 0 \(simple_spread_v4\) was killed by signal SIGKILL"):
+        train.main(argv(tmp_path, "--vec", "subproc", "--eval-freq", "-1"))
+    run = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "spread_s0")
+    saved = run / "checkpoints" / "interrupted.zip"
+    assert f"An env worker failed at 120 steps; saved {saved}" in capsys.readouterr().err
+    model = MADDPGK.load(saved, env=make_mpe_env("simple_spread_v4"))
+    model.load_replay_buffer(run / "checkpoints" / "interrupted_replay_buffer.pkl")
+    assert model.num_timesteps == 120 and model.replay_buffer.size() == 120

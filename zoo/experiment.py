@@ -20,6 +20,7 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from sb3_maddpgk import MADDPGK
+from sb3_maddpgk.common.vec_env import EnvWorkerError
 from wrappers.benchmark import has_benchmark
 from wrappers.mpe import make_mpe_env
 from zoo.algos import ALGO_CLASSES, create_model
@@ -268,9 +269,10 @@ class ExperimentManager:
         The first Ctrl-C or SIGTERM (a sweep, a cluster's time limit) stops training once the current rollout's
         updates are done, and saves ``checkpoints/interrupted.zip`` with its replay buffer and training state:
         ``--resume`` goes on from there exactly as if never stopped. A second one stops at once, and the
-        checkpoint then has no training state (the resume starts new episodes). An error in training (a
-        non-finite loss, an env worker that died) saves nothing: the previous checkpoints stay as they were.
-        The envs are closed either way.
+        checkpoint then has no training state (the resume starts new episodes). A subprocess env worker that
+        fails (:class:`~sb3_maddpgk.common.vec_env.EnvWorkerError`) also saves that checkpoint, then raises. Any
+        other error in training (a non-finite loss first) saves nothing: the previous checkpoints stay as they
+        were. The envs are closed either way.
 
         :return: True when trained to the end, False when stopped
         """
@@ -295,6 +297,13 @@ class ExperimentManager:
         except KeyboardInterrupt:
             self.monitor.close()
             saved = save_checkpoint(model, interrupted)
+        except EnvWorkerError:
+            # The env failed between two updates: the model and its buffer are whole, so keep them for a
+            # --resume once the env is fixed (it starts new episodes: the env's state is lost).
+            self.monitor.close()
+            saved = save_checkpoint(model, interrupted)
+            print(f"An env worker failed at {model.num_timesteps} steps; saved {saved}", file=sys.stderr)
+            raise
         finally:
             self.monitor.close()
             self.close()
