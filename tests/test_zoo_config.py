@@ -297,3 +297,42 @@ def test_saved_run_config_loads_back_to_the_same_hyperparameters(tmp_path):
     )
     assert config["hyperparams"]["policy_kwargs"]["activation_fn"] == "ReLU"
     assert load_hyperparams("maddpgk", "simple_tag_v4", overrides=config["hyperparams"]) == hyperparams
+
+
+@pytest.mark.parametrize(
+    "item, message",
+    [
+        # a tag's own constructor fails: int("x"), datetime(2020, 13, 45)
+        ("batch_size:!!int x", r"^batch_size: cannot read '!!int x' as a YAML value: .*invalid literal for int"),
+        ("n_envs:2020-13-45", r"^n_envs: cannot read '2020-13-45' as a YAML value: .*month must be in 1..12"),
+        ("net_arch:" + "[" * 2000 + "]" * 2000, r"^net_arch: cannot read .* nested too deeply"),
+        (
+            "policy_kwargs:{net_arch: [8], net_arch: [16]}",
+            r"^policy_kwargs: cannot read .*found the key 'net_arch' twice",
+        ),
+        ("net_arch:[1, 2", r"^net_arch: cannot read '\[1, 2' as a YAML value: .*line 1, column 6"),
+    ],
+)
+def test_parse_kv_names_the_key_of_an_unreadable_value_in_one_line(item, message):
+    with pytest.raises(ValueError, match=message) as error:
+        parse_kv([item])
+    assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("default: {batch_size: !!int x}\n", r"invalid literal for int"),
+        ("default: {learning_rate: 0.1, learning_rate: 0.2}\n", r"found the key 'learning_rate' twice .*line 1"),
+        ("default: {}\ndefault: {}\n", r"found the key 'default' twice .*line 2, column 1"),
+        ("--- {}\n--- {}\n", r"expected a single document in the stream"),
+        ("default: " + "[" * 2000 + "]" * 2000, r"nested too deeply"),
+        ("\x00", r"unacceptable character"),
+    ],
+)
+def test_unreadable_file_names_the_file_in_one_line(tmp_path, text, message):
+    path = tmp_path / "bad.yml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message) as error:
+        load_hyperparams("maddpgk", "simple_spread_v4", path=path)
+    assert str(error.value).startswith(f"{path} is not valid YAML: ") and "\n" not in str(error.value)

@@ -60,7 +60,7 @@ from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.neighbors import STRATEGIES
 from wrappers.mpe import check_env_kwargs
 from wrappers.registry import MPE_ENVS, RetiredEnvError, UnknownEnvError, resolve_env
-from zoo.utils import kwargs_label, load_yaml, to_yaml
+from zoo.utils import kwargs_label, load_yaml, to_yaml, yaml_error_line
 
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 """Where ``<algo>.yml`` files live."""
@@ -145,7 +145,7 @@ def parse_kv(items: Sequence[str]) -> dict[str, Any]:
         try:
             result[key] = load_yaml(text)
         except yaml.YAMLError as error:
-            raise ValueError(f"{key}: cannot read {text!r} as a YAML value: {error}") from error
+            raise ValueError(f"{key}: cannot read {text!r} as a YAML value: {yaml_error_line(error)}") from error
     return result
 
 
@@ -417,7 +417,7 @@ def read_hyperparams_file(path: str | Path) -> dict[str, dict[str, Any]]:
     try:
         data = load_yaml(path.read_text())
     except yaml.YAMLError as error:
-        raise ValueError(f"{path} is not valid YAML: {error}") from error
+        raise ValueError(f"{path} is not valid YAML: {yaml_error_line(error)}") from error
     if data is None:
         return {}
     if not isinstance(data, Mapping):

@@ -117,7 +117,34 @@ _YAML12_FLOAT = re.compile(
 
 
 class _Loader(yaml.SafeLoader):
-    """Safe YAML that reads ``1e-3`` as a float, as YAML 1.2 does (PyYAML alone reads a string)."""
+    """Safe YAML that reads ``1e-3`` as a float, as YAML 1.2 does (PyYAML alone reads a string), refuses a
+    key given twice in one mapping (PyYAML alone keeps the last) and reports a tag that cannot build its
+    value (``!!int x``, the date ``2020-13-45``) as a YAML error at its place."""
+
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        try:
+            return super().construct_object(node, deep)
+        except (ValueError, TypeError, OverflowError) as error:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"cannot build {node.tag.rpartition(':')[2]} {node.value!r}: {error}", node.start_mark
+            ) from error
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue  # '<<' merges another mapping in, whose keys these may override
+            key = self.construct_object(key_node, deep=True)
+            try:
+                duplicate = key in seen
+            except TypeError:  # an unhashable key: SafeLoader's error to report
+                continue
+            if duplicate:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark, f"found the key {key!r} twice", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep)
 
 
 class _Dumper(yaml.SafeDumper):
@@ -140,8 +167,26 @@ _Dumper.add_multi_representer(np.generic, lambda dumper, data: dumper.represent_
 
 
 def load_yaml(text: str) -> Any:
-    """Parse YAML text safely (it can build no Python objects), reading ``1e-3`` as a number."""
-    return yaml.load(text, Loader=_Loader)
+    """Parse YAML text safely (it can build no Python objects), reading ``1e-3`` as a number.
+
+    :raises yaml.YAMLError: text that is not YAML, a key given twice in one mapping, a value its tag cannot
+        build, nesting deeper than Python's recursion limit (see :func:`yaml_error_line` for a message)
+    """
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except RecursionError:
+        raise yaml.YAMLError("nested too deeply to read") from None
+
+
+def yaml_error_line(error: yaml.YAMLError) -> str:
+    """A YAML error in one line, with its place: ``while parsing a flow sequence: expected ',' or ']', but got
+    '<stream end>' (line 1, column 6)``; PyYAML's own spans several, with the offending text drawn."""
+    if isinstance(error, yaml.MarkedYAMLError):
+        parts = [part for part in (error.context, error.problem) if part]
+        mark = error.problem_mark or error.context_mark
+        place = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        return ": ".join(parts) + place
+    return " ".join(str(error).split())
 
 
 def to_yaml(data: Any, flow: bool = False) -> str:
