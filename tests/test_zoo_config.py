@@ -105,7 +105,7 @@ def test_unknown_key_in_a_file_names_the_entry(tmp_path):
         ("learning_rate:0", r"learning_rate: expected a number > 0, got 0"),
         ("n_envs:0", r"n_envs: expected an integer >= 1, got 0"),
         ("batch_size:true", r"batch_size: expected an integer >= 1, got True"),
-        ("tau:1.5", r"tau: expected a number in \[0, 1\], got 1.5"),
+        ("tau:1.5", r"tau: expected a number in \(0, 1\], got 1.5"),
         ("policy_kwargs:{activation_fn: Foo}", r"policy_kwargs.activation_fn: expected one of \['ReLU'.*got 'Foo'"),
         ("policy_kwargs:{net_arch: [64, -1]}", r"policy_kwargs.net_arch: expected a list of positive"),
         ("policy_kwargs:{action_mode: linear}", r"policy_kwargs.action_mode: expected one of \['gumbel'"),
@@ -336,3 +336,42 @@ def test_unreadable_file_names_the_file_in_one_line(tmp_path, text, message):
     with pytest.raises(ValueError, match=message) as error:
         load_hyperparams("maddpgk", "simple_spread_v4", path=path)
     assert str(error.value).startswith(f"{path} is not valid YAML: ") and "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        # inf and numbers beyond float32 become inf in the networks' float32 arithmetic
+        ("learning_rate:.inf", r"^learning_rate: expected a number > 0, finite and at most 3.4e\+38 .*got inf"),
+        ("learning_rate:1e300", r"^learning_rate: expected a number > 0, finite and at most 3.4e\+38 .*got 1e\+300"),
+        ("actor_regularization:1e308", r"^actor_regularization: expected a number >= 0, finite and at most 3.4e\+38"),
+        ("action_noise:{type: normal, sigma: .inf}", r"^action_noise.sigma: expected a number >= 0, finite"),
+        ("max_grad_norm:.inf", r"^max_grad_norm: expected a number > 0, finite"),
+        # a positive number float32 rounds to 0: a Gumbel-softmax temperature of 1e-300 divides by zero
+        (
+            "policy_kwargs:{gumbel_temperature: 1e-300}",
+            r"^policy_kwargs.gumbel_temperature: expected .*at least 1.2e-38",
+        ),
+        # the algorithm takes tau in (0, 1]: tau 0 would never move the targets
+        ("tau:0", r"^tau: expected a number in \(0, 1\], got 0"),
+        # integers beyond int64 overflow the deques and arrays they size
+        (
+            "stats_window_size:" + str(10**30),
+            r"^stats_window_size: expected an integer >= 1 and at most 2\*\*63 - 1, got 10{30}$",
+        ),
+        ("buffer_size:" + str(2**63), r"^buffer_size: expected an integer >= 1 and at most 2\*\*63 - 1"),
+    ],
+)
+def test_numbers_the_networks_cannot_hold_are_refused(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=[override])
+
+
+def test_largest_numbers_the_networks_hold_are_taken():
+    hyperparams = load_hyperparams(
+        "maddpgk",
+        "simple_spread_v4",
+        overrides=["learning_rate:3e38", "tau:1", f"stats_window_size:{2**63 - 1}", "actor_regularization:0"],
+    )
+    assert (hyperparams["learning_rate"], hyperparams["tau"]) == (3e38, 1.0)
+    assert (hyperparams["stats_window_size"], hyperparams["actor_regularization"]) == (2**63 - 1, 0.0)

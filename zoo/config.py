@@ -52,6 +52,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch as th
 import yaml
 
@@ -162,15 +163,24 @@ def _bad(name: str, value: Any, expected: str) -> ValueError:
     return ValueError(f"{name}: expected {expected}, got {value!r}")
 
 
+_INT_MAX = 2**63 - 1
+"""The largest integer a value may be: int64's, the width of the arrays and deques that counts size."""
+_FLOAT32 = np.finfo(np.float32)
+"""Values reach the networks' float32 arithmetic, where larger numbers become inf and tinier ones 0."""
+
+
 def _int(least: int) -> Validator:
     def check(name: str, value: Any) -> int:
         # 1e5 in YAML is a float; take it as the integer it names.
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         try:
-            return check_int(name, value, least)
+            value = check_int(name, value, least)
         except ValueError:
             raise _bad(name, value, f"an integer >= {least}") from None
+        if value > _INT_MAX:
+            raise _bad(name, value, f"an integer >= {least} and at most 2**63 - 1")
+        return value
 
     return check
 
@@ -180,12 +190,17 @@ def _float(low: float = -math.inf, high: float = math.inf, low_open: bool = Fals
         expected = f"a number {'>' if low_open else '>='} {low:g}"
     else:
         expected = f"a number in {'(' if low_open else '['}{low:g}, {high:g}]"
+    largest, tiniest = float(_FLOAT32.max), float(_FLOAT32.tiny)
 
     def check(name: str, value: Any) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
             raise _bad(name, value, expected)
         if value < low or value > high or (low_open and value == low):
             raise _bad(name, value, expected)
+        if not math.isfinite(value) or abs(value) > largest:
+            raise _bad(name, value, f"{expected}, finite and at most {largest:.2g} (float32's largest)")
+        if low_open and low == 0 and value < tiniest:
+            raise _bad(name, value, f"{expected}, at least {tiniest:.2g} (float32 rounds smaller ones to 0)")
         return float(value)
 
     return check
@@ -342,7 +357,7 @@ VALIDATORS: dict[str, Validator] = {
     "buffer_size": _int(1),
     "learning_starts": _int(0),
     "batch_size": _int(1),
-    "tau": _float(0.0, 1.0),
+    "tau": _float(0.0, 1.0, low_open=True),
     "gamma": _float(0.0, 1.0),
     "train_freq": _train_freq,
     "gradient_steps": _int(-1),
