@@ -375,3 +375,44 @@ def test_largest_numbers_the_networks_hold_are_taken():
     )
     assert (hyperparams["learning_rate"], hyperparams["tau"]) == (3e38, 1.0)
     assert (hyperparams["stats_window_size"], hyperparams["actor_regularization"]) == (2**63 - 1, 0.0)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        (
+            "action_noise:{type: [normal], sigma: 0.1}",
+            r"^action_noise.type: expected one of \['normal', .*got \['normal'\]",
+        ),
+        ("action_noise:{type: {a: 1}, sigma: 0.1}", r"^action_noise.type: expected one of .*got \{'a': 1\}"),
+        ("replay_buffer_class:..", r"^replay_buffer_class: cannot import '..'"),
+        ("replay_buffer_class:.buffers.NeighborReplayBuffer", r"^replay_buffer_class: cannot import '.buffers"),
+    ],
+)
+def test_values_of_the_wrong_kind_are_named_not_crashed_on(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=[override])
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("default: {env_kwargs: 5}\n", r"^env_kwargs in bad.yml: expected a mapping, got 5$"),
+        ("simple_spread_v4: {env_kwargs: [N, 3]}\n", r"^env_kwargs in bad.yml: expected a mapping, got \['N', 3\]$"),
+        # an env id and '_' with no label after it names no variant (it was reported as 'None_N5')
+        ("simple_spread_v4_: {env_kwargs: {N: 5}}\n", r"entry 'simple_spread_v4_' is neither 'default', an env"),
+        (
+            "simple_spread_v4_11: {env_kwargs: {1: 1}}\n",
+            r"variant 'simple_spread_v4_11' env_kwargs: expected a map.*str",
+        ),
+        (
+            "simple_spread_v4_N: {env_kwargs: {N: [1, 2]}}\n",
+            r"bad.yml: variant 'simple_spread_v4_N': env_kwargs\['N'\]",
+        ),
+    ],
+)
+def test_misshapen_env_kwargs_in_a_file_are_named(tmp_path, text, message):
+    path = tmp_path / "bad.yml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", path=path)

@@ -299,7 +299,7 @@ def _action_noise(name: str, value: Any) -> dict[str, Any] | None:
         return None
     noise = _mapping(name, value)
     kind = noise.get("type")
-    if kind not in NOISE_TYPES:
+    if not isinstance(kind, str) or kind not in NOISE_TYPES:
         raise _bad(f"{name}.type", kind, f"one of {list(NOISE_TYPES)}")
     allowed = NOISE_TYPES[kind]
     for key in noise:
@@ -319,7 +319,7 @@ def _import_class(name: str, value: Any) -> type | None:
     module_name, _, class_name = value.rpartition(".")
     try:
         cls = getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as error:
+    except (ImportError, AttributeError, TypeError, ValueError) as error:  # the last two: a relative path
         raise ValueError(f"{name}: cannot import {value!r}: {error}") from error
     if not isinstance(cls, type):
         raise _bad(name, value, "the import path of a class")
@@ -452,7 +452,11 @@ def read_hyperparams_file(path: str | Path) -> dict[str, dict[str, Any]]:
             env_kwargs = entry.get("env_kwargs")
             if not isinstance(env_kwargs, Mapping) or not env_kwargs:
                 raise ValueError(f"{path}: variant {name!r} needs a non-empty env_kwargs mapping to match runs by")
-            expected = f"{env_id}_{kwargs_label(env_kwargs)}"
+            _mapping(f"{path}: variant {name!r} env_kwargs", env_kwargs)
+            try:
+                expected = f"{env_id}_{kwargs_label(env_kwargs)}"
+            except ValueError as error:
+                raise ValueError(f"{path}: variant {name!r}: {error}") from error
             if name != expected:
                 raise ValueError(f"{path}: a variant with env_kwargs {dict(env_kwargs)} must be named {expected!r}")
         entries[name] = entry
@@ -482,7 +486,7 @@ def _entry_name(path: Path, name: str) -> str:
             raise UnknownEnvError(f"{path}: entry {name!r}: {error}") from error
     # a variant: the longest prefix that is an environment id, then '_<env_kwargs label>'
     for cut in sorted((i for i, c in enumerate(name) if c == "_"), reverse=True):
-        if not _VERSIONED.search(name[:cut]):
+        if cut == len(name) - 1 or not _VERSIONED.search(name[:cut]):
             continue
         try:
             env_id = zoo_env_id(name[:cut])
@@ -565,7 +569,12 @@ def merge_hyperparams(
     for name in used:
         merged = merge(merged, _check_keys(entries[name], valid, algo, f"{file.name}[{name}]"))
     overrides = _check_keys(overrides, valid, algo, "the overrides")
-    for source, value in (("env_kwargs", env_kwargs), ("the overrides' env_kwargs", overrides.get("env_kwargs"))):
+    sources = (
+        (f"env_kwargs in {file.name}", merged.get("env_kwargs")),
+        ("env_kwargs", env_kwargs),
+        ("the overrides' env_kwargs", overrides.get("env_kwargs")),
+    )
+    for source, value in sources:
         if value is not None and not isinstance(value, Mapping):
             raise _bad(source, value, "a mapping")
     target_kwargs = {**(merged.get("env_kwargs") or {}), **(env_kwargs or {}), **(overrides.get("env_kwargs") or {})}
