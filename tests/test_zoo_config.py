@@ -416,3 +416,51 @@ def test_misshapen_env_kwargs_in_a_file_are_named(tmp_path, text, message):
     path.write_text(text)
     with pytest.raises(ValueError, match=message):
         load_hyperparams("maddpgk", "simple_spread_v4", path=path)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("replay_buffer_class:builtins.int", r"^replay_buffer_class: expected NeighborReplayBuffer or a subclass"),
+        ("replay_buffer_kwargs:{foo: 1}", r"^Unknown key replay_buffer_kwargs.'foo'; NeighborReplayBuffer takes \["),
+        ("replay_buffer_kwargs:{agent_groups: 1}", r"^replay_buffer_kwargs.agent_groups: set by the algorithm"),
+        ("replay_buffer_kwargs:{buffer_size: 10}", r"^replay_buffer_kwargs.buffer_size: set by the algorithm"),
+        ("replay_buffer_kwargs:{handle_timeout_termination: [1]}", r"^replay_buffer_kwargs.handle_timeout_termina"),
+    ],
+)
+def test_replay_buffer_kwargs_are_those_the_buffer_takes(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=[override])
+
+
+@pytest.mark.parametrize(
+    "optimizer_kwargs, message",
+    [
+        ("{foo: 1}", r"Adam rejects \{'foo': 1\}: .*unexpected keyword argument 'foo'"),
+        ("{lr: 0.1}", r"'lr' is set by the algorithm \(learning_rate\)"),
+        ("{params: []}", r"'params' is set by the algorithm"),
+        ("{eps: -1}", r"Adam rejects \{'eps': -1\}: Invalid epsilon value: -1"),
+        ("{betas: x}", r"Adam rejects \{'betas': 'x'\}"),
+        ("{betas: [0.9]}", r"Adam rejects \{'betas': \[0.9\]\}"),
+        # torch accepts these when building the optimiser and fails at its first step
+        ("{differentiable: true}", r"Adam rejects \{'differentiable': True\}"),
+        ("{capturable: true}", r"Adam rejects \{'capturable': True\}: If capturable=True, params .* must be on"),
+    ],
+)
+def test_optimizer_kwargs_are_tried_on_the_optimizer(optimizer_kwargs, message):
+    with pytest.raises(ValueError, match=r"^policy_kwargs.optimizer_kwargs: " + message):
+        load_hyperparams(
+            "maddpgk", "simple_spread_v4", overrides=[f"policy_kwargs:{{optimizer_kwargs: {optimizer_kwargs}}}"]
+        )
+
+
+def test_optimizer_kwargs_are_tried_on_the_optimizer_class_given():
+    overrides = ["policy_kwargs:{optimizer_class: SGD, optimizer_kwargs: {momentum: 0.9, nesterov: true}}"]
+    hyperparams = load_hyperparams("maddpgk", "simple_spread_v4", overrides=overrides)
+    assert hyperparams["policy_kwargs"]["optimizer_kwargs"] == {"momentum": 0.9, "nesterov": True}
+    with pytest.raises(ValueError, match=r"SGD rejects \{'nesterov': True\}: Nesterov momentum requires a momentum"):
+        load_hyperparams(
+            "maddpgk",
+            "simple_spread_v4",
+            overrides=["policy_kwargs:{optimizer_class: SGD, optimizer_kwargs: {nesterov: true}}"],
+        )

@@ -35,9 +35,11 @@ Keys are the algorithm's constructor arguments (:data:`ALGO_KEYS`) and the zoo's
 
 Values the algorithm takes as Python objects are written as names: ``policy_kwargs.activation_fn``
 (``ReLU``, ``Tanh``, ... see :data:`ACTIVATIONS`), ``policy_kwargs.optimizer_class`` (``Adam``, ...)
-and ``replay_buffer_class`` (a dotted import path). ``action_noise`` stays a mapping for the train
-script to build: ``{type: normal, sigma: 0.1}`` or ``{type: ornstein-uhlenbeck, sigma: 0.2, theta: 0.15}``.
-``train_freq`` is an int or ``[n, step | episode]``.
+and ``replay_buffer_class`` (the dotted import path of a ``NeighborReplayBuffer`` subclass, whose arguments
+``replay_buffer_kwargs`` may give, save those the algorithm passes). ``action_noise`` stays a mapping for the
+train script to build: ``{type: normal, sigma: 0.1}`` or ``{type: ornstein-uhlenbeck, sigma: 0.2, theta: 0.15}``.
+``train_freq`` is an int or ``[n, step | episode]``. ``policy_kwargs.optimizer_kwargs`` are tried on the
+optimiser (built and stepped once on a CPU weight) before a run starts.
 
 YAML here reads ``1e-3`` and ``2.5e5`` as numbers (YAML 1.2), where PyYAML alone reads strings.
 """
@@ -46,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import math
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -57,6 +60,7 @@ import torch as th
 import yaml
 
 from sb3_maddpgk.common.action_heads import ACTION_MODES
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.neighbors import STRATEGIES
 from wrappers.mpe import check_env_kwargs
@@ -345,7 +349,66 @@ def _policy_kwargs(name: str, value: Any) -> dict[str, Any]:
     for key in kwargs:
         if key not in POLICY_KWARGS:
             raise ValueError(f"Unknown key {name}.{key!r}; valid keys are {sorted(POLICY_KWARGS)}")
-    return {key: POLICY_KWARGS[key](f"{name}.{key}", v) for key, v in kwargs.items()}
+    checked = {key: POLICY_KWARGS[key](f"{name}.{key}", v) for key, v in kwargs.items()}
+    if checked.get("optimizer_kwargs"):
+        # The policy's default optimiser is Adam.
+        _try_optimizer(
+            f"{name}.optimizer_kwargs", checked.get("optimizer_class", th.optim.Adam), checked["optimizer_kwargs"]
+        )
+    return checked
+
+
+def _try_optimizer(name: str, optimizer_class: type[th.optim.Optimizer], options: Mapping[str, Any]) -> None:
+    """Refuse ``optimizer_kwargs`` the optimiser rejects when built or at its first step (torch checks some
+    only there), tried on one CPU weight; options for GPUs alone (``capturable``) are refused too, which the
+    algorithm does not need (it captures no CUDA graph)."""
+    for key, meaning in (("params", "the networks' weights"), ("lr", "learning_rate")):
+        if key in options:
+            raise ValueError(f"{name}: {key!r} is set by the algorithm ({meaning}); leave it out")
+    weight = th.ones(1, requires_grad=True)
+    try:
+        optimizer = optimizer_class([weight], lr=1e-3, **options)
+        weight.grad = th.ones(1)
+        optimizer.step()
+    except Exception as error:  # whatever the optimiser raises, these options cannot train
+        raise ValueError(f"{name}: {optimizer_class.__name__} rejects {dict(options)}: {error}") from error
+
+
+_SET_BY_ALGORITHM = (
+    "buffer_size",
+    "observation_space",
+    "action_space",
+    "device",
+    "n_envs",
+    "agent_groups",
+    "neighbor_width",
+)
+"""Arguments of the replay buffer the algorithm passes itself."""
+
+
+def _replay_buffer_class(name: str, value: Any) -> type[NeighborReplayBuffer] | None:
+    cls = _import_class(name, value)
+    # SB3's ReplayBuffer stores one reward per env and no neighbour sets.
+    if cls is not None and not issubclass(cls, NeighborReplayBuffer):
+        raise _bad(name, value, "NeighborReplayBuffer or a subclass")
+    return cls
+
+
+def _check_replay_buffer_kwargs(hyperparams: Mapping[str, Any]) -> None:
+    """The keys of ``replay_buffer_kwargs`` must be arguments the buffer class takes and the algorithm leaves
+    to it; the two of SB3's ``ReplayBuffer`` are true or false."""
+    kwargs = hyperparams.get("replay_buffer_kwargs") or {}
+    cls = hyperparams.get("replay_buffer_class") or NeighborReplayBuffer
+    parameters = inspect.signature(cls).parameters
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    for key, value in kwargs.items():
+        if key in _SET_BY_ALGORITHM:
+            raise ValueError(f"replay_buffer_kwargs.{key}: set by the algorithm; leave it out")
+        if not takes_any and key not in parameters:
+            valid = sorted(set(parameters) - set(_SET_BY_ALGORITHM))
+            raise ValueError(f"Unknown key replay_buffer_kwargs.{key!r}; {cls.__name__} takes {valid}")
+        if key in ("optimize_memory_usage", "handle_timeout_termination"):
+            _bool(f"replay_buffer_kwargs.{key}", value)
 
 
 VALIDATORS: dict[str, Validator] = {
@@ -362,7 +425,7 @@ VALIDATORS: dict[str, Validator] = {
     "train_freq": _train_freq,
     "gradient_steps": _int(-1),
     "action_noise": _action_noise,
-    "replay_buffer_class": _import_class,
+    "replay_buffer_class": _replay_buffer_class,
     "replay_buffer_kwargs": _optional(_mapping),
     "policy_kwargs": _optional(_policy_kwargs),
     "k": _k,
@@ -540,7 +603,9 @@ def validate_hyperparams(algo: str, env_id: str, hyperparams: Mapping[str, Any])
 
 def _check_values(algo: str, hyperparams: Mapping[str, Any]) -> dict[str, Any]:
     hyperparams = _check_keys(hyperparams, _check_algo(algo), algo, "hyperparams")
-    return {key: VALIDATORS[key](key, value) for key, value in hyperparams.items()}
+    checked = {key: VALIDATORS[key](key, value) for key, value in hyperparams.items()}
+    _check_replay_buffer_kwargs(checked)
+    return checked
 
 
 def merge_hyperparams(
