@@ -464,3 +464,28 @@ def test_optimizer_kwargs_are_tried_on_the_optimizer_class_given():
             "simple_spread_v4",
             overrides=["policy_kwargs:{optimizer_class: SGD, optimizer_kwargs: {nesterov: true}}"],
         )
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        # SB3 collects a whole rollout before it checks the budget: train_freq 1e12 would not end
+        (["n_timesteps:60", f"train_freq:{10**12}"], rf"^train_freq: the first rollout takes {10**12} steps"),
+        (["n_timesteps:60", "train_freq:[61, episode]"], r"^train_freq: the first rollout takes at least 61 steps"),
+        (["n_timesteps:100", "train_freq:50", "n_envs:3"], r"takes 150 steps \(train_freq 50 x n_envs 3\), more than"),
+    ],
+)
+def test_a_first_rollout_longer_than_the_run_is_refused(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=overrides)
+
+
+def test_a_first_rollout_as_long_as_the_run_is_taken():
+    hyperparams = load_hyperparams(
+        "maddpgk", "simple_spread_v4", overrides=["n_timesteps:150", "train_freq:50", "n_envs:3"]
+    )
+    assert (hyperparams["n_timesteps"], hyperparams["train_freq"], hyperparams["n_envs"]) == (150, 50, 3)
+    hyperparams = load_hyperparams(
+        "maddpgk", "simple_spread_v4", overrides=["n_timesteps:60", "train_freq:[60, episode]"]
+    )
+    assert hyperparams["train_freq"] == (60, "episode")

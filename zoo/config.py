@@ -598,7 +598,28 @@ def validate_hyperparams(algo: str, env_id: str, hyperparams: Mapping[str, Any])
     checked = _check_values(algo, hyperparams)
     if "env_kwargs" in checked:
         check_env_kwargs(env_id, checked["env_kwargs"])
+    _check_first_rollout(checked)
     return checked
+
+
+def _check_first_rollout(hyperparams: Mapping[str, Any]) -> None:
+    """Refuse a ``train_freq`` whose first rollout is longer than ``n_timesteps``: Stable-Baselines3 collects a
+    whole rollout before it looks at the budget, so such a run would go past its end without one update."""
+    n_timesteps, train_freq = hyperparams.get("n_timesteps"), hyperparams.get("train_freq")
+    if n_timesteps is None or train_freq is None:
+        return
+    n_envs = hyperparams.get("n_envs", 1)
+    frequency, unit = train_freq if isinstance(train_freq, tuple) else (train_freq, "step")
+    if unit == "step" and frequency * n_envs > n_timesteps:
+        steps = f"{frequency * n_envs} steps (train_freq {frequency} x n_envs {n_envs})"
+    elif unit == "episode" and frequency > n_timesteps:
+        steps = f"at least {frequency} steps ({frequency} episodes)"
+    else:
+        return
+    raise ValueError(
+        f"train_freq: the first rollout takes {steps}, more than n_timesteps {n_timesteps}; "
+        "lower train_freq or raise n_timesteps"
+    )
 
 
 def _check_values(algo: str, hyperparams: Mapping[str, Any]) -> dict[str, Any]:
