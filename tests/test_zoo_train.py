@@ -6,6 +6,7 @@ import pytest
 from sb3_maddpgk import MADDPGK
 from tests.zoo_fast import FAST_HYPERPARAMS
 from zoo import algos, callbacks, train
+from zoo.experiment import ExperimentManager
 from zoo.utils import load_monitor, load_run_config, load_yaml, run_dir
 
 FAST = [*FAST_HYPERPARAMS, "--verbose", "0"]
@@ -205,3 +206,63 @@ def test_action_noise_has_the_stacked_action_shape():
     noise = algos.make_action_noise({"type": "ornstein-uhlenbeck", "sigma": 0.2, "theta": 0.1}, 2, 4)
     assert noise().shape == (2, 4)
     assert algos.make_action_noise(None, 3, 5) is None
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        # NumPy takes seeds below 2**32 (SB3 seeds it with --seed): the run failed in setting up its model
+        (["--seed", str(2**32)], r"^--seed must be in \[0, 2\*\*32 - 1\], got 4294967296$"),
+        # th.set_num_threads overflowed after every check had passed
+        (["--threads", str(10**20)], r"^--threads must be between 1 and \d+ \(the CPUs of this machine\), got 10{20}$"),
+        (["--eval-episodes", str(2**63)], r"^--eval-episodes must be at most 2\*\*63 - 1, got 9223372036854775808$"),
+        (["--eval-freq", str(2**63)], r"^--eval-freq must be at most 2\*\*63 - 1"),
+        (["--save-freq", str(-(2**63) - 1)], r"^--save-freq must be at least -2\*\*63"),
+        # torch's own error came from inside SB3's get_device, with a traceback
+        (["--device", "bogus"], r"^--device 'bogus' is not a torch device: Expected one of cpu, cuda"),
+        (["--device", "meta"], r"^--device 'meta' holds no data: expected cpu, cuda or another device with memory"),
+        (["--run-name", "../x"], r"^--run-name '../x' names the run's folder: use letters, digits"),
+        (["--hyperparams", "batch_size"], r"^--hyperparams: expected KEY:VALUE \(e.g. 'learning_rate:0.001'\), got"),
+        (["--env-kwargs", "N=5"], r"^--env-kwargs: expected KEY:VALUE \(e.g. 'N:5'\), got 'N=5'$"),
+    ],
+)
+def test_bad_flags_are_named_before_anything_is_made(tmp_path, extra, message):
+    with pytest.raises(ValueError, match=message):
+        train.prepare(argv(tmp_path, *extra))
+    assert not any(tmp_path.iterdir())
+
+
+def test_folders_that_are_files_are_named(tmp_path):
+    file = tmp_path / "file"
+    file.write_text("")
+    with pytest.raises(ValueError, match=rf"^--log-folder {file}/logs: {file} is a file, not a folder$"):
+        train.prepare(argv(tmp_path, "-f", str(file / "logs")))
+    with pytest.raises(ValueError, match=rf"^--tensorboard-log {file}: {file} is a file, not a folder$"):
+        train.prepare(argv(tmp_path, "--tensorboard-log", str(file)))
+
+
+def test_an_unreadable_conf_file_is_named(tmp_path):
+    path = tmp_path / "latin1.yml"
+    path.write_bytes("default: {n_timesteps: 100}  # déjà\n".encode("latin-1"))
+    with pytest.raises(ValueError, match=rf"^cannot read {path}: 'utf-8' codec can't decode byte 0xe9"):
+        train.prepare(argv(tmp_path, "--conf-file", str(path)))
+
+
+def test_the_largest_seed_numpy_takes_sets_up_a_run(tmp_path):
+    args, hyperparams = train.prepare(argv(tmp_path, "--seed", str(2**32 - 1), "--device", "cpu"))
+    experiment = ExperimentManager(args, hyperparams, "command")
+    model = experiment.setup_experiment()
+    experiment.close()
+    assert model.seed == 2**32 - 1 and model.device.type == "cpu"
+
+
+def test_an_unreadable_value_is_one_line_of_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as error:
+        train.main(argv(tmp_path, "--hyperparams", "policy_kwargs:{net_arch: [8}"))
+    assert error.value.code == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1] == (
+        "python -m zoo.train: error: policy_kwargs: cannot read '{net_arch: [8}' as a YAML value: "
+        "while parsing a flow sequence: expected ',' or ']', but got '}' (line 1, column 14)"
+    )
+    assert "Traceback" not in err

@@ -131,11 +131,14 @@ NOISE_TYPES = {"normal": ("sigma",), "ornstein-uhlenbeck": ("sigma", "theta", "d
 """``action_noise.type`` and the keys each type takes besides ``type`` (``sigma`` is required)."""
 
 
-def parse_kv(items: Sequence[str]) -> dict[str, Any]:
+def parse_kv(items: Sequence[str], flag: str | None = None, example: str = "learning_rate:0.001") -> dict[str, Any]:
     """Parse ``KEY:VALUE`` strings, each value as YAML: ``["N:5", "policy_kwargs:{net_arch: [32, 32]}"]``
     -> ``{"N": 5, "policy_kwargs": {"net_arch": [32, 32]}}``. A later key replaces an earlier one.
 
     Used by ``--env-kwargs`` and ``--hyperparams``.
+
+    :param flag: the flag the strings come from, named by the error for one that is not ``KEY:VALUE``
+    :param example: a ``KEY:VALUE`` that error shows
     """
     if isinstance(items, str):
         raise TypeError(f"expected a list of 'KEY:VALUE' strings, got the string {items!r}")
@@ -146,7 +149,7 @@ def parse_kv(items: Sequence[str]) -> dict[str, Any]:
         key, sep, text = item.partition(":")
         key = key.strip()
         if not sep or not key:
-            raise ValueError(f"expected KEY:VALUE (e.g. 'learning_rate:0.001'), got {item!r}")
+            raise ValueError(f"{flag + ': ' if flag else ''}expected KEY:VALUE (e.g. {example!r}), got {item!r}")
         try:
             result[key] = load_yaml(text)
         except yaml.YAMLError as error:
@@ -493,7 +496,11 @@ def read_hyperparams_file(path: str | Path) -> dict[str, dict[str, Any]]:
     """The entries of a hyperparameter file, with their names checked (``default``, env ids, variants)."""
     path = Path(path)
     try:
-        data = load_yaml(path.read_text())
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as error:
+        raise ValueError(f"cannot read {path}: {error}") from error
+    try:
+        data = load_yaml(text)
     except yaml.YAMLError as error:
         raise ValueError(f"{path} is not valid YAML: {yaml_error_line(error)}") from error
     if data is None:

@@ -43,6 +43,7 @@ continues.
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
 from collections.abc import Sequence
@@ -51,6 +52,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.utils import get_device
 
 from wrappers.mpe import VEC_ENV_CLASSES
 from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv
@@ -143,20 +145,42 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_INT_MAX = 2**63 - 1
+"""The largest integer a flag may be: int64's, the width of the arrays that counts size."""
+
+
 def _check_args(args: argparse.Namespace) -> None:
     """Checks argparse cannot make; raise ValueError naming the offending value."""
     for name in ("n_timesteps", "n_envs"):
         value = getattr(args, name)
         if value is not None and value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    if args.seed is not None and args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if args.seed is not None and not 0 <= args.seed < 2**32:
+        # NumPy's global generator, which SB3 seeds with it, takes no other
+        raise ValueError(f"--seed must be in [0, 2**32 - 1], got {args.seed}")
     if args.eval_episodes < 1:
         raise ValueError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
-    if args.threads < 1:
-        raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    for name in ("eval_episodes", "eval_freq", "save_freq"):
+        value = getattr(args, name)
+        if value > _INT_MAX:
+            raise ValueError(f"--{name.replace('_', '-')} must be at most 2**63 - 1, got {value}")
+        if value < -_INT_MAX - 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least -2**63, got {value}")
+    cpus = os.cpu_count() or 1
+    if not 1 <= args.threads <= cpus:
+        raise ValueError(f"--threads must be between 1 and {cpus} (the CPUs of this machine), got {args.threads}")
+    _check_device(args.device)
     if args.run_name is not None:
-        check_run_name(args.run_name)
+        try:
+            check_run_name(args.run_name)
+        except ValueError:
+            raise ValueError(
+                f"--run-name {args.run_name!r} names the run's folder: use letters, digits and '_.+=-', "
+                "starting with a letter or digit"
+            ) from None
+    for flag, folder in (("--log-folder", args.log_folder), ("--tensorboard-log", args.tensorboard_log)):
+        if folder is not None:
+            _check_folder(flag, folder)
     if args.optimize and args.resume:
         raise ValueError(
             "--optimize cannot be combined with --resume: a study continues when the same --optimize command "
@@ -212,6 +236,29 @@ def _check_args(args: argparse.Namespace) -> None:
                 ) from None
 
 
+def _check_device(device: str) -> None:
+    """A device torch can hold a tensor on, after SB3's fallback from ``auto`` and ``cuda`` to the CPU."""
+    try:
+        resolved = get_device(device)
+    except RuntimeError as error:
+        raise ValueError(f"--device {device!r} is not a torch device: {error}") from None
+    if resolved.type == "meta":
+        raise ValueError(f"--device {device!r} holds no data: expected cpu, cuda or another device with memory")
+    try:
+        th.empty(0, device=resolved)
+    except RuntimeError as error:
+        raise ValueError(f"--device {device!r} cannot be used here: {error}") from None
+
+
+def _check_folder(flag: str, folder: str) -> None:
+    """A folder the run can create: none of the path's existing parts may be a file."""
+    for part in (Path(folder), *Path(folder).parents):
+        if part.exists():
+            if not part.is_dir():
+                raise ValueError(f"{flag} {folder}: {part} is a file, not a folder")
+            return
+
+
 # ------------------------------------------------------------------------------------------------ main
 
 
@@ -223,8 +270,8 @@ def prepare(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, Any]]:
     """
     args = make_parser().parse_args(argv)
     _check_args(args)
-    env_kwargs = parse_kv(args.env_kwargs)
-    overrides = parse_kv(args.hyperparams)
+    env_kwargs = parse_kv(args.env_kwargs, "--env-kwargs", example="N:5")
+    overrides = parse_kv(args.hyperparams, "--hyperparams")
     if args.n_timesteps is not None:
         overrides["n_timesteps"] = args.n_timesteps
     if args.n_envs is not None:
