@@ -229,3 +229,9 @@ def test_corrupt_save_file_is_named(tmp_path):
     path.write_bytes(b"this is not a zip file")
     with pytest.raises(ValueError, match="broken.zip"):
         MADDPGK.load(path)
+
+
+def test_a_batch_too_large_for_memory_is_refused_before_training():
+    # sampling 10**13 rows once failed inside NumPy at the first update
+    with pytest.raises(MemoryError, match=r"batch_size=10000000000000: a sampled batch needs \d+ bytes .* only \d+"):
+        MADDPGK("MlpPolicy", _line_env(), batch_size=10**13)

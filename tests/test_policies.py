@@ -422,3 +422,11 @@ def test_make_action_head_rejects_mismatched_modes():
         make_action_head(spaces.MultiBinary(3))
     with pytest.raises(TypeError, match="unexpected keyword argument 'hard'"):
         make_action_head(spaces.Box(-1.0, 1.0, (2,)), "tanh", hard=True)
+
+
+def test_networks_too_large_for_memory_are_refused_before_allocating():
+    # 10**8 units: each actor's first layer alone has 4 * 10**8 weights; the networks once took the RAM
+    with pytest.raises(MemoryError, match=r"net_arch=\[100000000\] gives \d+ weights, .* need \d+ bytes .* only"):
+        make_policy(two_groups(), net_arch=[10**8])
+    with pytest.raises(MemoryError, match=r"net_arch=\{'pi': \[8\], 'qf': \[100000, 100000\]\}"):
+        make_policy(two_groups(), net_arch={"pi": [8], "qf": [10**5, 10**5]})

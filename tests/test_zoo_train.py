@@ -266,3 +266,22 @@ def test_an_unreadable_value_is_one_line_of_usage_error(tmp_path, capsys):
         "while parsing a flow sequence: expected ',' or ']', but got '}' (line 1, column 14)"
     )
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("buffer_size:1e15", "A NeighborReplayBuffer of buffer_size=1000000000000000"),
+        ("batch_size:1e13", "batch_size=10000000000000: a sampled batch needs"),
+        ("policy_kwargs:{net_arch: [100000000]}", "net_arch=[100000000] gives"),
+    ],
+)
+def test_sizes_beyond_memory_are_one_line_of_usage_error(tmp_path, capsys, override, message):
+    # the buffer's MemoryError reached the user as a traceback
+    with pytest.raises(SystemExit) as error:
+        train.main(argv(tmp_path, "--hyperparams", override))
+    assert error.value.code == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith("python -m zoo.train: error: maddpgk on simple_spread_v4: ")
+    assert message in err.splitlines()[-1] and "Traceback" not in err
+    assert not tmp_path.joinpath("maddpgk").exists()

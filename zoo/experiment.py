@@ -187,8 +187,9 @@ class ExperimentManager:
                 seed=args.seed,
                 device=args.device,
             )
-        except (ValueError, TypeError) as error:
-            # E.g. a k the environment's groups do not have: still before any file is written.
+        except (ValueError, TypeError, MemoryError) as error:
+            # E.g. a k the environment's groups do not have, or a buffer larger than the RAM (refused before it
+            # is allocated): still before any file is written.
             raise ValueError(f"{args.algo} on {args.env}: {error}") from error
         if self.checkpoint_dir.is_dir():
             # Checkpoints of an earlier attempt at this run would be taken for this one's by --resume.

@@ -16,6 +16,7 @@ from torch import nn
 
 from sb3_maddpgk.common.action_heads import ActionHead, make_action_head
 from sb3_maddpgk.common.agent_groups import AgentGroup, AgentGroups
+from sb3_maddpgk.common.buffers import _format_bytes, available_memory
 from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.torch_layers import BatchedMLP
 
@@ -262,7 +263,22 @@ class MADDPGKPolicy(BasePolicy):
         self._grouped_order = not np.array_equal(order, np.arange(agent_groups.n_agents))
         self.register_buffer("_ungroup", th.as_tensor(np.argsort(order)), persistent=False)
 
+        self._check_memory()
         self._build(lr_schedule)
+
+    def _check_memory(self) -> None:
+        """Refuse networks whose weights would not fit the available RAM, before any is allocated: the online
+        networks, their targets and their gradients, in float32 (an optimiser's state comes on top)."""
+        with th.device("meta"):  # shapes without memory
+            networks = [make(group) for group in self.agent_groups for make in (self.make_actor, self.make_critic)]
+        weights = sum(p.numel() for network in networks for p in network.parameters())
+        needed, available = 3 * 4 * weights, available_memory()
+        if needed > available:
+            raise MemoryError(
+                f"net_arch={self.net_arch!r} gives {weights} weights, which with their targets and gradients need "
+                f"{needed} bytes ({_format_bytes(needed)}), but only {available} bytes ({_format_bytes(available)}) "
+                "are available"
+            )
 
     def _head_kwargs(self, group: AgentGroup, mode: str | None) -> dict[str, Any]:
         if mode == "gumbel" or (mode is None and group.discrete):
