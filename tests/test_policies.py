@@ -430,3 +430,9 @@ def test_networks_too_large_for_memory_are_refused_before_allocating():
         make_policy(two_groups(), net_arch=[10**8])
     with pytest.raises(MemoryError, match=r"net_arch=\{'pi': \[8\], 'qf': \[100000, 100000\]\}"):
         make_policy(two_groups(), net_arch={"pi": [8], "qf": [10**5, 10**5]})
+
+
+def test_an_action_mode_that_does_not_fit_names_the_key_and_group():
+    # the error said "Action mode 'tanh' does not fit ...", naming neither action_mode nor the group
+    with pytest.raises(ValueError, match=r"^action_mode 'tanh' of group 'adversary': Action mode 'tanh' does not fit"):
+        make_policy(two_groups(), action_mode={"adversary": "tanh"})

@@ -66,6 +66,10 @@ def test_unknown_env_lists_valid_names():
         ({"N": "3"}, "N must be an integer >= 1, got '3'"),
         ({"continuous_actions": 1}, "continuous_actions must be True or False"),
         ({"local_ratio": 2.0}, "rejected"),
+        # mpe2 compared the value with a float and raised a bare TypeError
+        ({"local_ratio": "x"}, r"^simple_spread_v4 rejected \{'local_ratio': 'x'\}: '<=' not supported"),
+        # beyond an index-sized integer, mpe2 raised OverflowError
+        ({"num_agent_neighbors": 10**30}, r"^simple_spread_v4: num_agent_neighbors must be at most 2\*\*63 - 1"),
     ],
 )
 def test_bad_env_kwargs_are_named(kwargs, message):

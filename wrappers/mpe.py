@@ -32,6 +32,8 @@ _COUNT_KWARGS = {
     "num_landmark_neighbors": 1,
 }
 """Integer arguments and their least valid value."""
+_COUNT_MAX = 2**63 - 1
+"""Their largest: mpe2 indexes with them."""
 _BOOL_KWARGS = ("continuous_actions", "dynamic_rescaling", "benchmark_data", "curriculum", "terminate_on_success")
 _CHOICE_KWARGS = {"knn_mode": ("compact", "masked")}
 
@@ -51,8 +53,12 @@ def check_env_kwargs(name: str, env_kwargs: Mapping[str, Any]) -> None:
     for key, value in env_kwargs.items():
         if valid is not None and key not in valid:
             raise ValueError(f"{env_id} takes no argument {key!r}; valid arguments are {valid}")
-        if key in _COUNT_KWARGS and value is not None:
-            check_int(f"{env_id}: {key}", value, _COUNT_KWARGS[key])
+        if (
+            key in _COUNT_KWARGS
+            and value is not None
+            and check_int(f"{env_id}: {key}", value, _COUNT_KWARGS[key]) > _COUNT_MAX
+        ):
+            raise ValueError(f"{env_id}: {key} must be at most 2**63 - 1, got {value!r}")
         if key in _BOOL_KWARGS and not isinstance(value, bool):
             raise ValueError(f"{env_id}: {key} must be True or False, got {value!r}")
         if key in _CHOICE_KWARGS and value not in _CHOICE_KWARGS[key]:
@@ -83,7 +89,8 @@ def make_mpe_parallel_env(name: str, pad: bool = False, position_fn=None, **env_
     check_env_kwargs(env_id.id, env_kwargs)
     try:
         env = env_id.make(**env_kwargs)
-    except AssertionError as error:
+    except (AssertionError, TypeError, ValueError, OverflowError) as error:
+        # mpe2 checks some arguments with asserts; others fail where it first uses them
         raise ValueError(f"{env_id.id} rejected {dict(env_kwargs)}: {error}") from error
     if pad:
         import supersuit

@@ -249,9 +249,14 @@ class MADDPGKPolicy(BasePolicy):
         modes = _per_group(action_mode, names, "action_mode", None)
         self.action_heads: dict[str, ActionHead] = {}
         for group in agent_groups:
-            self.action_heads[group.name] = make_action_head(
-                group.action_space, modes[group.name], **self._head_kwargs(group, modes[group.name])
-            )
+            mode = modes[group.name]
+            try:
+                self.action_heads[group.name] = make_action_head(
+                    group.action_space, mode, **self._head_kwargs(group, mode)
+                )
+            except ValueError as error:
+                head = f"action_mode {mode!r}" if mode is not None else "the action head"
+                raise ValueError(f"{head} of group {group.name!r}: {error}") from error
         self.action_modes: dict[str, str] = {name: head.mode for name, head in self.action_heads.items()}
 
         # Non-persistent buffers follow the policy across devices without entering its state_dict.
