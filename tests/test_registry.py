@@ -122,6 +122,11 @@ def test_module_prefix_is_imported_first():
     assert canonical_env_id("mpe2:mpe/simple_tag-v4") == "simple_tag_v4"
     with pytest.raises(UnknownEnvError, match="cannot import 'no_such_package_xyz'"):
         resolve_env("no_such_package_xyz:ns/env-v0")
+    # importlib's own ValueError and TypeError: no module name, a relative one
+    with pytest.raises(UnknownEnvError, match=r"^cannot import '' to register ':': Empty module name"):
+        resolve_env("::")
+    with pytest.raises(UnknownEnvError, match=r"^cannot import '.wrappers' to register 'x': the 'package' argument"):
+        resolve_env(".wrappers:x")
 
 
 @pytest.fixture

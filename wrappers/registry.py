@@ -200,7 +200,7 @@ def resolve_env(name: str) -> EnvId:
         module_name, asked = asked.split(":", 1)
         try:
             importlib.import_module(module_name)
-        except ImportError as error:
+        except (ImportError, ValueError, TypeError) as error:  # the last two: no module name, a relative one
             raise UnknownEnvError(f"cannot import {module_name!r} to register {asked!r}: {error}") from error
     if asked in MPE_ENVS:
         return EnvId(asked, MPE_ENVS[asked])
