@@ -489,3 +489,13 @@ def test_a_first_rollout_as_long_as_the_run_is_taken():
         "maddpgk", "simple_spread_v4", overrides=["n_timesteps:60", "train_freq:[60, episode]"]
     )
     assert hyperparams["train_freq"] == (60, "episode")
+
+
+@pytest.mark.parametrize("item", ["0\n0:1", "learning rate:0.1", "!!python/object:os.system x", "a-b:1"])
+def test_parse_kv_keys_are_names(item):
+    # a key with a newline was written raw into the one-line error of its value
+    with pytest.raises(
+        ValueError, match=r"^--hyperparams: the key .* of .* is not a name such as 'learning_rate'$"
+    ) as error:
+        parse_kv([item], "--hyperparams")
+    assert "\n" not in str(error.value)

@@ -221,6 +221,8 @@ def test_action_noise_has_the_stacked_action_shape():
         # torch's own error came from inside SB3's get_device, with a traceback
         (["--device", "bogus"], r"^--device 'bogus' is not a torch device: Expected one of cpu, cuda"),
         (["--device", "meta"], r"^--device 'meta' holds no data: expected cpu, cuda or another device with memory"),
+        # torch's message quotes the string raw, here over two lines
+        (["--device", "\n"], r"^--device '\\n' is not a torch device: Invalid device string: '\\n'$"),
         (["--run-name", "../x"], r"^--run-name '../x' names the run's folder: use letters, digits"),
         (["--hyperparams", "batch_size"], r"^--hyperparams: expected KEY:VALUE \(e.g. 'learning_rate:0.001'\), got"),
         (["--env-kwargs", "N=5"], r"^--env-kwargs: expected KEY:VALUE \(e.g. 'N:5'\), got 'N=5'$"),
@@ -235,9 +237,9 @@ def test_bad_flags_are_named_before_anything_is_made(tmp_path, extra, message):
 def test_folders_that_are_files_are_named(tmp_path):
     file = tmp_path / "file"
     file.write_text("")
-    with pytest.raises(ValueError, match=rf"^--log-folder {file}/logs: {file} is a file, not a folder$"):
+    with pytest.raises(ValueError, match=rf"^--log-folder '{file}/logs': '{file}' is a file, not a folder$"):
         train.prepare(argv(tmp_path, "-f", str(file / "logs")))
-    with pytest.raises(ValueError, match=rf"^--tensorboard-log {file}: {file} is a file, not a folder$"):
+    with pytest.raises(ValueError, match=rf"^--tensorboard-log '{file}': '{file}' is a file, not a folder$"):
         train.prepare(argv(tmp_path, "--tensorboard-log", str(file)))
 
 

@@ -142,6 +142,7 @@ def parse_kv(items: Sequence[str], flag: str | None = None, example: str = "lear
     """
     if isinstance(items, str):
         raise TypeError(f"expected a list of 'KEY:VALUE' strings, got the string {items!r}")
+    prefix = f"{flag}: " if flag else ""
     result: dict[str, Any] = {}
     for item in items:
         if not isinstance(item, str):
@@ -149,7 +150,10 @@ def parse_kv(items: Sequence[str], flag: str | None = None, example: str = "lear
         key, sep, text = item.partition(":")
         key = key.strip()
         if not sep or not key:
-            raise ValueError(f"{flag + ': ' if flag else ''}expected KEY:VALUE (e.g. {example!r}), got {item!r}")
+            raise ValueError(f"{prefix}expected KEY:VALUE (e.g. {example!r}), got {item!r}")
+        if not key.isidentifier():  # every key is an argument's name
+            name = example.partition(":")[0]
+            raise ValueError(f"{prefix}the key {key!r} of {item!r} is not a name such as {name!r}")
         try:
             result[key] = load_yaml(text)
         except yaml.YAMLError as error:

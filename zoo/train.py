@@ -241,13 +241,14 @@ def _check_device(device: str) -> None:
     try:
         resolved = get_device(device)
     except RuntimeError as error:
-        raise ValueError(f"--device {device!r} is not a torch device: {error}") from None
+        # torch quotes the string raw, line breaks and all; the usage error is one line
+        raise ValueError(f"--device {device!r} is not a torch device: {repr(str(error))[1:-1]}") from None
     if resolved.type == "meta":
         raise ValueError(f"--device {device!r} holds no data: expected cpu, cuda or another device with memory")
     try:
         th.empty(0, device=resolved)
     except RuntimeError as error:
-        raise ValueError(f"--device {device!r} cannot be used here: {error}") from None
+        raise ValueError(f"--device {device!r} cannot be used here: {repr(str(error))[1:-1]}") from None
 
 
 def _check_folder(flag: str, folder: str) -> None:
@@ -255,7 +256,7 @@ def _check_folder(flag: str, folder: str) -> None:
     for part in (Path(folder), *Path(folder).parents):
         if part.exists():
             if not part.is_dir():
-                raise ValueError(f"{flag} {folder}: {part} is a file, not a folder")
+                raise ValueError(f"{flag} {str(folder)!r}: {str(part)!r} is a file, not a folder")
             return
 
 
