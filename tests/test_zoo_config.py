@@ -499,3 +499,20 @@ def test_parse_kv_keys_are_names(item):
     ) as error:
         parse_kv([item], "--hyperparams")
     assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        # torch and importlib quote the name raw: '\x1e' is a line break to str.splitlines
+        ('policy_kwargs:{optimizer_kwargs: {"\\x1e": 1}}', r"unexpected keyword argument '\\x1e'$"),
+        (
+            'replay_buffer_class:"os.a\\nb"',
+            r"^replay_buffer_class: cannot import 'os.a\\nb': module 'os' has no attribute 'a\\nb'$",
+        ),
+    ],
+)
+def test_messages_of_other_libraries_stay_on_one_line(override, message):
+    with pytest.raises(ValueError, match=message) as error:
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=[override])
+    assert len(str(error.value).splitlines()) == 1

@@ -61,7 +61,7 @@ import yaml
 
 from sb3_maddpgk.common.action_heads import ACTION_MODES
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
-from sb3_maddpgk.common.checks import check_int
+from sb3_maddpgk.common.checks import check_int, one_line
 from sb3_maddpgk.common.neighbors import STRATEGIES
 from wrappers.mpe import check_env_kwargs
 from wrappers.registry import MPE_ENVS, RetiredEnvError, UnknownEnvError, resolve_env
@@ -331,7 +331,7 @@ def _import_class(name: str, value: Any) -> type | None:
     try:
         cls = getattr(importlib.import_module(module_name), class_name)
     except (ImportError, AttributeError, TypeError, ValueError) as error:  # the last two: a relative path
-        raise ValueError(f"{name}: cannot import {value!r}: {error}") from error
+        raise ValueError(f"{name}: cannot import {value!r}: {one_line(error)}") from error
     if not isinstance(cls, type):
         raise _bad(name, value, "the import path of a class")
     return cls
@@ -378,7 +378,7 @@ def _try_optimizer(name: str, optimizer_class: type[th.optim.Optimizer], options
         weight.grad = th.ones(1)
         optimizer.step()
     except Exception as error:  # whatever the optimiser raises, these options cannot train
-        raise ValueError(f"{name}: {optimizer_class.__name__} rejects {dict(options)}: {error}") from error
+        raise ValueError(f"{name}: {optimizer_class.__name__} rejects {dict(options)}: {one_line(error)}") from error
 
 
 _SET_BY_ALGORITHM = (

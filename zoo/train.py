@@ -54,6 +54,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.utils import get_device
 
+from sb3_maddpgk.common.checks import one_line
 from wrappers.mpe import VEC_ENV_CLASSES
 from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv
 from zoo.experiment import ExperimentManager
@@ -241,14 +242,13 @@ def _check_device(device: str) -> None:
     try:
         resolved = get_device(device)
     except RuntimeError as error:
-        # torch quotes the string raw, line breaks and all; the usage error is one line
-        raise ValueError(f"--device {device!r} is not a torch device: {repr(str(error))[1:-1]}") from None
+        raise ValueError(f"--device {device!r} is not a torch device: {one_line(error)}") from None
     if resolved.type == "meta":
         raise ValueError(f"--device {device!r} holds no data: expected cpu, cuda or another device with memory")
     try:
         th.empty(0, device=resolved)
     except RuntimeError as error:
-        raise ValueError(f"--device {device!r} cannot be used here: {repr(str(error))[1:-1]}") from None
+        raise ValueError(f"--device {device!r} cannot be used here: {one_line(error)}") from None
 
 
 def _check_folder(flag: str, folder: str) -> None:
