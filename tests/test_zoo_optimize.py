@@ -301,3 +301,23 @@ def test_tuning_flags_need_optimize(tmp_path, capsys):
     assert error.value.code == 2
     assert "--n-trials 5 is for hyperparameter tuning: add --optimize" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "where, message",
+    [
+        # sqlalchemy's message spans two lines ("(Background on this error at: ...)")
+        ("", "unable to open database file"),
+        # the folder of the database could not be made: FileExistsError, with a traceback
+        ("/file/study.db", "[Errno 17] File exists"),
+    ],
+)
+def test_a_database_that_cannot_open_is_one_line_of_usage_error(tmp_path, capsys, where, message):
+    (tmp_path / "file").write_text("")
+    url = f"sqlite:///{tmp_path}{where}"
+    with pytest.raises(SystemExit) as error:
+        train.main(argv(tmp_path, "--storage", url))
+    assert error.value.code == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[-1].startswith(f"python -m zoo.train: error: --storage '{url}': cannot open the database: ")
+    assert message in lines[-1]

@@ -47,6 +47,7 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
+from sb3_maddpgk.common.checks import one_line
 from wrappers.mpe import make_mpe_env
 from zoo.algos import create_model
 from zoo.callbacks import TrialEvalCallback
@@ -310,17 +311,18 @@ def shown_url(url: str) -> str:
 
 
 def _open_storage(url: str) -> optuna.storages.RDBStorage:
-    if url.startswith("sqlite:///") and url != "sqlite:///:memory:":
-        Path(url[len("sqlite:///") :]).parent.mkdir(parents=True, exist_ok=True)
     try:
+        if url.startswith("sqlite:///") and url != "sqlite:///:memory:":
+            Path(url[len("sqlite:///") :]).parent.mkdir(parents=True, exist_ok=True)
         # Heartbeats let a later run mark the trials of a killed one as failed rather than running forever.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             return optuna.storages.RDBStorage(url, heartbeat_interval=60, grace_period=180)
-    except Exception as error:  # sqlalchemy's errors for a bad URL, a missing driver, no server
+    except Exception as error:  # sqlalchemy's errors for a bad URL, a missing driver, no server; a folder's
         # Not chained: sqlalchemy's own message may hold the password.
         shown = shown_url(url)
-        raise ValueError(f"--storage {shown!r}: cannot open the database: {str(error).replace(url, shown)}") from None
+        message = one_line(str(error).replace(url, shown))
+        raise ValueError(f"--storage {shown!r}: cannot open the database: {message}") from None
 
 
 def write_trials_csv(path: Path, study: optuna.Study) -> Path:

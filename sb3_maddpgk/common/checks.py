@@ -7,10 +7,10 @@ from typing import Any
 import numpy as np
 
 
-def one_line(error: BaseException) -> str:
-    """An error's message on one line: line breaks and other unprintable characters escaped as ``repr`` writes
-    them (other libraries' messages quote names raw; a usage error is one line)."""
-    return repr(str(error))[1:-1]
+def one_line(message: BaseException | str) -> str:
+    """A message (an error's) on one line: line breaks and other unprintable characters escaped as ``repr``
+    writes them (other libraries' messages quote names raw; a usage error is one line)."""
+    return repr(str(message))[1:-1]
 
 
 def check_int(name: str, value: Any, minimum: int = 1, *, allow_none: bool = False) -> int | None:
