@@ -216,6 +216,8 @@ def test_action_noise_has_the_stacked_action_shape():
         # th.set_num_threads overflowed after every check had passed
         (["--threads", str(10**20)], r"^--threads must be between 1 and \d+ \(the CPUs of this machine\), got 10{20}$"),
         (["--eval-episodes", str(2**63)], r"^--eval-episodes must be at most 2\*\*63 - 1, got 9223372036854775808$"),
+        (["-n", str(2**63)], r"^--n-timesteps must be at most 2\*\*63 - 1, got 9223372036854775808$"),
+        (["--n-envs", str(2**63)], r"^--n-envs must be at most 2\*\*63 - 1"),
         (["--eval-freq", str(2**63)], r"^--eval-freq must be at most 2\*\*63 - 1"),
         (["--save-freq", str(-(2**63) - 1)], r"^--save-freq must be at least -2\*\*63"),
         # torch's own error came from inside SB3's get_device, with a traceback

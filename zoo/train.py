@@ -156,6 +156,8 @@ def _check_args(args: argparse.Namespace) -> None:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+        if value is not None and value > _INT_MAX:
+            raise ValueError(f"--{name.replace('_', '-')} must be at most 2**63 - 1, got {value}")
     if args.seed is not None and not 0 <= args.seed < 2**32:
         # NumPy's global generator, which SB3 seeds with it, takes no other
         raise ValueError(f"--seed must be in [0, 2**32 - 1], got {args.seed}")
