@@ -105,7 +105,7 @@ def test_unknown_key_in_a_file_names_the_entry(tmp_path):
         ("learning_rate:0", r"learning_rate: expected a number > 0, got 0"),
         ("n_envs:0", r"n_envs: expected an integer >= 1, got 0"),
         ("batch_size:true", r"batch_size: expected an integer >= 1, got True"),
-        ("tau:1.5", r"tau: expected a number in \[0, 1\], got 1.5"),
+        ("tau:1.5", r"tau: expected a number in \(0, 1\], got 1.5"),
         ("policy_kwargs:{activation_fn: Foo}", r"policy_kwargs.activation_fn: expected one of \['ReLU'.*got 'Foo'"),
         ("policy_kwargs:{net_arch: [64, -1]}", r"policy_kwargs.net_arch: expected a list of positive"),
         ("policy_kwargs:{action_mode: linear}", r"policy_kwargs.action_mode: expected one of \['gumbel'"),
@@ -297,3 +297,232 @@ def test_saved_run_config_loads_back_to_the_same_hyperparameters(tmp_path):
     )
     assert config["hyperparams"]["policy_kwargs"]["activation_fn"] == "ReLU"
     assert load_hyperparams("maddpgk", "simple_tag_v4", overrides=config["hyperparams"]) == hyperparams
+
+
+@pytest.mark.parametrize(
+    "item, message",
+    [
+        # a tag's own constructor fails: int("x"), datetime(2020, 13, 45)
+        ("batch_size:!!int x", r"^batch_size: cannot read '!!int x' as a YAML value: .*invalid literal for int"),
+        ("n_envs:2020-13-45", r"^n_envs: cannot read '2020-13-45' as a YAML value: .*month must be in 1..12"),
+        ("net_arch:" + "[" * 2000 + "]" * 2000, r"^net_arch: cannot read .* nested too deeply"),
+        (
+            "policy_kwargs:{net_arch: [8], net_arch: [16]}",
+            r"^policy_kwargs: cannot read .*found the key 'net_arch' twice",
+        ),
+        ("net_arch:[1, 2", r"^net_arch: cannot read '\[1, 2' as a YAML value: .*line 1, column 6"),
+    ],
+)
+def test_parse_kv_names_the_key_of_an_unreadable_value_in_one_line(item, message):
+    with pytest.raises(ValueError, match=message) as error:
+        parse_kv([item])
+    assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("default: {batch_size: !!int x}\n", r"invalid literal for int"),
+        ("default: {learning_rate: 0.1, learning_rate: 0.2}\n", r"found the key 'learning_rate' twice .*line 1"),
+        ("default: {}\ndefault: {}\n", r"found the key 'default' twice .*line 2, column 1"),
+        ("--- {}\n--- {}\n", r"expected a single document in the stream"),
+        ("default: " + "[" * 2000 + "]" * 2000, r"nested too deeply"),
+        ("\x00", r"unacceptable character"),
+    ],
+)
+def test_unreadable_file_names_the_file_in_one_line(tmp_path, text, message):
+    path = tmp_path / "bad.yml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message) as error:
+        load_hyperparams("maddpgk", "simple_spread_v4", path=path)
+    assert str(error.value).startswith(f"{path} is not valid YAML: ") and "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        # inf and numbers beyond float32 become inf in the networks' float32 arithmetic
+        ("learning_rate:.inf", r"^learning_rate: expected a number > 0, finite and at most 3.4e\+38 .*got inf"),
+        ("learning_rate:1e300", r"^learning_rate: expected a number > 0, finite and at most 3.4e\+38 .*got 1e\+300"),
+        ("actor_regularization:1e308", r"^actor_regularization: expected a number >= 0, finite and at most 3.4e\+38"),
+        ("action_noise:{type: normal, sigma: .inf}", r"^action_noise.sigma: expected a number >= 0, finite"),
+        ("max_grad_norm:.inf", r"^max_grad_norm: expected a number > 0, finite"),
+        # a positive number float32 rounds to 0: a Gumbel-softmax temperature of 1e-300 divides by zero
+        (
+            "policy_kwargs:{gumbel_temperature: 1e-300}",
+            r"^policy_kwargs.gumbel_temperature: expected .*at least 1.2e-38",
+        ),
+        # the algorithm takes tau in (0, 1]: tau 0 would never move the targets
+        ("tau:0", r"^tau: expected a number in \(0, 1\], got 0"),
+        # integers beyond int64 overflow the deques and arrays they size
+        (
+            "stats_window_size:" + str(10**30),
+            r"^stats_window_size: expected an integer >= 1 and at most 2\*\*63 - 1, got 10{30}$",
+        ),
+        ("buffer_size:" + str(2**63), r"^buffer_size: expected an integer >= 1 and at most 2\*\*63 - 1"),
+    ],
+)
+def test_numbers_the_networks_cannot_hold_are_refused(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=[override])
+
+
+def test_largest_numbers_the_networks_hold_are_taken():
+    hyperparams = load_hyperparams(
+        "maddpgk",
+        "simple_spread_v4",
+        overrides=["learning_rate:3e38", "tau:1", f"stats_window_size:{2**63 - 1}", "actor_regularization:0"],
+    )
+    assert (hyperparams["learning_rate"], hyperparams["tau"]) == (3e38, 1.0)
+    assert (hyperparams["stats_window_size"], hyperparams["actor_regularization"]) == (2**63 - 1, 0.0)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        (
+            "action_noise:{type: [normal], sigma: 0.1}",
+            r"^action_noise.type: expected one of \['normal', .*got \['normal'\]",
+        ),
+        ("action_noise:{type: {a: 1}, sigma: 0.1}", r"^action_noise.type: expected one of .*got \{'a': 1\}"),
+        ("replay_buffer_class:..", r"^replay_buffer_class: cannot import '..'"),
+        ("replay_buffer_class:.buffers.NeighborReplayBuffer", r"^replay_buffer_class: cannot import '.buffers"),
+    ],
+)
+def test_values_of_the_wrong_kind_are_named_not_crashed_on(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=[override])
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("default: {env_kwargs: 5}\n", r"^env_kwargs in bad.yml: expected a mapping, got 5$"),
+        ("simple_spread_v4: {env_kwargs: [N, 3]}\n", r"^env_kwargs in bad.yml: expected a mapping, got \['N', 3\]$"),
+        # an env id and '_' with no label after it names no variant (it was reported as 'None_N5')
+        ("simple_spread_v4_: {env_kwargs: {N: 5}}\n", r"entry 'simple_spread_v4_' is neither 'default', an env"),
+        (
+            "simple_spread_v4_11: {env_kwargs: {1: 1}}\n",
+            r"variant 'simple_spread_v4_11' env_kwargs: expected a map.*str",
+        ),
+        (
+            "simple_spread_v4_N: {env_kwargs: {N: [1, 2]}}\n",
+            r"bad.yml: variant 'simple_spread_v4_N': env_kwargs\['N'\]",
+        ),
+    ],
+)
+def test_misshapen_env_kwargs_in_a_file_are_named(tmp_path, text, message):
+    path = tmp_path / "bad.yml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", path=path)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("replay_buffer_class:builtins.int", r"^replay_buffer_class: expected NeighborReplayBuffer or a subclass"),
+        ("replay_buffer_kwargs:{foo: 1}", r"^Unknown key replay_buffer_kwargs.'foo'; NeighborReplayBuffer takes \["),
+        ("replay_buffer_kwargs:{agent_groups: 1}", r"^replay_buffer_kwargs.agent_groups: set by the algorithm"),
+        ("replay_buffer_kwargs:{buffer_size: 10}", r"^replay_buffer_kwargs.buffer_size: set by the algorithm"),
+        ("replay_buffer_kwargs:{handle_timeout_termination: [1]}", r"^replay_buffer_kwargs.handle_timeout_termina"),
+    ],
+)
+def test_replay_buffer_kwargs_are_those_the_buffer_takes(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=[override])
+
+
+@pytest.mark.parametrize(
+    "optimizer_kwargs, message",
+    [
+        ("{foo: 1}", r"Adam rejects \{'foo': 1\}: .*unexpected keyword argument 'foo'"),
+        ("{lr: 0.1}", r"'lr' is set by the algorithm \(learning_rate\)"),
+        ("{params: []}", r"'params' is set by the algorithm"),
+        ("{eps: -1}", r"Adam rejects \{'eps': -1\}: Invalid epsilon value: -1"),
+        ("{betas: x}", r"Adam rejects \{'betas': 'x'\}"),
+        ("{betas: [0.9]}", r"Adam rejects \{'betas': \[0.9\]\}"),
+        # torch accepts these when building the optimiser and fails at its first step
+        ("{differentiable: true}", r"Adam rejects \{'differentiable': True\}"),
+        ("{capturable: true}", r"Adam rejects \{'capturable': True\}: If capturable=True, params .* must be on"),
+    ],
+)
+def test_optimizer_kwargs_are_tried_on_the_optimizer(optimizer_kwargs, message):
+    with pytest.raises(ValueError, match=r"^policy_kwargs.optimizer_kwargs: " + message):
+        load_hyperparams(
+            "maddpgk", "simple_spread_v4", overrides=[f"policy_kwargs:{{optimizer_kwargs: {optimizer_kwargs}}}"]
+        )
+
+
+def test_optimizer_kwargs_are_tried_on_the_optimizer_class_given():
+    overrides = ["policy_kwargs:{optimizer_class: SGD, optimizer_kwargs: {momentum: 0.9, nesterov: true}}"]
+    hyperparams = load_hyperparams("maddpgk", "simple_spread_v4", overrides=overrides)
+    assert hyperparams["policy_kwargs"]["optimizer_kwargs"] == {"momentum": 0.9, "nesterov": True}
+    with pytest.raises(ValueError, match=r"SGD rejects \{'nesterov': True\}: Nesterov momentum requires a momentum"):
+        load_hyperparams(
+            "maddpgk",
+            "simple_spread_v4",
+            overrides=["policy_kwargs:{optimizer_class: SGD, optimizer_kwargs: {nesterov: true}}"],
+        )
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        # SB3 collects a whole rollout before it checks the budget: train_freq 1e12 would not end
+        (["n_timesteps:60", f"train_freq:{10**12}"], rf"^train_freq: the first rollout takes {10**12} steps"),
+        (["n_timesteps:60", "train_freq:[61, episode]"], r"^train_freq: the first rollout takes at least 61 steps"),
+        (["n_timesteps:100", "train_freq:50", "n_envs:3"], r"takes 150 steps \(train_freq 50 x n_envs 3\), more than"),
+    ],
+)
+def test_a_first_rollout_longer_than_the_run_is_refused(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=overrides)
+
+
+def test_a_first_rollout_as_long_as_the_run_is_taken():
+    hyperparams = load_hyperparams(
+        "maddpgk", "simple_spread_v4", overrides=["n_timesteps:150", "train_freq:50", "n_envs:3"]
+    )
+    assert (hyperparams["n_timesteps"], hyperparams["train_freq"], hyperparams["n_envs"]) == (150, 50, 3)
+    hyperparams = load_hyperparams(
+        "maddpgk", "simple_spread_v4", overrides=["n_timesteps:60", "train_freq:[60, episode]"]
+    )
+    assert hyperparams["train_freq"] == (60, "episode")
+
+
+@pytest.mark.parametrize("item", ["0\n0:1", "learning rate:0.1", "!!python/object:os.system x", "a-b:1"])
+def test_parse_kv_keys_are_names(item):
+    # a key with a newline was written raw into the one-line error of its value
+    with pytest.raises(
+        ValueError, match=r"^--hyperparams: the key .* of .* is not a name such as 'learning_rate'$"
+    ) as error:
+        parse_kv([item], "--hyperparams")
+    assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        # torch and importlib quote the name raw: '\x1e' is a line break to str.splitlines
+        ('policy_kwargs:{optimizer_kwargs: {"\\x1e": 1}}', r"unexpected keyword argument '\\x1e'$"),
+        (
+            'replay_buffer_class:"os.a\\nb"',
+            r"^replay_buffer_class: cannot import 'os.a\\nb': module 'os' has no attribute 'a\\nb'$",
+        ),
+    ],
+)
+def test_messages_of_other_libraries_stay_on_one_line(override, message):
+    with pytest.raises(ValueError, match=message) as error:
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=[override])
+    assert len(str(error.value).splitlines()) == 1
+
+
+def test_check_finite_is_a_hyperparameter(tmp_path):
+    from zoo import train
+
+    argv = ["--algo", "maddpgk", "--env", "simple_spread_v4", "-n", "100", "-f", str(tmp_path)]
+    _, hyperparams = train.prepare([*argv, "--hyperparams", "check_finite:true"])
+    assert hyperparams["check_finite"] is True
+    with pytest.raises(ValueError, match="check_finite"):
+        train.prepare([*argv, "--hyperparams", "check_finite:3"])

@@ -35,9 +35,11 @@ Keys are the algorithm's constructor arguments (:data:`ALGO_KEYS`) and the zoo's
 
 Values the algorithm takes as Python objects are written as names: ``policy_kwargs.activation_fn``
 (``ReLU``, ``Tanh``, ... see :data:`ACTIVATIONS`), ``policy_kwargs.optimizer_class`` (``Adam``, ...)
-and ``replay_buffer_class`` (a dotted import path). ``action_noise`` stays a mapping for the train
-script to build: ``{type: normal, sigma: 0.1}`` or ``{type: ornstein-uhlenbeck, sigma: 0.2, theta: 0.15}``.
-``train_freq`` is an int or ``[n, step | episode]``.
+and ``replay_buffer_class`` (the dotted import path of a ``NeighborReplayBuffer`` subclass, whose arguments
+``replay_buffer_kwargs`` may give, save those the algorithm passes). ``action_noise`` stays a mapping for the
+train script to build: ``{type: normal, sigma: 0.1}`` or ``{type: ornstein-uhlenbeck, sigma: 0.2, theta: 0.15}``.
+``train_freq`` is an int or ``[n, step | episode]``. ``policy_kwargs.optimizer_kwargs`` are tried on the
+optimiser (built and stepped once on a CPU weight) before a run starts.
 
 YAML here reads ``1e-3`` and ``2.5e5`` as numbers (YAML 1.2), where PyYAML alone reads strings.
 """
@@ -46,21 +48,24 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import math
 import re
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch as th
 import yaml
 
 from sb3_maddpgk.common.action_heads import ACTION_MODES
-from sb3_maddpgk.common.checks import check_int
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer
+from sb3_maddpgk.common.checks import check_int, one_line
 from sb3_maddpgk.common.neighbors import STRATEGIES
 from wrappers.mpe import check_env_kwargs
 from wrappers.registry import MPE_ENVS, RetiredEnvError, UnknownEnvError, resolve_env
-from zoo.utils import kwargs_label, load_yaml, to_yaml
+from zoo.utils import kwargs_label, load_yaml, to_yaml, yaml_error_line
 
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 """Where ``<algo>.yml`` files live."""
@@ -86,6 +91,7 @@ _SHARED_ALGO_KEYS = (
     "max_grad_norm",
     "actor_regularization",
     "stats_window_size",
+    "check_finite",
 )
 ALGO_KEYS: dict[str, tuple[str, ...]] = {
     "maddpgk": (*_SHARED_ALGO_KEYS, "k"),
@@ -126,14 +132,18 @@ NOISE_TYPES = {"normal": ("sigma",), "ornstein-uhlenbeck": ("sigma", "theta", "d
 """``action_noise.type`` and the keys each type takes besides ``type`` (``sigma`` is required)."""
 
 
-def parse_kv(items: Sequence[str]) -> dict[str, Any]:
+def parse_kv(items: Sequence[str], flag: str | None = None, example: str = "learning_rate:0.001") -> dict[str, Any]:
     """Parse ``KEY:VALUE`` strings, each value as YAML: ``["N:5", "policy_kwargs:{net_arch: [32, 32]}"]``
     -> ``{"N": 5, "policy_kwargs": {"net_arch": [32, 32]}}``. A later key replaces an earlier one.
 
     Used by ``--env-kwargs`` and ``--hyperparams``.
+
+    :param flag: the flag the strings come from, named by the error for one that is not ``KEY:VALUE``
+    :param example: a ``KEY:VALUE`` that error shows
     """
     if isinstance(items, str):
         raise TypeError(f"expected a list of 'KEY:VALUE' strings, got the string {items!r}")
+    prefix = f"{flag}: " if flag else ""
     result: dict[str, Any] = {}
     for item in items:
         if not isinstance(item, str):
@@ -141,11 +151,14 @@ def parse_kv(items: Sequence[str]) -> dict[str, Any]:
         key, sep, text = item.partition(":")
         key = key.strip()
         if not sep or not key:
-            raise ValueError(f"expected KEY:VALUE (e.g. 'learning_rate:0.001'), got {item!r}")
+            raise ValueError(f"{prefix}expected KEY:VALUE (e.g. {example!r}), got {item!r}")
+        if not key.isidentifier():  # every key is an argument's name
+            name = example.partition(":")[0]
+            raise ValueError(f"{prefix}the key {key!r} of {item!r} is not a name such as {name!r}")
         try:
             result[key] = load_yaml(text)
         except yaml.YAMLError as error:
-            raise ValueError(f"{key}: cannot read {text!r} as a YAML value: {error}") from error
+            raise ValueError(f"{key}: cannot read {text!r} as a YAML value: {yaml_error_line(error)}") from error
     return result
 
 
@@ -162,15 +175,24 @@ def _bad(name: str, value: Any, expected: str) -> ValueError:
     return ValueError(f"{name}: expected {expected}, got {value!r}")
 
 
+_INT_MAX = 2**63 - 1
+"""The largest integer a value may be: int64's, the width of the arrays and deques that counts size."""
+_FLOAT32 = np.finfo(np.float32)
+"""Values reach the networks' float32 arithmetic, where larger numbers become inf and tinier ones 0."""
+
+
 def _int(least: int) -> Validator:
     def check(name: str, value: Any) -> int:
         # 1e5 in YAML is a float; take it as the integer it names.
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         try:
-            return check_int(name, value, least)
+            value = check_int(name, value, least)
         except ValueError:
             raise _bad(name, value, f"an integer >= {least}") from None
+        if value > _INT_MAX:
+            raise _bad(name, value, f"an integer >= {least} and at most 2**63 - 1")
+        return value
 
     return check
 
@@ -180,12 +202,17 @@ def _float(low: float = -math.inf, high: float = math.inf, low_open: bool = Fals
         expected = f"a number {'>' if low_open else '>='} {low:g}"
     else:
         expected = f"a number in {'(' if low_open else '['}{low:g}, {high:g}]"
+    largest, tiniest = float(_FLOAT32.max), float(_FLOAT32.tiny)
 
     def check(name: str, value: Any) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
             raise _bad(name, value, expected)
         if value < low or value > high or (low_open and value == low):
             raise _bad(name, value, expected)
+        if not math.isfinite(value) or abs(value) > largest:
+            raise _bad(name, value, f"{expected}, finite and at most {largest:.2g} (float32's largest)")
+        if low_open and low == 0 and value < tiniest:
+            raise _bad(name, value, f"{expected}, at least {tiniest:.2g} (float32 rounds smaller ones to 0)")
         return float(value)
 
     return check
@@ -284,7 +311,7 @@ def _action_noise(name: str, value: Any) -> dict[str, Any] | None:
         return None
     noise = _mapping(name, value)
     kind = noise.get("type")
-    if kind not in NOISE_TYPES:
+    if not isinstance(kind, str) or kind not in NOISE_TYPES:
         raise _bad(f"{name}.type", kind, f"one of {list(NOISE_TYPES)}")
     allowed = NOISE_TYPES[kind]
     for key in noise:
@@ -304,8 +331,8 @@ def _import_class(name: str, value: Any) -> type | None:
     module_name, _, class_name = value.rpartition(".")
     try:
         cls = getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as error:
-        raise ValueError(f"{name}: cannot import {value!r}: {error}") from error
+    except (ImportError, AttributeError, TypeError, ValueError) as error:  # the last two: a relative path
+        raise ValueError(f"{name}: cannot import {value!r}: {one_line(error)}") from error
     if not isinstance(cls, type):
         raise _bad(name, value, "the import path of a class")
     return cls
@@ -330,7 +357,66 @@ def _policy_kwargs(name: str, value: Any) -> dict[str, Any]:
     for key in kwargs:
         if key not in POLICY_KWARGS:
             raise ValueError(f"Unknown key {name}.{key!r}; valid keys are {sorted(POLICY_KWARGS)}")
-    return {key: POLICY_KWARGS[key](f"{name}.{key}", v) for key, v in kwargs.items()}
+    checked = {key: POLICY_KWARGS[key](f"{name}.{key}", v) for key, v in kwargs.items()}
+    if checked.get("optimizer_kwargs"):
+        # The policy's default optimiser is Adam.
+        _try_optimizer(
+            f"{name}.optimizer_kwargs", checked.get("optimizer_class", th.optim.Adam), checked["optimizer_kwargs"]
+        )
+    return checked
+
+
+def _try_optimizer(name: str, optimizer_class: type[th.optim.Optimizer], options: Mapping[str, Any]) -> None:
+    """Refuse ``optimizer_kwargs`` the optimiser rejects when built or at its first step (torch checks some
+    only there), tried on one CPU weight; options for GPUs alone (``capturable``) are refused too, which the
+    algorithm does not need (it captures no CUDA graph)."""
+    for key, meaning in (("params", "the networks' weights"), ("lr", "learning_rate")):
+        if key in options:
+            raise ValueError(f"{name}: {key!r} is set by the algorithm ({meaning}); leave it out")
+    weight = th.ones(1, requires_grad=True)
+    try:
+        optimizer = optimizer_class([weight], lr=1e-3, **options)
+        weight.grad = th.ones(1)
+        optimizer.step()
+    except Exception as error:  # whatever the optimiser raises, these options cannot train
+        raise ValueError(f"{name}: {optimizer_class.__name__} rejects {dict(options)}: {one_line(error)}") from error
+
+
+_SET_BY_ALGORITHM = (
+    "buffer_size",
+    "observation_space",
+    "action_space",
+    "device",
+    "n_envs",
+    "agent_groups",
+    "neighbor_width",
+)
+"""Arguments of the replay buffer the algorithm passes itself."""
+
+
+def _replay_buffer_class(name: str, value: Any) -> type[NeighborReplayBuffer] | None:
+    cls = _import_class(name, value)
+    # SB3's ReplayBuffer stores one reward per env and no neighbour sets.
+    if cls is not None and not issubclass(cls, NeighborReplayBuffer):
+        raise _bad(name, value, "NeighborReplayBuffer or a subclass")
+    return cls
+
+
+def _check_replay_buffer_kwargs(hyperparams: Mapping[str, Any]) -> None:
+    """The keys of ``replay_buffer_kwargs`` must be arguments the buffer class takes and the algorithm leaves
+    to it; the two of SB3's ``ReplayBuffer`` are true or false."""
+    kwargs = hyperparams.get("replay_buffer_kwargs") or {}
+    cls = hyperparams.get("replay_buffer_class") or NeighborReplayBuffer
+    parameters = inspect.signature(cls).parameters
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    for key, value in kwargs.items():
+        if key in _SET_BY_ALGORITHM:
+            raise ValueError(f"replay_buffer_kwargs.{key}: set by the algorithm; leave it out")
+        if not takes_any and key not in parameters:
+            valid = sorted(set(parameters) - set(_SET_BY_ALGORITHM))
+            raise ValueError(f"Unknown key replay_buffer_kwargs.{key!r}; {cls.__name__} takes {valid}")
+        if key in ("optimize_memory_usage", "handle_timeout_termination"):
+            _bool(f"replay_buffer_kwargs.{key}", value)
 
 
 VALIDATORS: dict[str, Validator] = {
@@ -342,12 +428,12 @@ VALIDATORS: dict[str, Validator] = {
     "buffer_size": _int(1),
     "learning_starts": _int(0),
     "batch_size": _int(1),
-    "tau": _float(0.0, 1.0),
+    "tau": _float(0.0, 1.0, low_open=True),
     "gamma": _float(0.0, 1.0),
     "train_freq": _train_freq,
     "gradient_steps": _int(-1),
     "action_noise": _action_noise,
-    "replay_buffer_class": _import_class,
+    "replay_buffer_class": _replay_buffer_class,
     "replay_buffer_kwargs": _optional(_mapping),
     "policy_kwargs": _optional(_policy_kwargs),
     "k": _k,
@@ -356,6 +442,7 @@ VALIDATORS: dict[str, Validator] = {
     "max_grad_norm": _float(0.0, low_open=True),
     "actor_regularization": _float(0.0),
     "stats_window_size": _int(1),
+    "check_finite": _bool,
 }
 """Every key a hyperparameter file may hold, with its check."""
 
@@ -415,9 +502,13 @@ def read_hyperparams_file(path: str | Path) -> dict[str, dict[str, Any]]:
     """The entries of a hyperparameter file, with their names checked (``default``, env ids, variants)."""
     path = Path(path)
     try:
-        data = load_yaml(path.read_text())
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as error:
+        raise ValueError(f"cannot read {path}: {error}") from error
+    try:
+        data = load_yaml(text)
     except yaml.YAMLError as error:
-        raise ValueError(f"{path} is not valid YAML: {error}") from error
+        raise ValueError(f"{path} is not valid YAML: {yaml_error_line(error)}") from error
     if data is None:
         return {}
     if not isinstance(data, Mapping):
@@ -437,7 +528,11 @@ def read_hyperparams_file(path: str | Path) -> dict[str, dict[str, Any]]:
             env_kwargs = entry.get("env_kwargs")
             if not isinstance(env_kwargs, Mapping) or not env_kwargs:
                 raise ValueError(f"{path}: variant {name!r} needs a non-empty env_kwargs mapping to match runs by")
-            expected = f"{env_id}_{kwargs_label(env_kwargs)}"
+            _mapping(f"{path}: variant {name!r} env_kwargs", env_kwargs)
+            try:
+                expected = f"{env_id}_{kwargs_label(env_kwargs)}"
+            except ValueError as error:
+                raise ValueError(f"{path}: variant {name!r}: {error}") from error
             if name != expected:
                 raise ValueError(f"{path}: a variant with env_kwargs {dict(env_kwargs)} must be named {expected!r}")
         entries[name] = entry
@@ -467,7 +562,7 @@ def _entry_name(path: Path, name: str) -> str:
             raise UnknownEnvError(f"{path}: entry {name!r}: {error}") from error
     # a variant: the longest prefix that is an environment id, then '_<env_kwargs label>'
     for cut in sorted((i for i, c in enumerate(name) if c == "_"), reverse=True):
-        if not _VERSIONED.search(name[:cut]):
+        if cut == len(name) - 1 or not _VERSIONED.search(name[:cut]):
             continue
         try:
             env_id = zoo_env_id(name[:cut])
@@ -516,12 +611,35 @@ def validate_hyperparams(algo: str, env_id: str, hyperparams: Mapping[str, Any])
     checked = _check_values(algo, hyperparams)
     if "env_kwargs" in checked:
         check_env_kwargs(env_id, checked["env_kwargs"])
+    _check_first_rollout(checked)
     return checked
+
+
+def _check_first_rollout(hyperparams: Mapping[str, Any]) -> None:
+    """Refuse a ``train_freq`` whose first rollout is longer than ``n_timesteps``: Stable-Baselines3 collects a
+    whole rollout before it looks at the budget, so such a run would go past its end without one update."""
+    n_timesteps, train_freq = hyperparams.get("n_timesteps"), hyperparams.get("train_freq")
+    if n_timesteps is None or train_freq is None:
+        return
+    n_envs = hyperparams.get("n_envs", 1)
+    frequency, unit = train_freq if isinstance(train_freq, tuple) else (train_freq, "step")
+    if unit == "step" and frequency * n_envs > n_timesteps:
+        steps = f"{frequency * n_envs} steps (train_freq {frequency} x n_envs {n_envs})"
+    elif unit == "episode" and frequency > n_timesteps:
+        steps = f"at least {frequency} steps ({frequency} episodes)"
+    else:
+        return
+    raise ValueError(
+        f"train_freq: the first rollout takes {steps}, more than n_timesteps {n_timesteps}; "
+        "lower train_freq or raise n_timesteps"
+    )
 
 
 def _check_values(algo: str, hyperparams: Mapping[str, Any]) -> dict[str, Any]:
     hyperparams = _check_keys(hyperparams, _check_algo(algo), algo, "hyperparams")
-    return {key: VALIDATORS[key](key, value) for key, value in hyperparams.items()}
+    checked = {key: VALIDATORS[key](key, value) for key, value in hyperparams.items()}
+    _check_replay_buffer_kwargs(checked)
+    return checked
 
 
 def merge_hyperparams(
@@ -550,7 +668,12 @@ def merge_hyperparams(
     for name in used:
         merged = merge(merged, _check_keys(entries[name], valid, algo, f"{file.name}[{name}]"))
     overrides = _check_keys(overrides, valid, algo, "the overrides")
-    for source, value in (("env_kwargs", env_kwargs), ("the overrides' env_kwargs", overrides.get("env_kwargs"))):
+    sources = (
+        (f"env_kwargs in {file.name}", merged.get("env_kwargs")),
+        ("env_kwargs", env_kwargs),
+        ("the overrides' env_kwargs", overrides.get("env_kwargs")),
+    )
+    for source, value in sources:
         if value is not None and not isinstance(value, Mapping):
             raise _bad(source, value, "a mapping")
     target_kwargs = {**(merged.get("env_kwargs") or {}), **(env_kwargs or {}), **(overrides.get("env_kwargs") or {})}
