@@ -3,7 +3,8 @@ import shlex
 
 import pytest
 
-from zoo import reproduce
+from zoo import estimate, reproduce, sweep
+from zoo.config import load_hyperparams
 from zoo.utils import load_run_config
 
 
@@ -65,12 +66,148 @@ def test_plan_rejects_bad_input_naming_it(tmp_path, kwargs, match):
         reproduce.plan(**arguments)
 
 
-def test_dry_run_prints_the_commands_and_trains_nothing(tmp_path, capsys):
-    assert reproduce.main(["spread", "--sizes", "3", "--seeds", "0", "-f", str(tmp_path), "--dry-run"]) == 0
-    lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == 4
-    assert all("-m zoo.train" in line for line in lines)
-    assert not any(tmp_path.iterdir())
+PAPER_STEPS = 50_000 * 25
+PAPER_WARMUP = 25_600
+
+
+def _tiny_rates(path, updates):
+    """A rates CSV with the rates of simple_spread N=3 (full observations) of each algorithm in ``updates``:
+    warm-up at 1000 steps/s, updates at ``updates[algo]`` steps/s."""
+    rates = []
+    for algo, update in updates.items():
+        key = estimate.rate_key(algo, "simple_spread_v4", load_hyperparams(algo, "simple_spread_v4", {"N": 3}))
+        rates.append(estimate.StepRate(key, 1000.0, update, 1100, 2000, "2024-01-02T03:04:05+00:00", "machine: test"))
+    return estimate.write_rates(path, rates)
+
+
+@pytest.fixture
+def nothing_runs(monkeypatch):
+    def refuse(*args, **kwargs):
+        raise AssertionError("a dry run started runs or a calibration")
+
+    monkeypatch.setattr(sweep, "run_local", refuse)
+    monkeypatch.setattr(sweep, "run_ray", refuse)
+    monkeypatch.setattr(estimate, "calibrate", refuse)
+
+
+def _dry_run_argv(tmp_path, *extra):
+    argv = ["spread", "--budget", "paper", "--sizes", "3", "--seeds", "0", "1", "--observations", "full"]
+    return [*argv, "-f", str(tmp_path / "logs"), "--rates", str(tmp_path / "rates.csv"), "--dry-run", *extra]
+
+
+def test_dry_run_prints_every_run_and_its_cpu_hours_from_the_rates(tmp_path, capsys, nothing_runs):
+    _tiny_rates(tmp_path / "rates.csv", {"maddpgk": 250.0, "maddpg": 400.0})
+    argv = _dry_run_argv(tmp_path, "--backend", "ray", "--cpus", "3", "--out", str(tmp_path / "out"))
+    assert reproduce.main(argv) == 0
+    out = capsys.readouterr().out
+    runs = [line for line in out.splitlines() if "| simple_spread_v4 |" in line]
+    assert len(runs) == 4
+    for algo in ("maddpgk", "maddpg"):
+        for seed in (0, 1):
+            assert (
+                sum(
+                    line.startswith(f"| {algo} | simple_spread_v4 | {{N: 3}} | {seed} | {PAPER_STEPS} |")
+                    for line in runs
+                )
+                == 1
+            )
+    hours = {
+        algo: (PAPER_WARMUP / 1000 + (PAPER_STEPS - PAPER_WARMUP) / update) / 3600
+        for algo, update in (("maddpgk", 250.0), ("maddpg", 400.0))
+    }
+    with open(tmp_path / "out" / "spread_estimate.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(row["algo"], row["seed"]) for row in rows] == [
+        ("maddpgk", "0"),
+        ("maddpgk", "1"),
+        ("maddpg", "0"),
+        ("maddpg", "1"),
+    ]
+    for row in rows:
+        assert float(row["cpu_hours"]) == pytest.approx(hours[row["algo"]], rel=1e-12)
+        assert "-m zoo.train" in row["command"] and row["status"] == "to run"
+    total = 2 * hours["maddpgk"] + 2 * hours["maddpg"]
+    # 3 slots: both MADDPG-K runs and the first MADDPG one at once, the second MADDPG one after the first.
+    wall = max(hours["maddpgk"], 2 * hours["maddpg"])
+    assert (
+        f"spread: {total:.1f} CPU-hours (one core each); {wall:.1f} hours of wall clock on a Ray cluster of 3 CPUs"
+        in out
+    )
+    assert "2 measured from 2024-01-02T03:04:05+00:00" in out and "machine: test" in out
+    assert not (tmp_path / "logs").exists()
+
+
+def test_dry_run_names_the_runs_without_a_rate_and_calibrates_only_those(tmp_path, capsys, nothing_runs, monkeypatch):
+    _tiny_rates(tmp_path / "rates.csv", {"maddpgk": 250.0})
+    assert reproduce.main(_dry_run_argv(tmp_path, "--out", str(tmp_path / "out"))) == 0
+    out = capsys.readouterr().out
+    assert "spread: no estimate: no measured rate for maddpg {N: 3}" in out
+    with open(tmp_path / "out" / "spread_estimate.csv") as f:
+        assert {(row["algo"], row["status"], row["cpu_hours"]) for row in csv.DictReader(f)} >= {
+            ("maddpg", "no rate", "")
+        }
+
+    calibrated = []
+
+    def calibrate(algo, env_id, hyperparams):
+        calibrated.append(algo)
+        key = estimate.rate_key(algo, env_id, hyperparams)
+        return estimate.StepRate(key, 2000.0, 500.0, 1100, 2000, "2024-05-06T07:08:09+00:00", "machine: here")
+
+    monkeypatch.setattr(estimate, "calibrate", calibrate)
+    assert reproduce.main(_dry_run_argv(tmp_path, "--calibrate", "--cpus", "1")) == 0
+    assert calibrated == ["maddpg"]
+    rates = estimate.read_rates(tmp_path / "rates.csv")
+    assert sorted((rate.key.algo, rate.update) for rate in rates.values()) == [("maddpg", 500.0), ("maddpgk", 250.0)]
+    hours = (PAPER_WARMUP / 1000 + (PAPER_STEPS - PAPER_WARMUP) / 250) / 1800
+    hours += (PAPER_WARMUP / 2000 + (PAPER_STEPS - PAPER_WARMUP) / 500) / 1800
+    assert f"spread: {hours:.1f} CPU-hours" in capsys.readouterr().out
+
+
+def test_calibration_times_both_phases_and_its_rates_read_back(tmp_path):
+    hyperparams = load_hyperparams(
+        "maddpgk", "simple_spread_v4", {"N": 3}, ["batch_size:32", "train_freq:25", "policy_kwargs:{net_arch: [16]}"]
+    )
+    rate = estimate.calibrate("maddpgk", "simple_spread_v4", hyperparams, warmup_steps=40, update_steps=60)
+    # Both phases rounded up to whole rollouts of train_freq steps.
+    assert (rate.warmup_steps, rate.update_steps) == (50, 75)
+    assert rate.warmup > 0 and rate.update > 0
+    assert rate.key == estimate.rate_key("maddpgk", "simple_spread_v4", hyperparams)
+    assert "batch_size: 32" in rate.key.settings and "N: 3" in rate.key.env_kwargs
+    estimate.write_rates(tmp_path / "rates.csv", [rate])
+    (read,) = estimate.read_rates(tmp_path / "rates.csv").values()
+    assert read.key == rate.key and read.update == pytest.approx(rate.update, abs=0.05)
+    assert read.measured == rate.measured and read.machine.startswith("machine: ")
+
+
+def test_read_rates_rejects_a_bad_rate_naming_its_line(tmp_path):
+    path = _tiny_rates(tmp_path / "rates.csv", {"maddpgk": 250.0, "maddpg": 400.0})
+    lines = path.read_text().splitlines()
+    line = next(i for i, text in enumerate(lines) if ",400.0," in text)
+    lines[line] = lines[line].replace(",400.0,", ",0,")
+    path.write_text("\n".join(lines) + "\n")
+    message = rf"rates.csv, line {line + 1}: update_steps_per_s must be a number > 0, got '0'"
+    with pytest.raises(ValueError, match=message):
+        estimate.read_rates(path)
+    path.write_text("algo,env\n")
+    with pytest.raises(ValueError, match=r"lacks the columns \['env_kwargs'"):
+        estimate.read_rates(path)
+    assert estimate.read_rates(tmp_path / "none.csv") == {}
+
+
+def test_wall_hours_starts_each_run_on_the_first_free_slot():
+    assert estimate.wall_hours([3.0, 1.0, 1.0, 1.0], 2) == 3.0
+    assert estimate.wall_hours([1.0, 1.0, 1.0, 3.0], 2) == 4.0
+    assert estimate.wall_hours([2.0, 2.0], 8) == 2.0
+    with pytest.raises(ValueError, match="slots must be an integer >= 1, got 0"):
+        estimate.wall_hours([1.0], 0)
+
+
+def test_all_figures_is_only_for_a_dry_run(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        reproduce.main(["all", "-f", str(tmp_path)])
+    assert exit_info.value.code == 2
+    assert "'all' is for --dry-run or --calibrate" in capsys.readouterr().err
 
 
 def test_bad_command_line_exits_2_before_any_run(tmp_path, capsys):

@@ -3,7 +3,8 @@
     python -m zoo.reproduce spread --budget quick --out docs/results/quick
     python -m zoo.reproduce tag --budget paper --jobs 16
     python -m zoo.reproduce runtime --budget quick --out docs/results/quick
-    python -m zoo.reproduce spread --budget quick --dry-run      # the runs, without running them
+    python -m zoo.reproduce spread --budget quick --dry-run      # the runs and their CPU-hours, running none
+    python -m zoo.reproduce all --budget paper --backend ray --cpus 64 --dry-run
 
 Figures (:data:`FIGURES`):
 
@@ -41,6 +42,15 @@ Then, in ``--out`` (default ``<log folder>/figures``):
 ``runtime`` writes ``runtime.png``, ``runtime.csv`` and ``runtime.md``: per n and algorithm, the median
 (min-max) over ``repeats`` interleaved measurements of ``learn()`` over ``episodes`` episodes after a
 warm-up past ``learning_starts``, scaled to 100 episodes.
+
+``--dry-run`` checks the plan and prints every run (algorithm, environment arguments, seed, steps) with
+its CPU-hours on one core, from the step rates of ``--rates`` (default ``docs/results/step_rates.csv``,
+which says when and where each was measured; see :mod:`zoo.estimate`), then the CPU-hours of the figure
+and its wall-clock hours with ``--jobs`` runs at a time (default: ``--cpus`` / ``--threads``, ``--cpus``
+the CPUs of this machine or of the cluster); ``all`` does every figure and the total. A run whose rate
+the file lacks has no estimate, and says so; ``--calibrate`` measures those rates (a few thousand steps
+of each distinct algorithm and environment, with the run's hyperparameters) and adds them to the file.
+With ``--out``, ``<figure>_estimate.csv`` holds the rows and each run's command.
 """
 
 from __future__ import annotations
@@ -60,9 +70,9 @@ from typing import Any
 import numpy as np
 
 from sb3_maddpgk.common.checks import check_int
-from zoo import plot, sweep
+from zoo import estimate, plot, sweep
 from zoo.tables import columns_of, markdown_table, write_csv
-from zoo.utils import atomic_write_bytes, atomic_write_text, check_ints, load_run_config, to_yaml
+from zoo.utils import atomic_write_bytes, atomic_write_text, check_ints, kwargs_label, load_run_config, to_yaml
 
 MAX_CYCLES = 25
 """Steps of an MPE episode (the paper's, and mpe2's default)."""
@@ -534,6 +544,198 @@ def write_runtime(
     return files
 
 
+# ------------------------------------------------------------------------------------------------ estimate
+
+
+def rate_keys(planned: Plan) -> dict[Path, tuple[estimate.RateKey, dict[str, Any]]]:
+    """Each run's step-rate key and checked hyperparameters (the budget's overrides on top), by run folder."""
+    from zoo.config import load_hyperparams
+
+    loaded: dict[tuple[str, str], tuple[estimate.RateKey, dict[str, Any]]] = {}
+    keys = {}
+    for run in planned.runs:
+        point = (run.algo, kwargs_label(run.env_kwargs))
+        if point not in loaded:
+            hyperparams = load_hyperparams(run.algo, run.env_id, run.env_kwargs, planned.budget.hyperparams)
+            loaded[point] = estimate.rate_key(run.algo, run.env_id, hyperparams), hyperparams
+        keys[run.path] = loaded[point]
+    return keys
+
+
+ESTIMATE_COLUMNS = (
+    "algo",
+    "env",
+    "env_kwargs",
+    "seed",
+    "steps",
+    "learning_starts",
+    "warmup_steps_per_s",
+    "update_steps_per_s",
+    "cpu_hours",
+    "status",
+)
+"""The printed columns of :func:`estimate_rows`; the CSV adds ``figure``, ``N``, ``observations``,
+``rates_measured`` and ``command``."""
+
+
+def estimate_rows(planned: Plan, rates: Mapping[estimate.RateKey, estimate.StepRate]) -> list[dict[str, Any]]:
+    """One row per run of the plan: what it trains and its CPU-hours on one core from ``rates``
+    (:func:`zoo.estimate.run_seconds`); 0 for a finished run (the sweep skips it), None where ``rates``
+    lacks the run's key."""
+    keys = rate_keys(planned)
+    rows = []
+    for run in planned.runs:
+        key, hyperparams = keys[run.path]
+        rate = rates.get(key)
+        hours = (
+            None
+            if rate is None
+            else estimate.run_seconds(planned.n_timesteps, hyperparams["learning_starts"], rate) / 3600
+        )
+        rows.append(
+            {
+                "figure": planned.figure.name,
+                "algo": run.algo,
+                "env": run.env_id,
+                "N": (hyperparams.get("env_kwargs") or {}).get("N", ""),
+                "observations": planned.observations[run.path],
+                "env_kwargs": to_yaml(run.env_kwargs, flow=True),
+                "seed": run.seed,
+                "steps": planned.n_timesteps,
+                "learning_starts": hyperparams["learning_starts"],
+                "warmup_steps_per_s": None if rate is None else round(rate.warmup, 1),
+                "update_steps_per_s": None if rate is None else round(rate.update, 1),
+                "cpu_hours": 0.0 if run.finished else hours,
+                "status": "finished, skipped" if run.finished else "to run" if rate is not None else "no rate",
+                "rates_measured": "" if rate is None else rate.measured,
+                "command": shlex.join(run.command),
+            }
+        )
+    return rows
+
+
+def estimate_summary(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of :func:`estimate_rows` by algorithm, N and observations: runs and CPU-hours (None where some
+    run has no rate)."""
+    groups: dict[tuple, list[Mapping[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row["algo"], row["N"], row["observations"]), []).append(row)
+    summary = []
+    for (algo, n, observations), mine in groups.items():
+        hours = [row["cpu_hours"] for row in mine]
+        known = None not in hours
+        summary.append(
+            {
+                "algo": algo,
+                "N": n,
+                "observations": observations,
+                "runs": len(mine),
+                "to_run": sum(row["status"] != "finished, skipped" for row in mine),
+                "update_steps_per_s": mine[0]["update_steps_per_s"],
+                "cpu_hours_per_run": max(hours) if known else None,
+                "cpu_hours": sum(hours) if known else None,
+            }
+        )
+    return summary
+
+
+def _rates_line(path: Path, used: Sequence[estimate.StepRate]) -> str:
+    where = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
+    if not used:
+        return f"step rates: {where}: none of this plan's"
+    dates = sorted(rate.measured for rate in used)
+    machines = "; ".join(sorted({rate.machine for rate in used}))
+    return (
+        f"step rates: {where}, {len(used)} measured from {dates[0]} to {dates[-1]} (UTC) "
+        f"by --calibrate ({used[0].warmup_steps} warm-up and {used[0].update_steps} update steps each, one torch "
+        f"thread) on {machines}"
+    )
+
+
+def _hours(value: float | None) -> str:
+    return "missing" if value is None else f"{value:.1f}"
+
+
+def _shown(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    return [{key: "missing" if value is None else value for key, value in row.items()} for row in rows]
+
+
+def dry_run(
+    plans: Sequence[Plan],
+    rates_path: str | Path,
+    calibrate: bool,
+    cpus: int,
+    slots: int,
+    backend: str,
+    out: Path | None,
+) -> list[dict[str, Any]]:
+    """Print each plan's runs and their estimate, from the rates CSV; ``calibrate`` measures the rates it lacks
+    (adding them to it) first. Returns one row per figure (runs, CPU-hours, wall-clock hours).
+
+    :param slots: runs at a time, for the wall-clock hours
+    :param out: where to write ``<figure>_estimate.csv`` (None: nowhere)
+    """
+    from zoo.benchmark.common import set_single_thread
+
+    rates_path = Path(rates_path)
+    rates = estimate.read_rates(rates_path)
+    needed: dict[estimate.RateKey, dict[str, Any]] = {}
+    for planned in plans:
+        keys = rate_keys(planned)
+        for run in planned.runs:
+            if not run.finished:
+                key, hyperparams = keys[run.path]
+                needed.setdefault(key, hyperparams)
+    missing = [key for key in needed if key not in rates]
+    if calibrate and missing:
+        # The runs train with one torch thread each; so does the calibration.
+        set_single_thread(1)
+        for i, key in enumerate(missing, start=1):
+            rate = estimate.calibrate(key.algo, key.env_id, needed[key])
+            rates[key] = rate
+            print(
+                f"[{i}/{len(missing)}] calibrated {key.algo} {key.env_id} {key.env_kwargs}: "
+                f"{rate.warmup:.0f} steps/s warm-up, {rate.update:.0f} steps/s with updates",
+                flush=True,
+            )
+            # Each rate is kept as it comes, so that a stopped calibration continues where it stopped.
+            estimate.write_rates(rates_path, list(rates.values()))
+    print(_rates_line(rates_path, [rates[key] for key in needed if key in rates]))
+    where = f"a Ray cluster of {cpus} CPUs" if backend == "ray" else f"{cpus} CPUs"
+    totals = []
+    for planned in plans:
+        rows = estimate_rows(planned, rates)
+        name = planned.figure.name
+        print(f"\n## {name}: {len(rows)} runs, {planned.budget.name} budget\n")
+        print(markdown_table(_shown(rows), ESTIMATE_COLUMNS))
+        print()
+        print(markdown_table(_shown(estimate_summary(rows))))
+        hours = [row["cpu_hours"] for row in rows if row["status"] != "finished, skipped"]
+        lacking = sorted({f"{row['algo']} {row['env_kwargs']}" for row in rows if row["status"] == "no rate"})
+        cpu = None if lacking else sum(hours)
+        wall = None if lacking else estimate.wall_hours(hours, slots)
+        print(f"\n{name}: {len(hours)} runs to run ({len(rows) - len(hours)} finished, skipped)")
+        if lacking:
+            print(f"{name}: no estimate: no measured rate for {', '.join(lacking)} (--calibrate measures them)")
+        else:
+            print(
+                f"{name}: {cpu:.1f} CPU-hours (one core each); {wall:.1f} hours of wall clock on {where}, "
+                f"{slots} runs at a time"
+            )
+        if out is not None:
+            print(f"table: {write_csv(out / f'{name}_estimate.csv', rows)}")
+        totals.append({"figure": name, "runs": len(rows), "to_run": len(hours), "cpu_hours": cpu, "wall_hours": wall})
+    if len(totals) > 1:
+        known = all(row["cpu_hours"] is not None for row in totals)
+        cpu = sum(row["cpu_hours"] for row in totals) if known else None
+        wall = sum(row["wall_hours"] for row in totals) if known else None
+        print(
+            f"\ntotal: {sum(row['to_run'] for row in totals)} runs to run, {_hours(cpu)} CPU-hours; "
+            f"{_hours(wall)} hours of wall clock on {where}, the figures one after another"
+        )
+    return totals
+
+
 # ------------------------------------------------------------------------------------------------ command line
 
 
@@ -541,7 +743,9 @@ def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m zoo.reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("figure", choices=FIGURE_NAMES, help="the paper's figure")
+    parser.add_argument(
+        "figure", choices=(*FIGURE_NAMES, "all"), help="the paper's figure ('all': every one, with --dry-run)"
+    )
     parser.add_argument("--budget", choices=list(BUDGETS), default="quick")
     parser.add_argument("--sizes", type=int, nargs="+", default=None, help="values of N instead of the budget's")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds instead of the budget's")
@@ -561,11 +765,58 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--repeats", type=int, default=None, help="runtime: interleaved repeats instead of the budget's"
     )
-    parser.add_argument("--dry-run", action="store_true", help="print the runs' commands and run nothing")
+    parser.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print the runs and their CPU-hours from measured step rates, and run nothing (with --out, "
+        "<out>/<figure>_estimate.csv has each run's command too)",
+    )
+    parser.add_argument(
+        "--rates", default=str(estimate.RATES_CSV), help="the step rates of --dry-run (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="measure the step rates --rates lacks for these runs, add them to it, and dry-run",
+    )
+    parser.add_argument(
+        "--cpus", type=int, default=None, help="--dry-run: the CPUs the runs share, for the wall clock (default: here)"
+    )
     parser.add_argument(
         "--plot-only", action="store_true", help="draw the figure from the runs there are, training none"
     )
     return parser
+
+
+def _dry_run_main(parser: argparse.ArgumentParser, args: argparse.Namespace, log_folder: Path, out: Path | None) -> int:
+    """``--dry-run``: the plans of the figure (or of every one), checked, and their estimate."""
+    budget = BUDGETS[args.budget]
+    figures = list(FIGURE_NAMES) if args.figure == "all" else [args.figure]
+    plans = []
+    try:
+        for name in [figure for figure in figures if figure in FIGURES]:
+            sizes = args.sizes if FIGURES[name].sizes or args.figure != "all" else None
+            planned = plan(
+                name, args.budget, log_folder, sizes, args.seeds, args.observations, args.episodes, args.threads
+            )
+            sweep.check_hyperparams(planned.runs, budget.hyperparams)
+            plans.append(planned)
+        if "runtime" in figures:
+            sizes = args.sizes or budget.runtime_sizes
+            episodes, repeats = args.episodes or budget.runtime_episodes, args.repeats or budget.runtime_repeats
+            _check_runtime(sizes, episodes, repeats)
+        cpus = args.cpus or os.cpu_count() or 1
+        slots = args.jobs or max(1, cpus // args.threads)
+        dry_run(plans, args.rates, args.calibrate, cpus, slots, args.backend, out)
+    except (ValueError, TypeError) as error:
+        parser.error(str(error))
+    if "runtime" in figures:
+        print(
+            f"\nruntime: n in {list(sizes)}, {episodes} episodes timed, {repeats} repeats, algos "
+            f"{list(RUNTIME_ALGOS)} and mpe2 alone, in this process; not estimated (no step rate is measured "
+            "for its sizes), and not in the total"
+        )
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -579,12 +830,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--threads must be >= 1, got {args.threads}")
     if args.jobs is not None and args.jobs < 1:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
+    if args.cpus is not None and args.cpus < 1:
+        parser.error(f"--cpus must be >= 1, got {args.cpus}")
+    args.dry_run = args.dry_run or args.calibrate
+    if args.figure == "all" and not args.dry_run:
+        parser.error("'all' is for --dry-run or --calibrate; reproduce one figure at a time")
     budget = BUDGETS[args.budget]
     log_folder = Path(args.log_folder) if args.log_folder else Path("logs") / "reproduce" / args.budget
     out = Path(args.out) if args.out else log_folder / "figures"
     command = shlex.join(["python", "-m", "zoo.reproduce", *argv])
     # The runtime is measured here, the runs train in their own processes: the machine line shows their threads.
     set_single_thread(args.threads)
+
+    if args.dry_run:
+        return _dry_run_main(parser, args, log_folder, out if args.out else None)
 
     if args.figure == "runtime":
         sizes = args.sizes or budget.runtime_sizes
@@ -594,12 +853,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             _check_runtime(sizes, episodes, repeats)
         except ValueError as error:
             parser.error(str(error))
-        if args.dry_run:
-            print(
-                f"runtime: n in {list(sizes)}, {episodes} episodes timed, {repeats} repeats, "
-                f"algos {list(RUNTIME_ALGOS)}"
-            )
-            return 0
         machine = machine_line()
         print(machine)
         rows = runtime(sizes, episodes, repeats)
@@ -621,10 +874,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         sweep.check_hyperparams(planned.runs, budget.hyperparams)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
-    if args.dry_run:
-        for run in planned.runs:
-            print(f"# finished, skipped: {shlex.join(run.command)}" if run.finished else shlex.join(run.command))
-        return 0
     results: list[sweep.RunResult] = []
     if not args.plot_only:
         done = iter(range(1, len(planned.runs) + 1))
