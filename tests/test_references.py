@@ -1,12 +1,13 @@
 import csv
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers.mpe import make_mpe_env
-from zoo import references
+from zoo import plot, references
 from zoo.references import (
     KEY_COLUMNS,
     NoOpPolicy,
@@ -17,6 +18,9 @@ from zoo.references import (
     load_references,
     move_actions,
 )
+from zoo.tables import write_csv
+
+PLOT_FIXTURES = Path(__file__).parent / "fixtures" / "monitor_logs"
 
 
 @pytest.fixture(scope="module")
@@ -161,3 +165,62 @@ def test_cli_rejects_bad_arguments_before_any_episode(argv, message, tmp_path, c
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "r.csv").exists()
+
+
+def write_spread_references(path, noop=-100.0, reference=-20.0):
+    rows = [
+        {
+            **dict.fromkeys(KEY_COLUMNS, 1),
+            "env": "simple_spread_v4",
+            "env_kwargs": "{N: 3}",
+            "policy": policy,
+            "episodes": 10,
+            "seed": 1000,
+            "return_mean": value,
+        }
+        for policy, value in (("no-op", noop), ("random", -110.0), ("reference", reference))
+    ]
+    write_csv(path, rows, KEY_COLUMNS)
+    return path
+
+
+def test_plot_draws_the_references_and_tables_the_gap_closed(tmp_path, capsys):
+    path = write_spread_references(tmp_path / "references.csv")
+    runs = plot.find_runs(PLOT_FIXTURES, ["maddpgk", "maddpg"])
+    curves = plot.learning_curves(runs, bins=10, n_resamples=200)
+    figure = plot.curves_figure(curves, references=load_references(path))
+    lines = {line.get_label(): line.get_ydata()[0] for line in figure.axes[0].get_lines()}
+    assert lines["no-op (eval)"] == -100.0 and lines["random (eval)"] == -110.0
+    assert lines["reference (eval)"] == -20.0
+
+    rows = plot.final_table(curves, n_resamples=200, references=load_references(path))
+    for row in rows:
+        assert row["gap_closed"] == pytest.approx((row["final_mean"] + 100.0) / 80.0)
+    assert (
+        plot.main(
+            [
+                "-f",
+                str(PLOT_FIXTURES),
+                "--algos",
+                "maddpgk",
+                "--out",
+                str(tmp_path / "p.png"),
+                "--references",
+                str(path),
+            ]
+        )
+        == 0
+    )
+    printed = capsys.readouterr().out
+    maddpgk = next(row for row in rows if row["algo"] == "maddpgk")
+    assert "| no-op / reference | gap closed |" in printed
+    assert f"| -100.00 / -20.00 | {maddpgk['gap_closed']:.2f} |" in printed
+
+
+def test_plot_rejects_a_references_file_that_is_not_one(tmp_path, capsys):
+    (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(SystemExit):
+        plot.main(
+            ["-f", str(PLOT_FIXTURES), "--out", str(tmp_path / "p.png"), "--references", str(tmp_path / "bad.csv")]
+        )
+    assert "--references: " in capsys.readouterr().err and not (tmp_path / "p.png").exists()

@@ -9,7 +9,14 @@ environment and environment arguments, one line per algorithm (and ``k``).
 Example::
 
     python -m zoo.plot --log-folder logs --algos maddpgk maddpg --envs simple_spread_v4 \\
-        --out docs/results/spread.png --csv docs/results/spread.csv --threshold -60
+        --out docs/results/spread.png --csv docs/results/spread.csv --threshold -60 \\
+        --references docs/results/references.csv
+
+With ``--references`` (the CSV of ``python -m zoo.references``) each subplot whose environment and arguments
+have references gets their returns as horizontal lines (no-op, random, the hand-coded reference), and the
+final-return table the fraction of the gap from no-op to the reference each final return closes. The
+references are deterministic returns on held-out evaluation seeds; a curve of training episodes carries the
+exploration noise besides.
 
 A run is ``<log folder>/<algo>/<run name>/`` with a ``monitor.csv``. Its environment, seed and group
 (the label of the environment arguments it was asked for, ``N5``) come from its ``config.yml``,
@@ -36,11 +43,18 @@ from scipy import stats
 from sb3_maddpgk.common.checks import check_int
 from wrappers.registry import RetiredEnvError, module_style_id
 from zoo.config import zoo_env_id
+from zoo.references import gap_closed, load_references
 from zoo.tables import markdown_table, write_csv
 from zoo.utils import MONITOR_NAME, atomic_write_bytes, kwargs_label, load_monitor, load_run_config
 
 X_AXES = {"steps": "environment steps", "episodes": "episodes", "time": "seconds"}
 """What the x axis may count, with its axis label."""
+
+REFERENCE_STYLES = {"no-op": ":", "random": "-.", "reference": "--"}
+"""Line style of each reference policy's return."""
+
+References = Mapping[tuple[str, str], Mapping[str, Mapping[str, Any]]]
+"""What :func:`zoo.references.load_references` returns: ``(env id, group) -> policy -> row``."""
 
 
 @dataclass
@@ -289,9 +303,15 @@ def final_table(
     confidence: float = 0.95,
     n_resamples: int = 2000,
     seed: int = 0,
+    references: References | None = None,
 ) -> list[dict[str, Any]]:
     """One row per curve: final return (mean over seeds of each seed's final return, and its
-    bootstrap interval) and, with a ``threshold``, the steps to reach it (None: not reached)."""
+    bootstrap interval) and, with a ``threshold``, the steps to reach it (None: not reached).
+
+    :param references: with the no-op and reference returns of a curve's environment and group, its row gets
+        them as ``noop_return`` and ``reference_return`` and :func:`zoo.references.gap_closed` of its final
+        return as ``gap_closed``
+    """
     rows = []
     for curve in curves:
         finals = curve.finals[~np.isnan(curve.finals)]
@@ -313,6 +333,11 @@ def final_table(
         if threshold is not None:
             row["threshold"] = threshold
             row["steps_to_threshold"] = steps_to_threshold(curve, threshold)
+        by_policy = (references or {}).get((curve.env_id, curve.group), {})
+        if "no-op" in by_policy and "reference" in by_policy:
+            noop, reference = by_policy["no-op"]["return_mean"], by_policy["reference"]["return_mean"]
+            row["noop_return"], row["reference_return"] = noop, reference
+            row["gap_closed"] = gap_closed(final_mean, noop, reference)
         rows.append(row)
     return rows
 
@@ -323,6 +348,9 @@ def final_markdown(rows: Sequence[Mapping[str, Any]], confidence: float = 0.95, 
     has_threshold = any("threshold" in row for row in rows)
     if has_threshold:
         columns.append(f"{x} to {rows[0]['threshold']:g}")
+    has_gap = any("gap_closed" in row for row in rows)
+    if has_gap:
+        columns += ["no-op / reference", "gap closed"]
     cells = []
     for row in rows:
         line = [
@@ -335,6 +363,10 @@ def final_markdown(rows: Sequence[Mapping[str, Any]], confidence: float = 0.95, 
         if has_threshold:
             reached = row.get("steps_to_threshold")
             line.append("not reached" if reached is None else f"{reached:g}")
+        if has_gap and "gap_closed" in row:
+            line += [f"{row['noop_return']:.2f} / {row['reference_return']:.2f}", f"{row['gap_closed']:.2f}"]
+        elif has_gap:
+            line += ["-", "-"]
         cells.append(dict(zip(columns, line)))
     return markdown_table(cells, columns)
 
@@ -370,9 +402,10 @@ def plot_curves(
     dpi: int = 120,
     panels: Sequence[tuple[str, str]] | None = None,
     ncols: int | None = None,
+    references: References | None = None,
 ) -> Path:
     """Draw :func:`curves_figure` and write it as a PNG atomically."""
-    figure = curves_figure(curves, threshold, x, title, panels, ncols)
+    figure = curves_figure(curves, threshold, x, title, panels, ncols, references)
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=dpi)
     return atomic_write_bytes(out_png, buffer.getvalue())
@@ -385,12 +418,15 @@ def curves_figure(
     title: str | None = None,
     panels: Sequence[tuple[str, str]] | None = None,
     ncols: int | None = None,
+    references: References | None = None,
 ) -> Figure:
     """One subplot per (environment, group), one line and band per label.
 
     :param panels: the ``(env id, group)`` of the first subplots, in order (the others follow, sorted;
         default: every one, sorted)
     :param ncols: subplots per row (default: up to 3)
+    :param references: the reference returns (:func:`zoo.references.load_references`), drawn as horizontal
+        lines in the subplots of their environment and group
     """
     if not curves:
         raise ValueError("no curves to plot: no run with episodes matched")
@@ -416,6 +452,9 @@ def curves_figure(
             ax.fill_between(curve.steps, curve.low, curve.high, color=color, alpha=0.25, linewidth=0)
         if threshold is not None:
             ax.axhline(threshold, color="0.4", linestyle="--", linewidth=1)
+        for policy, row in (references or {}).get((env_id, group), {}).items():
+            style = REFERENCE_STYLES.get(policy, "-")
+            ax.axhline(row["return_mean"], color="0.2", linestyle=style, linewidth=1, label=f"{policy} (eval)")
         ax.set_title(f"{env_id} {group}".strip())
         ax.set_xlabel(X_AXES.get(x, x))
         ax.set_ylabel("team episode return")
@@ -441,10 +480,13 @@ def plot_runs(
     title: str | None = None,
     panels: Sequence[tuple[str, str]] | None = None,
     ncols: int | None = None,
+    references: References | None = None,
 ) -> list[Curve]:
     """:func:`learning_curves` of ``runs`` drawn by :func:`plot_curves`; returns the curves."""
     curves = learning_curves(runs, bins=bins, last=last, confidence=confidence, n_resamples=n_resamples, seed=seed)
-    plot_curves(curves, out_png, threshold=threshold, x=x, title=title, panels=panels, ncols=ncols)
+    plot_curves(
+        curves, out_png, threshold=threshold, x=x, title=title, panels=panels, ncols=ncols, references=references
+    )
     return curves
 
 
@@ -464,6 +506,11 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--n-resamples", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=0, help="of the bootstrap")
     parser.add_argument("--title", default=None)
+    parser.add_argument(
+        "--references",
+        default=None,
+        help="reference returns to draw and to measure the gap closed against (python -m zoo.references's CSV)",
+    )
     parser.add_argument("--out", required=True, help="the PNG to write")
     parser.add_argument("--csv", default=None, help="the curves' points as CSV")
     parser.add_argument(
@@ -473,7 +520,12 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = make_parser().parse_args(argv)
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    try:
+        references = load_references(args.references) if args.references else None
+    except (OSError, ValueError) as error:
+        parser.error(f"--references: {error}")
     runs = find_runs(args.log_folder, args.algos, args.envs, args.run_glob, args.x)
     if not runs:
         print(f"no runs with a {MONITOR_NAME} under {args.log_folder}/{{{','.join(args.algos)}}}/{args.run_glob}")
@@ -489,8 +541,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.n_resamples,
         args.seed,
         args.title,
+        references=references,
     )
-    rows = final_table(curves, args.threshold, args.confidence, args.n_resamples, args.seed)
+    rows = final_table(curves, args.threshold, args.confidence, args.n_resamples, args.seed, references)
     print(final_markdown(rows, args.confidence, args.x))
     print(f"plot: {args.out}")
     if args.csv:
