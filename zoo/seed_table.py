@@ -26,24 +26,10 @@ import torch as th
 from sb3_maddpgk import MADDPGK
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers import make_mpe_env
+from zoo.references import NoOpPolicy, RandomPolicy
 
 EVAL_SEED_OFFSET = 1000
 """Seed ``s`` is evaluated on an env seeded ``1000 + s``."""
-
-
-class FixedPolicy:
-    """SB3's ``predict`` for a policy that ignores its observations: every agent idle, or uniform random actions."""
-
-    def __init__(self, env, kind: str, seed: int = 0):
-        self.action_space = env.action_space
-        self.kind = kind
-        self.rng = np.random.default_rng(seed)
-
-    def predict(self, obs, state=None, episode_start=None, deterministic=True):
-        shape = (obs.shape[0], *self.action_space.shape)
-        if self.kind == "no-op":
-            return np.zeros(shape, dtype=np.int64), state
-        return self.rng.integers(0, self.action_space.nvec, size=shape), state
 
 
 def evaluate(policy, n_agents: int, seed: int, episodes: int) -> tuple[float, float]:
@@ -57,8 +43,8 @@ def run(seeds: Sequence[int], n_agents: int, k: int, chunk: int, chunks: int, ep
     rows = []
     for seed in seeds:
         probe = make_mpe_env("simple_spread_v4", N=n_agents, seed=EVAL_SEED_OFFSET + seed)
-        for kind in ("no-op", "random"):
-            mean, std = evaluate(FixedPolicy(probe, kind, seed), n_agents, seed, episodes)
+        for kind, policy in (("no-op", NoOpPolicy(probe)), ("random", RandomPolicy(probe, seed))):
+            mean, std = evaluate(policy, n_agents, seed, episodes)
             rows.append({"seed": seed, "steps": 0, "policy": kind, "return_mean": mean, "return_std": std})
         probe.close()
         model = MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=n_agents, seed=seed), k=k, seed=seed)
