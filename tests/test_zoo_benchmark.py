@@ -1,6 +1,7 @@
 """The benchmark scripts' own logic: goals, timed steps and the figures they write (no timing here)."""
 
-import numpy as np
+import mmap
+
 import pytest
 
 from zoo.benchmark import breakdown, throughput
@@ -150,17 +151,21 @@ def test_leak_refuses_a_run_too_short_for_a_slope_before_any_work(tmp_path, caps
 def test_leak_rss_reader_sees_memory_this_process_writes():
     from zoo.benchmark import leak
 
+    if not hasattr(mmap, "MAP_ANONYMOUS"):
+        pytest.skip("needs anonymous private mappings (POSIX)")
     source, read_rss = leak.rss_reader()
     rss, anon = read_rss()
-    # Every page written (calloc'd zeros may stay unmapped until touched, so bytearray(n) is not enough).
-    block = np.ones(64 << 20, dtype=np.uint8)
+    # A fresh anonymous mapping, every page written: memory the allocator kept from freed blocks may already be
+    # resident (after other tests, np.ones(64 MiB) left the RSS unchanged), and calloc'd zeros may stay unmapped.
+    block = mmap.mmap(-1, 64 << 20, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)  # private: not shmem
+    block.write(b"\x01" * (64 << 20))
     rss_after, anon_after = read_rss()
     assert source and rss > 0
     if source != "ru_maxrss (peak)":
         assert rss_after - rss >= 48 << 20
     if anon is not None:
         assert 0 < anon < rss and anon_after - anon >= 48 << 20
-    del block
+    block.close()
 
 
 @pytest.mark.slow
