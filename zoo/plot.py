@@ -1,7 +1,18 @@
 """Learning curves and final returns of zoo runs (``python -m zoo.plot``).
 
-Every run's ``monitor.csv`` gives the team return ``r`` of each episode and its length ``l``; the
-x axis is the cumulative number of environment steps (or episodes, or seconds). Each run's episodes
+``--source`` picks what a curve follows: ``evaluations``, the deterministic evaluations on a held-out env
+that each run's ``evaluations.npz`` holds (SB3's ``EvalCallback`` format, ``timesteps [n_evals]`` and
+``results [n_evals, n_eval_episodes]``), or ``training``, the training episodes of its ``monitor.csv``. The
+default is ``evaluations`` where every selected run has an ``evaluations.npz`` (and the x axis counts
+steps), else ``training``; the y label says which. ``--panels both`` draws the evaluation curves in the top
+row and the training curves beneath, the references in both.
+
+With evaluations, a run's curve is the mean over its evaluation episodes at each evaluation timestep; the
+seeds of a line are aggregated on the timesteps they all share (the mean and the bootstrap interval below),
+the final return is the last shared evaluation and the steps to the threshold are read off that curve.
+
+With training episodes, every run's ``monitor.csv`` gives the team return ``r`` of each episode and its
+length ``l``; the x axis is the cumulative number of environment steps (or episodes, or seconds). Each run's episodes
 are averaged in bins of a common grid, and each grid point gets the mean over seeds with a bootstrap
 confidence interval (scipy.stats.bootstrap, percentile method, fixed seed). One subplot per
 environment and environment arguments, one line per algorithm (and ``k``).
@@ -10,7 +21,7 @@ Example::
 
     python -m zoo.plot --log-folder logs --algos maddpgk maddpg --envs simple_spread_v4 \\
         --out docs/results/spread.png --csv docs/results/spread.csv --threshold -60 \\
-        --references docs/results/references.csv
+        --references docs/results/references.csv --panels both
 
 With ``--references`` (the CSV of ``python -m zoo.references``) each subplot whose environment and arguments
 have references gets their returns as horizontal lines (no-op, random, the hand-coded reference), and the
@@ -18,9 +29,9 @@ final-return table the fraction of the gap from no-op to the reference each fina
 references are deterministic returns on held-out evaluation seeds; a curve of training episodes carries the
 exploration noise besides.
 
-A run is ``<log folder>/<algo>/<run name>/`` with a ``monitor.csv``. Its environment, seed and group
-(the label of the environment arguments it was asked for, ``N5``) come from its ``config.yml``,
-else from a sweep's run name ``<env id>_<label>_s<seed>``.
+A run is ``<log folder>/<algo>/<run name>/`` with a ``monitor.csv`` (and, for evaluations, an
+``evaluations.npz``). Its environment, seed and group (the label of the environment arguments it was
+asked for, ``N5``) come from its ``config.yml``, else from a sweep's run name ``<env id>_<label>_s<seed>``.
 """
 
 from __future__ import annotations
@@ -49,6 +60,12 @@ from zoo.utils import MONITOR_NAME, atomic_write_bytes, kwargs_label, load_monit
 
 X_AXES = {"steps": "environment steps", "episodes": "episodes", "time": "seconds"}
 """What the x axis may count, with its axis label."""
+
+SOURCES = {"evaluations": "evaluation return", "training": "training episode return"}
+"""What a curve may follow, with its y label: the deterministic evaluations or the training episodes."""
+
+EVALUATIONS_NAME = "evaluations.npz"
+"""The file of a run's deterministic evaluations (:class:`zoo.callbacks.EvalCallback`)."""
 
 REFERENCE_STYLES = {"no-op": ":", "random": "-.", "reference": "--"}
 """Line style of each reference policy's return."""
@@ -91,6 +108,8 @@ class Curve:
     (the last bin with episodes carried forward over empty ones); ``mean``, ``low``, ``high`` are
     the mean over seeds and its confidence interval at ``steps[j]``, the bin's right edge.
     ``finals[s]`` is the mean return of seed ``s`` over the last ``last`` fraction of the grid.
+    A curve of evaluations (``source="evaluations"``, :func:`evaluation_curves`) has the shared evaluation
+    timesteps as ``steps``, each seed's mean evaluation return there as ``per_seed`` and its last as ``finals``.
     """
 
     algo: str
@@ -104,6 +123,7 @@ class Curve:
     per_seed: np.ndarray
     finals: np.ndarray
     seeds: list[int | None] = field(default_factory=list)
+    source: str = "training"
 
     @property
     def n_seeds(self) -> int:
@@ -143,16 +163,8 @@ def _k_label(k: Any) -> str:
     return str(k)
 
 
-def load_run(path: str | Path, algo: str, x: str = "steps") -> RunCurve:
-    """The episodes of the run in ``path`` (a folder with ``monitor.csv``).
-
-    :param x: ``"steps"`` (cumulative ``l``), ``"episodes"`` or ``"time"`` (``t``)
-    :raises ValueError: the run's environment cannot be told
-    """
-    if x not in X_AXES:
-        raise ValueError(f"x must be one of {list(X_AXES)}, got {x!r}")
-    path = Path(path)
-    data = load_monitor(path / MONITOR_NAME if (path / MONITOR_NAME).is_file() else path)
+def _run_identity(path: Path, algo: str) -> tuple[str, str, int | None, str]:
+    """The environment, group, seed and label of the run in ``path``, from its config.yml or its name."""
     config = load_run_config(path)
     env_id = config.get("env") or _env_from_name(path.name)
     if env_id is None:
@@ -168,6 +180,20 @@ def load_run(path: str | Path, algo: str, x: str = "steps") -> RunCurve:
     k = (config.get("hyperparams") or {}).get("k", "absent")
     if algo == "maddpgk" and k != "absent":
         label = f"{algo} (k={_k_label(k)})"
+    return env_id, group or "", seed, label
+
+
+def load_run(path: str | Path, algo: str, x: str = "steps") -> RunCurve:
+    """The episodes of the run in ``path`` (a folder with ``monitor.csv``).
+
+    :param x: ``"steps"`` (cumulative ``l``), ``"episodes"`` or ``"time"`` (``t``)
+    :raises ValueError: the run's environment cannot be told
+    """
+    if x not in X_AXES:
+        raise ValueError(f"x must be one of {list(X_AXES)}, got {x!r}")
+    path = Path(path)
+    data = load_monitor(path / MONITOR_NAME if (path / MONITOR_NAME).is_file() else path)
+    env_id, group, seed, label = _run_identity(path, algo)
     returns = data["r"]
     if x == "steps":
         xs = np.cumsum(data["l"])
@@ -175,7 +201,40 @@ def load_run(path: str | Path, algo: str, x: str = "steps") -> RunCurve:
         xs = np.arange(1, len(returns) + 1, dtype=np.float64)
     else:
         xs = data["t"]
-    return RunCurve(algo, env_id, group or "", seed, xs, returns, label, path)
+    return RunCurve(algo, env_id, group, seed, xs, returns, label, path)
+
+
+def load_evaluations(path: str | Path, algo: str) -> RunCurve:
+    """The deterministic evaluations of the run in ``path`` (a folder with ``evaluations.npz``): ``x`` the
+    evaluation timesteps, ``returns`` the mean over each evaluation's episodes.
+
+    :raises ValueError: the run has no ``evaluations.npz``, its arrays are not of SB3's shapes or its timesteps
+        do not increase
+    """
+    path = Path(path)
+    file = path / EVALUATIONS_NAME
+    if not file.is_file():
+        raise ValueError(f"the run {path} has no {EVALUATIONS_NAME}: plot its training episodes (--source training)")
+    with np.load(file) as data:
+        if "timesteps" not in data or "results" not in data:
+            raise ValueError(f"{file} must hold the arrays 'timesteps' and 'results', got {sorted(data.files)}")
+        timesteps, results = np.asarray(data["timesteps"], dtype=np.float64), np.asarray(data["results"])
+    if timesteps.ndim != 1 or results.ndim != 2 or len(results) != len(timesteps):
+        raise ValueError(
+            f"{file}: results must be [n_evals, n_eval_episodes] with n_evals = len(timesteps), "
+            f"got timesteps {timesteps.shape} and results {results.shape}"
+        )
+    if np.any(np.diff(timesteps) <= 0):
+        raise ValueError(f"{file}: the evaluation timesteps must increase, got {timesteps.tolist()}")
+    env_id, group, seed, label = _run_identity(path, algo)
+    return RunCurve(algo, env_id, group, seed, timesteps, results.mean(axis=1), label, path)
+
+
+def default_source(runs: Sequence[RunCurve], x: str = "steps") -> str:
+    """``"evaluations"`` where the x axis counts steps and every run has an ``evaluations.npz``, else
+    ``"training"``."""
+    has_evaluations = all(run.path is not None and (run.path / EVALUATIONS_NAME).is_file() for run in runs)
+    return "evaluations" if runs and x == "steps" and has_evaluations else "training"
 
 
 def find_runs(
@@ -291,6 +350,61 @@ def learning_curves(
     return curves
 
 
+def evaluation_curves(
+    runs: Sequence[RunCurve],
+    confidence: float = 0.95,
+    n_resamples: int = 2000,
+    seed: int = 0,
+) -> list[Curve]:
+    """Group runs of :func:`load_evaluations` by (environment, group, label) and put each group's seeds on the
+    evaluation timesteps they all share (those of one schedule, or the common ones of runs that differ).
+
+    A seed's final return is its evaluation at the last shared timestep.
+
+    :param confidence: of the bootstrap interval
+    :param n_resamples: of the bootstrap
+    :param seed: of the bootstrap's generator, so that a plot is reproducible
+    :raises ValueError: the seeds of a line share no evaluation timestep (naming the run that leaves none)
+    """
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    lines: dict[tuple[str, str, str], list[RunCurve]] = {}
+    for run in runs:
+        if len(run.x):
+            lines.setdefault((run.env_id, run.group, run.label), []).append(run)
+    curves = []
+    for (env_id, group, label), members in sorted(lines.items()):
+        members = sorted(members, key=lambda run: (run.seed is None, run.seed or 0))
+        common = members[0].x
+        for run in members[1:]:
+            shared = np.intersect1d(common, run.x)
+            if not len(shared):
+                raise ValueError(
+                    f"the run {run.path or run.seed} of {label} on {f'{env_id} {group}'.strip()} shares no evaluation "
+                    f"timestep with the seeds before it: it has {run.x.tolist()}, they share {common.tolist()}"
+                )
+            common = shared
+        per_seed = np.stack([run.returns[np.isin(run.x, common)] for run in members])
+        low, high = _bootstrap(per_seed, confidence, n_resamples, seed)
+        curves.append(
+            Curve(
+                members[0].algo,
+                label,
+                env_id,
+                group,
+                common,
+                per_seed.mean(axis=0),
+                np.asarray(low, dtype=np.float64),
+                np.asarray(high, dtype=np.float64),
+                per_seed,
+                per_seed[:, -1].copy(),
+                [run.seed for run in members],
+                "evaluations",
+            )
+        )
+    return curves
+
+
 def steps_to_threshold(curve: Curve, threshold: float) -> float | None:
     """The first grid step where the mean over seeds reaches ``threshold``, or None."""
     reached = np.flatnonzero(curve.mean >= threshold)
@@ -342,9 +456,17 @@ def final_table(
     return rows
 
 
-def final_markdown(rows: Sequence[Mapping[str, Any]], confidence: float = 0.95, x: str = "steps") -> str:
-    """The rows of :func:`final_table` as a Markdown table."""
-    columns = ["env", "group", "algo", "seeds", f"final return ({confidence:.0%} CI)"]
+def final_markdown(
+    rows: Sequence[Mapping[str, Any]], confidence: float = 0.95, x: str = "steps", source: str = "training"
+) -> str:
+    """The rows of :func:`final_table` as a Markdown table.
+
+    :param source: what the curves follow (:data:`SOURCES`): the final return of evaluations is the last one
+    """
+    if source not in SOURCES:
+        raise ValueError(f"source must be one of {list(SOURCES)}, got {source!r}")
+    final = "final return" if source == "training" else "last evaluation"
+    columns = ["env", "group", "algo", "seeds", f"{final} ({confidence:.0%} CI)"]
     has_threshold = any("threshold" in row for row in rows)
     if has_threshold:
         columns.append(f"{x} to {rows[0]['threshold']:g}")
@@ -403,9 +525,10 @@ def plot_curves(
     panels: Sequence[tuple[str, str]] | None = None,
     ncols: int | None = None,
     references: References | None = None,
+    below: Sequence[Curve] | None = None,
 ) -> Path:
     """Draw :func:`curves_figure` and write it as a PNG atomically."""
-    figure = curves_figure(curves, threshold, x, title, panels, ncols, references)
+    figure = curves_figure(curves, threshold, x, title, panels, ncols, references, below)
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=dpi)
     return atomic_write_bytes(out_png, buffer.getvalue())
@@ -419,52 +542,74 @@ def curves_figure(
     panels: Sequence[tuple[str, str]] | None = None,
     ncols: int | None = None,
     references: References | None = None,
+    below: Sequence[Curve] | None = None,
 ) -> Figure:
-    """One subplot per (environment, group), one line and band per label.
+    """One subplot per (environment, group), one line and band per label; the y label says what the curves
+    follow (:data:`SOURCES`).
 
     :param panels: the ``(env id, group)`` of the first subplots, in order (the others follow, sorted;
         default: every one, sorted)
     :param ncols: subplots per row (default: up to 3)
     :param references: the reference returns (:func:`zoo.references.load_references`), drawn as horizontal
         lines in the subplots of their environment and group
+    :param below: more curves (the training episodes beneath the evaluations), drawn in rows of their own under
+        those of ``curves``, subplot for subplot
     """
     if not curves:
         raise ValueError("no curves to plot: no run with episodes matched")
-    present = {(curve.env_id, curve.group) for curve in curves}
+    blocks = [curves] if below is None else [curves, below]
+    present = {(curve.env_id, curve.group) for block in blocks for curve in block}
     if panels is None:
         panels = sorted(present)
     else:
         panels = [panel for panel in panels if panel in present] + sorted(present - set(panels))
-    labels = sorted({curve.label for curve in curves})
+    labels = sorted({curve.label for block in blocks for curve in block})
     colors = {label: f"C{i % 10}" for i, label in enumerate(labels)}
     check_int("ncols", ncols, allow_none=True)
     ncols = min(ncols or 3, len(panels))
     nrows = math.ceil(len(panels) / ncols)
     # A Figure without pyplot draws headless (Agg) and leaves matplotlib's global state alone.
-    figure = Figure(figsize=(5 * ncols, 3.6 * nrows), layout="constrained")
-    axes = figure.subplots(nrows, ncols, squeeze=False).ravel()
-    for ax, (env_id, group) in zip(axes, panels):
-        for curve in curves:
-            if (curve.env_id, curve.group) != (env_id, group):
-                continue
-            color = colors[curve.label]
-            ax.plot(curve.steps, curve.mean, color=color, label=f"{curve.label} ({curve.n_seeds} seeds)")
-            ax.fill_between(curve.steps, curve.low, curve.high, color=color, alpha=0.25, linewidth=0)
-        if threshold is not None:
-            ax.axhline(threshold, color="0.4", linestyle="--", linewidth=1)
-        for policy, row in (references or {}).get((env_id, group), {}).items():
-            style = REFERENCE_STYLES.get(policy, "-")
-            ax.axhline(row["return_mean"], color="0.2", linestyle=style, linewidth=1, label=f"{policy} (eval)")
-        ax.set_title(f"{env_id} {group}".strip())
-        ax.set_xlabel(X_AXES.get(x, x))
-        ax.set_ylabel("team episode return")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
-    for ax in axes[len(panels) :]:
-        ax.set_visible(False)
+    figure = Figure(figsize=(5 * ncols, 3.6 * nrows * len(blocks)), layout="constrained")
+    grid = figure.subplots(nrows * len(blocks), ncols, squeeze=False)
+    for b, block in enumerate(blocks):
+        axes = grid[b * nrows : (b + 1) * nrows].ravel()
+        for ax, panel in zip(axes, panels):
+            _draw_panel(ax, block, panel, colors, threshold, x, references)
+        for ax in axes[len(panels) :]:
+            ax.set_visible(False)
     if title:
         figure.suptitle(title)
     return figure
+
+
+def _draw_panel(
+    ax: Any,
+    curves: Sequence[Curve],
+    panel: tuple[str, str],
+    colors: Mapping[str, str],
+    threshold: float | None,
+    x: str,
+    references: References | None,
+) -> None:
+    env_id, group = panel
+    sources = set()
+    for curve in curves:
+        if (curve.env_id, curve.group) != panel:
+            continue
+        sources.add(curve.source)
+        color = colors[curve.label]
+        ax.plot(curve.steps, curve.mean, color=color, label=f"{curve.label} ({curve.n_seeds} seeds)")
+        ax.fill_between(curve.steps, curve.low, curve.high, color=color, alpha=0.25, linewidth=0)
+    if threshold is not None:
+        ax.axhline(threshold, color="0.4", linestyle="--", linewidth=1)
+    for policy, row in (references or {}).get(panel, {}).items():
+        style = REFERENCE_STYLES.get(policy, "-")
+        ax.axhline(row["return_mean"], color="0.2", linestyle=style, linewidth=1, label=f"{policy} (eval)")
+    ax.set_title(f"{env_id} {group}".strip())
+    ax.set_xlabel(X_AXES.get(x, x))
+    ax.set_ylabel(" / ".join(SOURCES.get(source, source) for source in sorted(sources)) or "team return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
 
 
 def plot_runs(
@@ -499,8 +644,23 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--envs", nargs="+", default=None, type=env_filter, help="environment ids (default: all found)")
     parser.add_argument("--run-glob", default="*", help="run folders to take, e.g. 'simple_spread_v4_N5_*'")
     parser.add_argument("--x", choices=list(X_AXES), default="steps")
+    parser.add_argument(
+        "--source",
+        choices=list(SOURCES),
+        default=None,
+        help="what the curves and the final-return table follow (default: evaluations where every run has an "
+        f"{EVALUATIONS_NAME} and --x is steps, else training)",
+    )
+    parser.add_argument(
+        "--panels",
+        choices=["one", "both"],
+        default="one",
+        help="both: the evaluation curves in the top row, the training curves beneath",
+    )
     parser.add_argument("--bins", type=int, default=100, help="points of the common grid")
-    parser.add_argument("--last", type=float, default=0.1, help="fraction of the grid that makes the final return")
+    parser.add_argument(
+        "--last", type=float, default=0.1, help="fraction of the grid that makes the final return of training episodes"
+    )
     parser.add_argument("--threshold", type=float, default=None, help="return whose first crossing is reported")
     parser.add_argument("--confidence", type=float, default=0.95)
     parser.add_argument("--n-resamples", type=int, default=2000)
@@ -530,21 +690,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not runs:
         print(f"no runs with a {MONITOR_NAME} under {args.log_folder}/{{{','.join(args.algos)}}}/{args.run_glob}")
         return 1
-    curves = plot_runs(
-        runs,
-        args.out,
-        args.threshold,
-        args.x,
-        args.bins,
-        args.last,
-        args.confidence,
-        args.n_resamples,
-        args.seed,
-        args.title,
-        references=references,
-    )
+    source = args.source or default_source(runs, args.x)
+    if (source == "evaluations" or args.panels == "both") and args.x != "steps":
+        parser.error(
+            f"--x {args.x}: evaluations are at timesteps, so --source evaluations and --panels both need --x steps"
+        )
+    try:
+        evaluations = (
+            [load_evaluations(run.path, run.algo) for run in runs]
+            if source == "evaluations" or args.panels == "both"
+            else []
+        )
+        evaluated = evaluation_curves(evaluations, args.confidence, args.n_resamples, args.seed)
+    except ValueError as error:
+        parser.error(str(error))
+    trained = []
+    if source == "training" or args.panels == "both":
+        trained = learning_curves(runs, args.bins, args.last, args.confidence, args.n_resamples, args.seed)
+    curves = evaluated if source == "evaluations" else trained
+    drawn, below = (evaluated, trained) if args.panels == "both" else (curves, None)
+    plot_curves(drawn, args.out, args.threshold, args.x, args.title, references=references, below=below)
     rows = final_table(curves, args.threshold, args.confidence, args.n_resamples, args.seed, references)
-    print(final_markdown(rows, args.confidence, args.x))
+    print(final_markdown(rows, args.confidence, args.x, source))
     print(f"plot: {args.out}")
     if args.csv:
         write_csv(args.csv, curve_rows(curves), CURVE_COLUMNS)
