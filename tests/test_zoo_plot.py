@@ -176,3 +176,125 @@ def test_panels_come_in_the_order_asked_with_the_columns_asked():
     ]
     with pytest.raises(ValueError, match="ncols must be an integer >= 1 or None, got 0"):
         plot.curves_figure(curves, ncols=0)
+
+
+def write_run(folder, algo, seed, timesteps=None, results=None, k=2):
+    """A run of 8 training episodes of 25 steps returning -90 + i + seed, and evaluations when given."""
+    path = folder / algo / f"simple_spread_v4_N3_s{seed}"
+    path.mkdir(parents=True)
+    write_monitor(path / "monitor.csv", [(-90.0 + i + seed, 25, i) for i in range(8)])
+    (path / "config.yml").write_text(
+        f"env: simple_spread_v4\nseed: {seed}\nenv_kwargs:\n  N: 3\nhyperparams:\n  k: {k}\n"
+    )
+    if timesteps is not None:
+        np.savez(path / "evaluations.npz", timesteps=np.asarray(timesteps), results=np.asarray(results))
+    return path
+
+
+# Two seeds evaluated at 50, 100, 150 steps on two episodes each.
+EVALUATIONS = {
+    0: [[-60.0, -58.0], [-40.0, -44.0], [-30.0, -20.0]],
+    1: [[-62.0, -64.0], [-50.0, -46.0], [-24.0, -22.0]],
+}
+
+
+@pytest.fixture
+def evaluated(tmp_path):
+    for seed, results in EVALUATIONS.items():
+        write_run(tmp_path, "maddpgk", seed, [50, 100, 150], results)
+    return tmp_path
+
+
+def test_evaluation_curve_is_the_mean_of_each_evaluations_episodes(evaluated):
+    runs = [plot.load_evaluations(run.path, run.algo) for run in plot.find_runs(evaluated, ["maddpgk"])]
+    assert runs[0].x.tolist() == [50.0, 100.0, 150.0] and runs[0].returns.tolist() == [-59.0, -42.0, -25.0]
+    (curve,) = plot.evaluation_curves(runs, n_resamples=200)
+    assert (curve.source, curve.label, curve.group, curve.seeds) == ("evaluations", "maddpgk (k=2)", "N3", [0, 1])
+    assert curve.steps.tolist() == [50.0, 100.0, 150.0]
+    np.testing.assert_allclose(curve.per_seed, [[-59.0, -42.0, -25.0], [-63.0, -48.0, -23.0]])
+    np.testing.assert_allclose(curve.mean, [-61.0, -45.0, -24.0])
+    assert np.all(curve.low <= curve.mean) and np.all(curve.mean <= curve.high)
+    assert np.all(curve.low >= curve.per_seed.min(axis=0)) and np.all(curve.high <= curve.per_seed.max(axis=0))
+
+
+def test_final_table_of_evaluations_is_the_last_evaluation(evaluated):
+    runs = [plot.load_evaluations(run.path, run.algo) for run in plot.find_runs(evaluated, ["maddpgk"])]
+    curves = plot.evaluation_curves(runs, n_resamples=200)
+    (row,) = plot.final_table(curves, threshold=-50, n_resamples=200)
+    assert row["final_mean"] == pytest.approx(-24.0)
+    assert -25.0 <= row["final_low"] <= -24.0 <= row["final_high"] <= -23.0
+    # the mean crosses -50 first at the second evaluation
+    assert row["steps_to_threshold"] == 100.0
+    table = plot.final_markdown([row], source="evaluations")
+    assert "last evaluation (95% CI)" in table and "| maddpgk (k=2) | 2 | -24.00 [" in table
+    with pytest.raises(ValueError, match=r"source must be one of \['evaluations', 'training'\], got 'eval'"):
+        plot.final_markdown([row], source="eval")
+
+
+def test_evaluations_are_aligned_on_the_shared_timesteps_or_refused(tmp_path):
+    early = write_run(tmp_path, "maddpgk", 0, [50, 100, 150], EVALUATIONS[0])
+    late = write_run(tmp_path, "maddpgk", 1, [100, 150, 200], [[-1.0, -3.0], [-5.0, -7.0], [0.0, 0.0]])
+    (curve,) = plot.evaluation_curves([plot.load_evaluations(early, "maddpgk"), plot.load_evaluations(late, "maddpgk")])
+    assert curve.steps.tolist() == [100.0, 150.0]
+    np.testing.assert_allclose(curve.per_seed, [[-42.0, -25.0], [-2.0, -6.0]])
+    np.testing.assert_allclose(curve.finals, [-25.0, -6.0])
+    apart = write_run(tmp_path, "maddpgk", 2, [300], [[0.0, 1.0]])
+    with pytest.raises(
+        ValueError, match=r"the run .*simple_spread_v4_N3_s2 of maddpgk \(k=2\) .* shares no evaluation"
+    ):
+        plot.evaluation_curves([plot.load_evaluations(path, "maddpgk") for path in (early, late, apart)])
+
+
+def test_evaluations_of_a_wrong_shape_or_missing_are_refused(tmp_path):
+    bare = write_run(tmp_path, "maddpgk", 0)
+    with pytest.raises(ValueError, match=r"simple_spread_v4_N3_s0 has no evaluations.npz"):
+        plot.load_evaluations(bare, "maddpgk")
+    np.savez(bare / "evaluations.npz", timesteps=np.array([50, 100]), results=np.zeros((3, 2)))
+    with pytest.raises(ValueError, match=r"got timesteps \(2,\) and results \(3, 2\)"):
+        plot.load_evaluations(bare, "maddpgk")
+    np.savez(bare / "evaluations.npz", timesteps=np.array([100, 50]), results=np.zeros((2, 2)))
+    with pytest.raises(ValueError, match=r"timesteps must increase, got \[100.0, 50.0\]"):
+        plot.load_evaluations(bare, "maddpgk")
+
+
+def test_the_default_source_is_evaluations_where_every_run_has_them(tmp_path, evaluated, capsys):
+    runs = plot.find_runs(evaluated, ["maddpgk"])
+    assert plot.default_source(runs) == "evaluations"
+    assert plot.default_source(runs, x="episodes") == "training"
+    argv = ["-f", str(evaluated), "--algos", "maddpgk", "--out", str(tmp_path / "e.png"), "--n-resamples", "100"]
+    assert plot.main([*argv, "--csv", str(tmp_path / "e.csv")]) == 0
+    assert "last evaluation" in capsys.readouterr().out
+    with open(tmp_path / "e.csv") as f:
+        assert [float(row["mean"]) for row in csv.DictReader(f)] == [-61.0, -45.0, -24.0]
+    write_run(evaluated, "maddpgk", 2)  # no evaluations.npz
+    assert plot.default_source(plot.find_runs(evaluated, ["maddpgk"])) == "training"
+    assert plot.main([*argv, "--bins", "2"]) == 0
+    assert "final return (95% CI)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        plot.main([*argv, "--source", "evaluations"])
+    assert "simple_spread_v4_N3_s2 has no evaluations.npz" in capsys.readouterr().err
+
+
+def test_panels_both_draws_evaluations_above_training_episodes(evaluated):
+    runs = plot.find_runs(evaluated, ["maddpgk"])
+    evaluations = plot.evaluation_curves([plot.load_evaluations(run.path, run.algo) for run in runs])
+    training = plot.learning_curves(runs, bins=4)
+    references = {("simple_spread_v4", "N3"): {"no-op": {"return_mean": -70.0}, "reference": {"return_mean": -10.0}}}
+    figure = plot.curves_figure(evaluations, panels=None, references=references, below=training)
+    top, bottom = figure.axes
+    assert top.get_subplotspec().rowspan.start == 0 and bottom.get_subplotspec().rowspan.start == 1
+    assert (top.get_ylabel(), bottom.get_ylabel()) == ("evaluation return", "training episode return")
+    assert top.lines[0].get_ydata().tolist() == [-61.0, -45.0, -24.0]
+    for ax in (top, bottom):
+        assert sorted(line.get_label() for line in ax.lines[1:]) == ["no-op (eval)", "reference (eval)"]
+    assert len(plot.curves_figure(evaluations).axes) == 1
+
+
+def test_cli_panels_both_writes_a_figure(tmp_path, evaluated, capsys):
+    out = tmp_path / "both.png"
+    argv = ["-f", str(evaluated), "--algos", "maddpgk", "--out", str(out), "--panels", "both", "--n-resamples", "100"]
+    assert plot.main(argv) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(SystemExit):
+        plot.main([*argv, "--x", "episodes"])
+    assert "--panels both need --x steps" in capsys.readouterr().err
