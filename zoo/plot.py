@@ -293,6 +293,18 @@ def _window_mean(run: RunCurve, start: float, end: float) -> float:
     return float(run.returns[inside].mean()) if inside.any() else math.nan
 
 
+def _lines(runs: Sequence[RunCurve]) -> list[tuple[tuple[str, str, str], list[RunCurve]]]:
+    """Runs with points, grouped by (environment, group, label) in sorted order, each group's seeds ascending."""
+    lines: dict[tuple[str, str, str], list[RunCurve]] = {}
+    for run in runs:
+        if len(run.x):
+            lines.setdefault((run.env_id, run.group, run.label), []).append(run)
+    return [
+        (key, sorted(members, key=lambda run: (run.seed is None, run.seed or 0)))
+        for key, members in sorted(lines.items())
+    ]
+
+
 def learning_curves(
     runs: Sequence[RunCurve],
     bins: int = 100,
@@ -316,13 +328,8 @@ def learning_curves(
         raise ValueError(f"last must be a fraction in (0, 1], got {last!r}")
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
-    lines: dict[tuple[str, str, str], list[RunCurve]] = {}
-    for run in runs:
-        if len(run.x):
-            lines.setdefault((run.env_id, run.group, run.label), []).append(run)
     curves = []
-    for (env_id, group, label), members in sorted(lines.items()):
-        members = sorted(members, key=lambda run: (run.seed is None, run.seed or 0))
+    for (env_id, group, label), members in _lines(runs):
         end = min(run.x[-1] for run in members)
         edges = np.linspace(0.0, end, bins + 1)
         per_seed = np.stack([_binned(run, edges) for run in members])
@@ -368,13 +375,8 @@ def evaluation_curves(
     """
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
-    lines: dict[tuple[str, str, str], list[RunCurve]] = {}
-    for run in runs:
-        if len(run.x):
-            lines.setdefault((run.env_id, run.group, run.label), []).append(run)
     curves = []
-    for (env_id, group, label), members in sorted(lines.items()):
-        members = sorted(members, key=lambda run: (run.seed is None, run.seed or 0))
+    for (env_id, group, label), members in _lines(runs):
         common = members[0].x
         for run in members[1:]:
             shared = np.intersect1d(common, run.x)
