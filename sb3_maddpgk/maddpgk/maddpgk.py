@@ -189,8 +189,8 @@ class MADDPGK(OffPolicyAlgorithm):
         weights change); False always uses the torch modules
     :param check_finite: check every step's observations, rewards, positions and the actors' actions for NaN
         and inf, as SB3's ``VecCheckNan`` does for a single-agent env, and raise ``FloatingPointError`` naming
-        the step, the env copy and the agent at the first one (about 8 µs a step at N=3, 1% of a step of
-        ``learn`` there). The losses are always checked.
+        the step, the env copy and the agent at the first one (a few ``np.isfinite`` calls a step). The losses
+        are always checked.
     :param _init_setup_model: whether or not to build the networks at the creation of the instance
     """
 
