@@ -298,3 +298,93 @@ def test_cli_panels_both_writes_a_figure(tmp_path, evaluated, capsys):
     with pytest.raises(SystemExit):
         plot.main([*argv, "--x", "episodes"])
     assert "--panels both need --x steps" in capsys.readouterr().err
+
+
+def _curve(label, per_seed, steps=(10.0, 20.0, 30.0), group="N3"):
+    per_seed = np.asarray(per_seed, dtype=np.float64)
+    mean = per_seed.mean(axis=0)
+    return plot.Curve(
+        label.split(" ")[0], label, "simple_spread_v4", group, np.asarray(steps), mean, mean, mean, per_seed,
+        per_seed[:, -1].copy(), list(range(len(per_seed))), "evaluations",
+    )
+
+
+def test_each_seeds_steps_to_threshold_is_its_first_crossing_or_never():
+    curve = _curve("maddpgk", [[-80, -50, -40], [-60, -70, -65], [-90, -90, -45]])
+    np.testing.assert_array_equal(plot.seed_steps_to_threshold(curve, -50), [20.0, np.inf, 30.0])
+    np.testing.assert_array_equal(plot.seed_steps_to_threshold(curve, -100), [10.0, 10.0, 10.0])
+
+
+def test_comparison_is_the_difference_of_finals_with_its_interval_and_the_seeds_steps():
+    # a's seeds end at -40, -42, -44, -46; b's at -60, -62, -64, -66: a is 20 higher, with no overlap.
+    a = _curve("maddpgk (k=2)", [[-70, -50, -40 - 2 * i] for i in range(4)])
+    b = _curve("maddpg", [[-70, -70 + i, -60 - 2 * i] for i in range(4)])
+    (row,) = plot.comparisons([a, b], thresholds=-55.0, n_resamples=500)
+    assert (row["a"], row["b"], row["n_seeds_a"], row["n_seeds_b"]) == ("maddpgk (k=2)", "maddpg", 4, 4)
+    assert row["difference"] == pytest.approx(20.0)
+    # Every resample of a's finals lies in [-46, -40] and b's in [-66, -60]: the interval is inside [14, 26].
+    assert 14.0 <= row["difference_low"] < 20.0 < row["difference_high"] <= 26.0
+    assert row["verdict"] == "maddpgk (k=2) higher"
+    # a reaches -55 at step 20 on every seed; b never does.
+    assert (row["reached_a"], row["reached_b"], row["median_steps_a"]) == (4, 0, 20.0)
+    assert row["median_steps_b"] == np.inf and row["mean_curve_steps_b"] is None
+    swapped = plot.comparisons([a, b], pairs=[("maddpg", "maddpgk (k=2)")], n_resamples=500)[0]
+    assert swapped["difference"] == pytest.approx(-20.0) and swapped["verdict"] == "maddpgk (k=2) higher"
+    assert "threshold" not in swapped
+    table = plot.comparisons_markdown([row])
+    assert "| maddpgk (k=2) − maddpg | 4 / 4 | -43.00 / -63.00 | +20.00 [" in table
+    assert "| 4/4 / 0/4 | 20 / not reached |" in table
+
+
+def test_overlapping_seeds_are_not_told_apart_and_one_seed_is_too_few():
+    a = _curve("maddpgk", [[-60, -50, v] for v in (-40, -50, -60)])
+    b = _curve("maddpg", [[-60, -50, v] for v in (-45, -55, -41)])
+    (row,) = plot.comparisons([a, b], n_resamples=500)
+    assert row["difference_low"] < 0 < row["difference_high"] and row["verdict"] == "not told apart"
+    (row,) = plot.comparisons([_curve("maddpgk", [[-1, -2, -3]]), _curve("maddpg", [[-1, -2, -9]])])
+    assert row["difference"] == pytest.approx(6.0) and row["verdict"] == "too few seeds"
+    # Lines of other panels are not compared.
+    assert plot.comparisons([a, _curve("maddpg", [[-1, -2, -3]], group="N5")]) == []
+
+
+def test_gap_thresholds_and_a_threshold_per_panel():
+    references = {
+        ("simple_spread_v4", "N3"): {"no-op": {"return_mean": -70.0}, "reference": {"return_mean": -30.0}},
+        ("simple_spread_v4", "N5"): {"no-op": {"return_mean": -160.0}},
+    }
+    assert plot.gap_thresholds(references, 0.25) == {("simple_spread_v4", "N3"): -60.0}
+    with pytest.raises(ValueError, match="the gap fraction must be in \\(0, 1\\], got 1.5"):
+        plot.gap_thresholds(references, 1.5)
+    three, five = _curve("maddpgk", [[-80, -55, -50]]), _curve("maddpgk", [[-80, -55, -50]], group="N5")
+    rows = plot.final_table([three, five], {("simple_spread_v4", "N3"): -60.0}, n_resamples=100)
+    assert rows[0]["threshold"] == -60.0 and rows[0]["steps_to_threshold"] == 20.0
+    assert "threshold" not in rows[1]
+    table = plot.final_markdown(rows, source="evaluations")
+    assert "steps to the threshold" in table and "| 20 (to -60.00) |" in table and table.endswith("| - |")
+
+
+def test_cli_compares_the_lines_of_a_panel_at_a_threshold_of_the_gap(tmp_path, evaluated, capsys):
+    for seed, results in EVALUATIONS.items():
+        write_run(evaluated, "maddpg", seed, [50, 100, 150], [[value - 10 for value in row] for row in results])
+    references = tmp_path / "references.csv"
+    references.write_text(
+        "env,env_kwargs,policy,episodes,seed,return_mean,return_std,return_sem\n"
+        "simple_spread_v4,{N: 3},no-op,10,1000,-70.0,1.0,0.3\n"
+        "simple_spread_v4,{N: 3},reference,10,1000,-30.0,1.0,0.3\n"
+    )
+    argv = ["-f", str(evaluated), "--algos", "maddpgk", "maddpg", "--out", str(tmp_path / "c.png")]
+    argv += ["--n-resamples", "100", "--references", str(references), "--csv", str(tmp_path / "c.csv")]
+    assert plot.main([*argv, "--compare", "--threshold-gap", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "| maddpg − maddpgk (k=2) | 2 / 2 | -34.00 / -24.00 | -10.00 [" in out
+    with open(tmp_path / "c_compare.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    # Halfway from -70 to -30 is -50: maddpgk's seeds reach it at 100, maddpg's at 150.
+    assert float(row["threshold"]) == -50.0
+    assert (float(row["median_steps_a"]), float(row["median_steps_b"])) == (150.0, 100.0)
+    with pytest.raises(SystemExit):
+        plot.main([*argv, "--threshold-gap", "0.5", "--threshold", "-50"])
+    assert "give --threshold or --threshold-gap, not both" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        plot.main([a for a in argv if a != str(references) and a != "--references"] + ["--threshold-gap", "0.5"])
+    assert "--threshold-gap needs --references" in capsys.readouterr().err

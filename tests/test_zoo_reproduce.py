@@ -5,6 +5,7 @@ import pytest
 
 from zoo import estimate, reproduce, sweep
 from zoo.config import load_hyperparams
+from zoo.references import load_references
 from zoo.utils import load_run_config
 
 
@@ -38,6 +39,19 @@ def test_paper_budget_is_the_papers_episodes_seeds_and_sizes(tmp_path):
     command = planned.runs[0].command
     assert _arg(command, "-n") == str(50_000 * 25)
     assert "--hyperparams" not in command  # the YAML's settings, the paper's warm-up included
+
+
+def test_long_budget_is_ten_seeds_of_250k_steps_evaluated_on_50_episodes_every_10k(tmp_path):
+    planned = reproduce.plan("spread", "long", tmp_path, observations=["full"])
+    assert len(planned.runs) == 2 * 2 * 10
+    assert {run.env_kwargs["N"] for run in planned.runs} == {3, 5}
+    for run in planned.runs:
+        assert _arg(run.command, "-n") == "250000"
+        assert (_arg(run.command, "--eval-freq"), _arg(run.command, "--eval-episodes")) == ("10000", "50")
+        assert "--hyperparams" not in run.command
+    # A run shorter than the evaluation interval is evaluated at its end.
+    short = reproduce.plan("spread", "long", tmp_path, sizes=[3], seeds=[0], episodes=100)
+    assert _arg(short.runs[0].command, "--eval-freq") == "2500"
 
 
 def test_tag_plan_has_ddpg_maddpg_and_maddpgk_on_one_size(tmp_path):
@@ -225,8 +239,22 @@ def test_reproduction_trains_plots_and_records_the_critic_input_width(tmp_path, 
     argv = ["spread", "--sizes", "3", "5", "--seeds", "0", "--episodes", "4", "--observations", "bounded"]
     argv += ["-f", str(tmp_path / "logs"), "--out", str(out), "--jobs", "2"]
     assert reproduce.main(argv) == 0
-    for name in ("spread.png", "spread.csv", "spread_final.csv", "spread_runs.csv", "spread.md"):
+    for name in ("spread.png", "spread.csv", "spread_final.csv", "spread_compare.csv", "spread_runs.csv", "spread.md"):
         assert (out / name).stat().st_size > 0, name
+    # The curves and tables follow the evaluations (one, at the end of these short runs), beside the references.
+    with open(out / "spread_final.csv") as f:
+        finals = {(row["group"], row["algo"]): row for row in csv.DictReader(f)}
+    assert set(finals) == {(f"N{n} bounded obs", algo) for n in (3, 5) for algo in ("maddpgk", "maddpg")}
+    references = load_references(reproduce.REFERENCES_CSV)
+    for (group, _algo), row in finals.items():
+        noop = references[("simple_spread_v4", group.split(" ")[0])]["no-op"]["return_mean"]
+        assert float(row["noop_return"]) == pytest.approx(noop)
+        assert float(row["threshold"]) == pytest.approx(noop + 0.25 * (float(row["reference_return"]) - noop))
+    with open(out / "spread_compare.csv") as f:
+        compared = list(csv.DictReader(f))
+    assert [(row["group"], row["a"], row["b"], row["verdict"]) for row in compared] == [
+        (f"N{n} bounded obs", "maddpgk (k=2)", "maddpg", "too few seeds") for n in (3, 5)
+    ]
     with open(out / "spread_runs.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 4
@@ -244,6 +272,7 @@ def test_reproduction_trains_plots_and_records_the_critic_input_width(tmp_path, 
         assert config["n_agents"] == int(row["N"])
     text = (out / "spread.md").read_text()
     assert "## Critic input width" in text and "agent:115" in text
+    assert "## Last evaluation" in text and "## maddpgk (k=2) against the others" in text
     assert shlex.join(["python", "-m", "zoo.reproduce", *argv]) in text
 
     capsys.readouterr()

@@ -42,6 +42,7 @@ import io
 import math
 import re
 import sys
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -407,6 +408,16 @@ def evaluation_curves(
     return curves
 
 
+Thresholds = float | Mapping[tuple[str, str], float] | None
+"""One threshold for every panel, one per ``(env id, group)``, or none."""
+
+
+def _threshold_of(thresholds: Thresholds, env_id: str, group: str) -> float | None:
+    if thresholds is None or isinstance(thresholds, (int, float)):
+        return thresholds
+    return thresholds.get((env_id, group))
+
+
 def steps_to_threshold(curve: Curve, threshold: float) -> float | None:
     """The first grid step where the mean over seeds reaches ``threshold``, or None."""
     reached = np.flatnonzero(curve.mean >= threshold)
@@ -415,14 +426,15 @@ def steps_to_threshold(curve: Curve, threshold: float) -> float | None:
 
 def final_table(
     curves: Sequence[Curve],
-    threshold: float | None = None,
+    threshold: Thresholds = None,
     confidence: float = 0.95,
     n_resamples: int = 2000,
     seed: int = 0,
     references: References | None = None,
 ) -> list[dict[str, Any]]:
     """One row per curve: final return (mean over seeds of each seed's final return, and its
-    bootstrap interval) and, with a ``threshold``, the steps to reach it (None: not reached).
+    bootstrap interval) and, with a ``threshold`` (one for all, or one per ``(env id, group)``), the steps
+    the mean curve takes to reach it (None: not reached).
 
     :param references: with the no-op and reference returns of a curve's environment and group, its row gets
         them as ``noop_return`` and ``reference_return`` and :func:`zoo.references.gap_closed` of its final
@@ -446,9 +458,10 @@ def final_table(
             "final_low": final_low,
             "final_high": final_high,
         }
-        if threshold is not None:
-            row["threshold"] = threshold
-            row["steps_to_threshold"] = steps_to_threshold(curve, threshold)
+        own = _threshold_of(threshold, curve.env_id, curve.group)
+        if own is not None:
+            row["threshold"] = own
+            row["steps_to_threshold"] = steps_to_threshold(curve, own)
         by_policy = (references or {}).get((curve.env_id, curve.group), {})
         if "no-op" in by_policy and "reference" in by_policy:
             noop, reference = by_policy["no-op"]["return_mean"], by_policy["reference"]["return_mean"]
@@ -469,9 +482,11 @@ def final_markdown(
         raise ValueError(f"source must be one of {list(SOURCES)}, got {source!r}")
     final = "final return" if source == "training" else "last evaluation"
     columns = ["env", "group", "algo", "seeds", f"{final} ({confidence:.0%} CI)"]
-    has_threshold = any("threshold" in row for row in rows)
+    thresholds = {row["threshold"] for row in rows if "threshold" in row}
+    has_threshold = bool(thresholds)
+    one_threshold = len(thresholds) == 1 and all("threshold" in row for row in rows)
     if has_threshold:
-        columns.append(f"{x} to {rows[0]['threshold']:g}")
+        columns.append(f"{x} to {next(iter(thresholds)):g}" if one_threshold else f"{x} to the threshold")
     has_gap = any("gap_closed" in row for row in rows)
     if has_gap:
         columns += ["no-op / reference", "gap closed"]
@@ -484,15 +499,163 @@ def final_markdown(
             str(row["n_seeds"]),
             f"{row['final_mean']:.2f} [{row['final_low']:.2f}, {row['final_high']:.2f}]",
         ]
-        if has_threshold:
+        if has_threshold and "threshold" in row:
             reached = row.get("steps_to_threshold")
-            line.append("not reached" if reached is None else f"{reached:g}")
+            cell = "not reached" if reached is None else f"{reached:g}"
+            line.append(cell if one_threshold else f"{cell} (to {row['threshold']:.2f})")
+        elif has_threshold:
+            line.append("-")
         if has_gap and "gap_closed" in row:
             line += [f"{row['noop_return']:.2f} / {row['reference_return']:.2f}", f"{row['gap_closed']:.2f}"]
         elif has_gap:
             line += ["-", "-"]
         cells.append(dict(zip(columns, line)))
     return markdown_table(cells, columns)
+
+
+def seed_steps_to_threshold(curve: Curve, threshold: float) -> np.ndarray:
+    """Each seed's first grid step where its own curve reaches ``threshold`` (inf where it never does)."""
+    reached = curve.per_seed >= threshold
+    first = np.argmax(reached, axis=1)
+    return np.where(reached.any(axis=1), curve.steps[first], np.inf)
+
+
+def _difference_interval(
+    a: np.ndarray, b: np.ndarray, confidence: float, n_resamples: int, seed: int
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``mean(a) - mean(b)``, the seeds of each side resampled apart."""
+    if len(a) < 2 or len(b) < 2:
+        return math.nan, math.nan
+    key = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
+    result = stats.bootstrap(
+        (a, b),
+        lambda x, y, axis=-1: np.mean(x, axis=axis) - np.mean(y, axis=axis),
+        vectorized=True,
+        paired=False,
+        confidence_level=confidence,
+        n_resamples=n_resamples,
+        method="percentile",
+        **{key: np.random.default_rng(seed)},
+    )
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def comparisons(
+    curves: Sequence[Curve],
+    pairs: Sequence[tuple[str, str]] | None = None,
+    thresholds: Thresholds = None,
+    confidence: float = 0.95,
+    n_resamples: int = 2000,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """Pairs of lines of one panel (environment and group): the difference of their final returns, ``a``
+    minus ``b``, with a bootstrap interval (each side's seeds resampled apart), and, with a threshold, how
+    many seeds of each reach it and their median steps to it (a seed that never does counts as infinitely
+    late, so the median is infinite when half of them never do).
+
+    :param pairs: ``(label a, label b)`` to compare (:attr:`Curve.label`, e.g. ``"MADDPG-K (k=2)"``); default:
+        every pair of a panel's lines, in their order
+    :param thresholds: one return for every panel or one per ``(env id, group)``
+    """
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    panels: dict[tuple[str, str], dict[str, Curve]] = {}
+    for curve in curves:
+        panels.setdefault((curve.env_id, curve.group), {})[curve.label] = curve
+    rows = []
+    for (env_id, group), lines in panels.items():
+        wanted = pairs if pairs is not None else [
+            (a, b) for i, a in enumerate(lines) for b in list(lines)[i + 1 :]
+        ]
+        for label_a, label_b in wanted:
+            if label_a not in lines or label_b not in lines:
+                continue
+            a, b = lines[label_a], lines[label_b]
+            finals_a, finals_b = a.finals[~np.isnan(a.finals)], b.finals[~np.isnan(b.finals)]
+            difference = float(finals_a.mean() - finals_b.mean()) if len(finals_a) and len(finals_b) else math.nan
+            low, high = _difference_interval(finals_a, finals_b, confidence, n_resamples, seed)
+            if math.isnan(low):
+                verdict = "too few seeds"
+            elif low > 0:
+                verdict = f"{label_a} higher"
+            elif high < 0:
+                verdict = f"{label_b} higher"
+            else:
+                verdict = "not told apart"
+            row: dict[str, Any] = {
+                "env": env_id,
+                "group": group,
+                "a": label_a,
+                "b": label_b,
+                "n_seeds_a": len(finals_a),
+                "n_seeds_b": len(finals_b),
+                "final_a": float(finals_a.mean()) if len(finals_a) else math.nan,
+                "final_b": float(finals_b.mean()) if len(finals_b) else math.nan,
+                "difference": difference,
+                "difference_low": low,
+                "difference_high": high,
+                "verdict": verdict,
+            }
+            threshold = _threshold_of(thresholds, env_id, group)
+            if threshold is not None:
+                steps_a, steps_b = seed_steps_to_threshold(a, threshold), seed_steps_to_threshold(b, threshold)
+                row.update(
+                    threshold=threshold,
+                    reached_a=int(np.isfinite(steps_a).sum()),
+                    reached_b=int(np.isfinite(steps_b).sum()),
+                    median_steps_a=float(np.median(steps_a)),
+                    median_steps_b=float(np.median(steps_b)),
+                    mean_curve_steps_a=steps_to_threshold(a, threshold),
+                    mean_curve_steps_b=steps_to_threshold(b, threshold),
+                )
+            rows.append(row)
+    return rows
+
+
+def _steps_cell(value: float | None) -> str:
+    return "not reached" if value is None or not math.isfinite(value) else f"{value:g}"
+
+
+def comparisons_markdown(rows: Sequence[Mapping[str, Any]], confidence: float = 0.95) -> str:
+    """The rows of :func:`comparisons` as a Markdown table."""
+    columns = ["env", "group", "a − b", "seeds", "final a / b", f"difference ({confidence:.0%} CI)", "verdict"]
+    has_threshold = any("threshold" in row for row in rows)
+    if has_threshold:
+        columns += ["threshold", "seeds reaching it, a / b", "median steps to it, a / b"]
+    cells = []
+    for row in rows:
+        line = [
+            row["env"],
+            row["group"] or "-",
+            f"{row['a']} − {row['b']}",
+            f"{row['n_seeds_a']} / {row['n_seeds_b']}",
+            f"{row['final_a']:.2f} / {row['final_b']:.2f}",
+            f"{row['difference']:+.2f} [{row['difference_low']:+.2f}, {row['difference_high']:+.2f}]",
+            row["verdict"],
+        ]
+        if has_threshold and "threshold" in row:
+            line += [
+                f"{row['threshold']:.2f}",
+                f"{row['reached_a']}/{row['n_seeds_a']} / {row['reached_b']}/{row['n_seeds_b']}",
+                f"{_steps_cell(row['median_steps_a'])} / {_steps_cell(row['median_steps_b'])}",
+            ]
+        elif has_threshold:
+            line += ["-", "-", "-"]
+        cells.append(dict(zip(columns, line)))
+    return markdown_table(cells, columns)
+
+
+def gap_thresholds(references: References, fraction: float) -> dict[tuple[str, str], float]:
+    """Per ``(env id, group)`` with no-op and reference returns: the return ``fraction`` of the way from no-op
+    to the reference (:func:`zoo.references.gap_closed` equal to ``fraction``)."""
+    if not 0 < fraction <= 1:
+        raise ValueError(f"the gap fraction must be in (0, 1], got {fraction!r}")
+    thresholds = {}
+    for key, by_policy in references.items():
+        if "no-op" in by_policy and "reference" in by_policy:
+            noop, reference = by_policy["no-op"]["return_mean"], by_policy["reference"]["return_mean"]
+            thresholds[key] = noop + fraction * (reference - noop)
+    return thresholds
 
 
 CURVE_COLUMNS = ("algo", "label", "env", "group", "step", "mean", "low", "high", "n_seeds")
@@ -580,7 +743,8 @@ def curves_figure(
         for ax in axes[len(panels) :]:
             ax.set_visible(False)
     if title:
-        figure.suptitle(title)
+        # About 10 characters an inch at the default size: a one-panel figure wraps a long title.
+        figure.suptitle(textwrap.fill(title, width=max(40, 10 * 5 * ncols)))
     return figure
 
 
@@ -664,6 +828,19 @@ def make_parser() -> argparse.ArgumentParser:
         "--last", type=float, default=0.1, help="fraction of the grid that makes the final return of training episodes"
     )
     parser.add_argument("--threshold", type=float, default=None, help="return whose first crossing is reported")
+    parser.add_argument(
+        "--threshold-gap",
+        type=float,
+        default=None,
+        help="instead of --threshold: per panel, the return this fraction of the way from no-op to the reference "
+        "(needs --references)",
+    )
+    parser.add_argument(
+        "--compare",
+        action="store_true",
+        help="also compare every pair of lines of a panel: the difference of final returns with its bootstrap CI "
+        "and the seeds' steps to the threshold (written to <--csv stem>_compare.csv)",
+    )
     parser.add_argument("--confidence", type=float, default=0.95)
     parser.add_argument("--n-resamples", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=0, help="of the bootstrap")
@@ -688,6 +865,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         references = load_references(args.references) if args.references else None
     except (OSError, ValueError) as error:
         parser.error(f"--references: {error}")
+    if args.threshold_gap is not None:
+        if args.threshold is not None:
+            parser.error("give --threshold or --threshold-gap, not both")
+        if references is None:
+            parser.error("--threshold-gap needs --references (the no-op and reference returns)")
+        try:
+            thresholds: Thresholds = gap_thresholds(references, args.threshold_gap)
+        except ValueError as error:
+            parser.error(f"--threshold-gap: {error}")
+    else:
+        thresholds = args.threshold
     runs = find_runs(args.log_folder, args.algos, args.envs, args.run_glob, args.x)
     if not runs:
         print(f"no runs with a {MONITOR_NAME} under {args.log_folder}/{{{','.join(args.algos)}}}/{args.run_glob}")
@@ -712,13 +900,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     curves = evaluated if source == "evaluations" else trained
     drawn, below = (evaluated, trained) if args.panels == "both" else (curves, None)
     plot_curves(drawn, args.out, args.threshold, args.x, args.title, references=references, below=below)
-    rows = final_table(curves, args.threshold, args.confidence, args.n_resamples, args.seed, references)
+    rows = final_table(curves, thresholds, args.confidence, args.n_resamples, args.seed, references)
     print(final_markdown(rows, args.confidence, args.x, source))
+    compared = []
+    if args.compare:
+        compared = comparisons(curves, None, thresholds, args.confidence, args.n_resamples, args.seed)
+    if compared:
+        print("\n" + comparisons_markdown(compared, args.confidence))
     print(f"plot: {args.out}")
     if args.csv:
         write_csv(args.csv, curve_rows(curves), CURVE_COLUMNS)
         table_csv = args.table_csv or str(Path(args.csv).with_name(f"{Path(args.csv).stem}_final.csv"))
         print(f"curves: {args.csv}")
+        if compared:
+            compare_csv = Path(args.csv).with_name(f"{Path(args.csv).stem}_compare.csv")
+            write_csv(compare_csv, compared)
+            print(f"comparisons: {compare_csv}")
     else:
         table_csv = args.table_csv
     if table_csv:

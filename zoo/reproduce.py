@@ -22,19 +22,27 @@ Every run's ``config.yml`` records its critic input width (``critic_input_dims``
 lists it.
 
 Budgets (:data:`BUDGETS`): ``paper`` is the paper's, 50 000 episodes of 25 steps and 10 seeds, with the
-settings of ``zoo/hyperparams``; ``quick`` is what two CPU cores train in about an hour per figure:
+settings of ``zoo/hyperparams``; ``long`` is 10 000 episodes (250 000 steps) and 10 seeds at N in {3, 5}
+with the same settings; ``quick`` is what two CPU cores train in about an hour per figure:
 2000 episodes, 3 seeds, N in {3, 5}, and learning after 1024 steps instead of the paper's 25 600 random
 ones (which would be half of so short a run). Quick curves show early learning, not the paper's end.
+Every run is evaluated deterministically on 50 episodes of a separately seeded env every 10 000 steps
+(25 000 under ``paper``).
 
 Runs are ``zoo.train`` runs started by :mod:`zoo.sweep` (``--jobs`` at a time, or on a Ray cluster with
 ``--backend ray``) into ``<log folder>/<algo>/<run name>`` with ``<log folder>`` = ``logs/reproduce/<budget>``
 by default; a finished run is skipped, so an interrupted reproduction continues where it stopped.
 Then, in ``--out`` (default ``<log folder>/figures``):
 
-- ``<figure>.png``: learning curves (team return of the training episodes, mean and 95% bootstrap CI
-  over seeds), one panel per N and observation kind;
-- ``<figure>.csv``: the curves' points; ``<figure>_final.csv``: final return per curve (mean of each
-  seed's last 10% of episodes);
+- ``<figure>.png``: learning curves, one panel per N and observation kind: the evaluations' team return
+  (mean and 95% bootstrap CI over seeds) above, the training episodes' below, with the no-op, random and
+  hand-coded returns of ``--references`` (``python -m zoo.references``) as lines; where some run has no
+  evaluations, the training episodes alone;
+- ``<figure>.csv``: the curves' points; ``<figure>_final.csv``: per curve, the last evaluation (mean over
+  seeds, CI), the share of the no-op-to-reference gap it closes and the steps to a threshold
+  ``--threshold-gap`` of the way along that gap;
+- ``<figure>_compare.csv``: the first algorithm minus each other one, per panel: the difference of last
+  evaluations with its bootstrap CI and each side's seeds' steps to the threshold (:func:`zoo.plot.comparisons`);
 - ``<figure>_runs.csv``: one row per run: critic input width, training seconds, final training return, and the last
   evaluation's return, each group's and the benchmark metrics (``evaluations.npz``);
 - ``<figure>.md``: the command, the budget, the machine and the tables, ready for ``docs/``.
@@ -71,6 +79,7 @@ import numpy as np
 
 from sb3_maddpgk.common.checks import check_int
 from zoo import estimate, plot, sweep
+from zoo.references import load_references
 from zoo.tables import columns_of, markdown_table, write_csv
 from zoo.utils import atomic_write_bytes, atomic_write_text, check_ints, kwargs_label, load_run_config, to_yaml
 
@@ -127,8 +136,10 @@ class Budget:
     """Values of ``N`` (None: every size of the figure)."""
     hyperparams: tuple[str, ...] = ()
     """``KEY:VALUE`` overrides of every run."""
-    eval_episodes: int = 20
-    n_evaluations: int = 5
+    eval_episodes: int = 50
+    """Deterministic episodes of each evaluation, on the separately seeded evaluation env."""
+    eval_freq: int = 10_000
+    """Steps between evaluations (a run shorter than this is evaluated at its end)."""
     runtime_sizes: tuple[int, ...] = ()
     runtime_episodes: int = 8
     runtime_repeats: int = 3
@@ -167,9 +178,16 @@ BUDGETS: dict[str, Budget] = {
         episodes=50_000,
         seeds=tuple(range(10)),
         sizes=None,
+        eval_freq=25_000,
         runtime_sizes=(10, 20, 30, 40, 50, 60),
         runtime_episodes=100,
         runtime_repeats=3,
+    ),
+    "long": Budget(
+        "long",
+        episodes=10_000,
+        seeds=tuple(range(10)),
+        sizes=(3, 5),
     ),
     "quick": Budget(
         "quick",
@@ -248,7 +266,7 @@ def plan(
         sizes = chosen.sizes or spec.sizes
     n_episodes = episodes or chosen.episodes
     n_timesteps = n_episodes * MAX_CYCLES
-    eval_freq = max(MAX_CYCLES, n_timesteps // chosen.n_evaluations)
+    eval_freq = min(chosen.eval_freq, n_timesteps)
     train_args = ["--eval-freq", str(eval_freq), "--eval-episodes", str(chosen.eval_episodes)]
     folder = Path(log_folder) if log_folder is not None else Path("logs") / "reproduce" / budget
     points = spec.points(sizes, list(dict.fromkeys(observations)))
@@ -348,42 +366,95 @@ def _panel_order(curve: plot.RunCurve) -> tuple[bool, int]:
     return bounded, int(n[1:]) if n.startswith("N") and n[1:].isdigit() else 0
 
 
+REFERENCES_CSV = Path(__file__).resolve().parents[1] / "docs" / "results" / "references.csv"
+"""The no-op, random and hand-coded returns of ``python -m zoo.references`` (where this is a source checkout)."""
+
+THRESHOLD_GAP = 0.25
+"""The steps-to-threshold comparison's threshold: this fraction of the way from no-op to the reference."""
+
+
+def panel_references(planned: Plan, references: plot.References) -> dict[tuple[str, str], Mapping[str, Any]]:
+    """The references of each panel of the plan (``"N5"`` and ``"N5 bounded obs"``: the same world, so the same
+    returns; a figure of one size: the YAML's)."""
+    panels = {}
+    env_id = planned.figure.env_id
+    for run in planned.runs:
+        group = _panel_group(run, planned)
+        n = run.env_kwargs.get("N")
+        found = references.get((env_id, "" if n is None else f"N{n}"))
+        if found:
+            panels[(env_id, group)] = found
+    return panels
+
+
+def _panel_group(run: sweep.Run, planned: Plan) -> str:
+    n = run.env_kwargs.get("N")
+    bounded = planned.observations[run.path] == "bounded"
+    return " ".join(part for part in ("" if n is None else f"N{n}", "bounded obs" if bounded else "") if part)
+
+
 def write_figure(
     planned: Plan,
     out: str | Path,
     command: str = "",
     machine: str = "",
+    references: str | Path | None = REFERENCES_CSV,
+    threshold_gap: float = THRESHOLD_GAP,
 ) -> dict[str, Path]:
-    """Plot the plan's finished runs and write the figure's files (see the module's description)."""
+    """Plot the plan's finished runs and write the figure's files (see the module's description).
+
+    :param references: the CSV of ``python -m zoo.references`` (None, or a path that does not exist: no reference
+        lines, gap closed or threshold)
+    :param threshold_gap: the steps-to-threshold comparison's threshold, as a fraction of the gap from no-op to the
+        reference
+    """
     out = Path(out)
     name = planned.figure.name
-    curves_of = [plot.load_run(run.path, run.algo) for run in planned.runs if (run.path / plot.MONITOR_NAME).is_file()]
-    if not curves_of:
+    with_monitor = [run for run in planned.runs if (run.path / plot.MONITOR_NAME).is_file()]
+    if not with_monitor:
         raise ValueError(f"no run of the {name} figure has episodes yet under {planned.runs[0].path.parents[1]}")
-    env_kwargs = {run.path: run.env_kwargs for run in planned.runs}
-    for curve in curves_of:
+    groups_of = {run.path: _panel_group(run, planned) for run in planned.runs}
+    trained = [plot.load_run(run.path, run.algo) for run in with_monitor]
+    source = plot.default_source(trained)
+    evaluated = [plot.load_evaluations(run.path, run.algo) for run in with_monitor] if source == "evaluations" else []
+    for curve in (*trained, *evaluated):
         # Panels are titled "N5" and "N5 bounded obs" rather than by every environment argument.
-        n = env_kwargs[curve.path].get("N")
-        bounded = planned.observations[curve.path] == "bounded"
-        curve.group = " ".join(
-            part for part in ("" if n is None else f"N{n}", "bounded obs" if bounded else "") if part
-        )
+        curve.group = groups_of[curve.path]
+    known = load_references(references) if references is not None and Path(references).is_file() else {}
+    by_panel = panel_references(planned, known)
+    thresholds = plot.gap_thresholds(by_panel, threshold_gap) if by_panel else None
     files = {
         "png": out / f"{name}.png",
         "csv": out / f"{name}.csv",
         "final": out / f"{name}_final.csv",
+        "compare": out / f"{name}_compare.csv",
         "runs": out / f"{name}_runs.csv",
         "md": out / f"{name}.md",
     }
     title = f"{planned.figure.title} ({planned.budget.name} budget)"
     # One row per observation kind, one column per N.
-    groups = list(dict.fromkeys(curve.group for curve in sorted(curves_of, key=_panel_order)))
-    sizes = {curve.group.split(" ")[0] for curve in curves_of}
+    groups = list(dict.fromkeys(curve.group for curve in sorted(trained, key=_panel_order)))
+    sizes = {group.split(" ")[0] for group in groups}
     panels = [(planned.figure.env_id, group) for group in groups]
-    curves = plot.plot_runs(curves_of, files["png"], title=title, panels=panels, ncols=max(2, len(sizes)))
+    training_curves = plot.learning_curves(trained)
+    curves = plot.evaluation_curves(evaluated) if evaluated else training_curves
+    plot.plot_curves(
+        curves,
+        files["png"],
+        title=title,
+        panels=panels,
+        ncols=max(2, len(sizes)),
+        references=by_panel or None,
+        below=training_curves if evaluated else None,
+    )
     write_csv(files["csv"], plot.curve_rows(curves), plot.CURVE_COLUMNS)
-    table = plot.final_table(curves)
+    table = plot.final_table(curves, thresholds, references=by_panel or None)
     write_csv(files["final"], table)
+    in_order = sorted(curves, key=lambda curve: planned.figure.algos.index(curve.algo))
+    labels = list(dict.fromkeys(curve.label for curve in in_order))
+    pairs = [(labels[0], other) for other in labels[1:]]
+    compared = plot.comparisons(curves, pairs, thresholds)
+    write_csv(files["compare"], compared)
     rows = run_rows(planned)
     columns = columns_of(rows)
     write_csv(files["runs"], rows, columns)
@@ -401,10 +472,40 @@ def write_figure(
     )
     if machine:
         text.write(f"\n{machine}\n")
-    text.write(f"\n![{name}]({files['png'].name})\n\n## Final training return\n\n")
-    text.write("Mean over seeds of each seed's mean team return over its last 10% of training episodes.\n\n")
-    text.write(plot.final_markdown(table) + "\n\n## Critic input width\n\n")
-    text.write(critic_size_table(rows) + "\n\n## Runs\n\n")
+    text.write(f"\n![{name}]({files['png'].name})\n\n")
+    if evaluated:
+        text.write(
+            f"Top row: the deterministic evaluations ({budget.eval_episodes} episodes on a separately seeded env "
+            f"every {min(budget.eval_freq, planned.n_timesteps)} steps), mean and 95% bootstrap CI over seeds; bottom "
+            "row: the training episodes."
+        )
+    else:
+        text.write("The training episodes (some run has no evaluations), mean and 95% bootstrap CI over seeds.")
+    if by_panel:
+        text.write(
+            " The horizontal lines are no-op (every agent idle), random play and the hand-coded reference, from "
+            "`python -m zoo.references` on held-out seeds."
+        )
+    final = "Last evaluation" if evaluated else "Final training return"
+    text.write(f"\n\n## {final}\n\n")
+    if evaluated:
+        text.write("Mean over seeds of each seed's last evaluation")
+    else:
+        text.write("Mean over seeds of each seed's mean team return over its last 10% of training episodes")
+    if thresholds:
+        text.write(
+            f"; the threshold of each panel is {threshold_gap:g} of the way from no-op to the reference, and its "
+            "steps are read on the mean curve"
+        )
+    text.write(".\n\n" + plot.final_markdown(table, source=source) + "\n\n")
+    if compared:
+        text.write(
+            f"## {labels[0]} against the others\n\nThe difference of the {final.lower()}s with a 95% bootstrap CI "
+            "(each side's seeds resampled apart): a CI that holds 0 cannot tell the two apart. Steps to the "
+            "threshold: per seed, its first evaluation at or above it (median over seeds, not reached if half of "
+            "them never reach it).\n\n" + plot.comparisons_markdown(compared) + "\n\n"
+        )
+    text.write("## Critic input width\n\n" + critic_size_table(rows) + "\n\n## Runs\n\n")
     text.write(
         "`train_seconds` is a run's wall time as its monitor recorded it, with other runs sharing the machine: "
         "the runtime figure, not this column, compares speeds. `eval_*`: the last evaluation "
@@ -785,6 +886,19 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--plot-only", action="store_true", help="draw the figure from the runs there are, training none"
     )
+    parser.add_argument(
+        "--references",
+        default=str(REFERENCES_CSV),
+        help="no-op, random and hand-coded returns (python -m zoo.references's CSV) for the figure's lines, its "
+        "gap-closed column and threshold; 'none': without (default: %(default)s, where it exists)",
+    )
+    parser.add_argument(
+        "--threshold-gap",
+        type=float,
+        default=THRESHOLD_GAP,
+        help="steps-to-threshold: the return this fraction of the way from no-op to the reference (default: "
+        "%(default)s)",
+    )
     return parser
 
 
@@ -874,6 +988,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         sweep.check_hyperparams(planned.runs, budget.hyperparams)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
+    if not 0 < args.threshold_gap <= 1:
+        parser.error(f"--threshold-gap must be a fraction in (0, 1], got {args.threshold_gap}")
+    references = None if args.references.lower() == "none" else Path(args.references)
+    if references is not None and args.references != str(REFERENCES_CSV):
+        try:
+            load_references(references)
+        except (OSError, ValueError) as error:
+            parser.error(f"--references: {error}")
     results: list[sweep.RunResult] = []
     if not args.plot_only:
         done = iter(range(1, len(planned.runs) + 1))
@@ -894,7 +1016,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             results = sweep.run_local(planned.runs, jobs, args.timeout, report)
         sweep.write_csv(log_folder / f"{args.figure}_{sweep.CSV_NAME}", results)
     try:
-        files = write_figure(planned, out, command, machine_line())
+        files = write_figure(planned, out, command, machine_line(), references, args.threshold_gap)
     except ValueError as error:
         print(error, file=sys.stderr)
         return 1
