@@ -302,3 +302,63 @@ def test_runtime_times_each_algorithm_and_mpe2_and_writes_its_figure(tmp_path):
     assert "| 3 | maddpgk |" in files["md"].read_text()
     with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
         reproduce.runtime([3], episodes=0, repeats=1)
+
+
+def test_ablation_plans_are_their_variants_at_n5_with_five_seeds(tmp_path):
+    planned = reproduce.plan("ablation-k", "long", tmp_path)
+    assert len(planned.runs) == 4 * 5
+    assert {run.env_kwargs["N"] for run in planned.runs} == {5} and {run.seed for run in planned.runs} == set(range(5))
+    for run in planned.runs:
+        k = run.path.parent.parent.name
+        assert k in ("k0", "k1", "k2", "k4") and run.algo == "maddpgk"
+        assert _arg(run.command, "--hyperparams") == f"k:{k[1:]}"
+        assert planned.labels[run.path] == f"MADDPG-K k={k[1:]}"
+        assert planned.hyperparams[run.path] == (f"k:{k[1:]}",)
+    # The budget's overrides come first, the variant's after; --sizes and --seeds still choose.
+    quick = reproduce.plan("ablation-width", "quick", tmp_path, sizes=[3], seeds=[7])
+    assert len(quick.runs) == 6 and {run.env_kwargs["N"] for run in quick.runs} == {3}
+    widths = {quick.labels[run.path]: quick.hyperparams[run.path] for run in quick.runs}
+    assert widths["MADDPG critic 32x32"] == ("learning_starts:1024", "policy_kwargs:{net_arch:{pi:[64,64],qf:[32,32]}}")
+    reproduce.check_plan(quick)
+    hyperparams = load_hyperparams("maddpg", "simple_spread_v4", {"N": 3}, widths["MADDPG critic 32x32"])
+    assert hyperparams["policy_kwargs"]["net_arch"] == {"pi": [64, 64], "qf": [32, 32]}
+
+
+def test_an_ablation_figure_has_a_line_per_variant_and_compares_its_pairs(tmp_path):
+    import numpy as np
+    import yaml
+
+    planned = reproduce.plan("ablation-width", "long", tmp_path, seeds=[0, 1, 2], episodes=8)
+    # Each run: 8 training episodes and evaluations at 100 and 200 steps; MADDPG-K 3 points above MADDPG.
+    for run in planned.runs:
+        run.path.mkdir(parents=True)
+        label = planned.labels[run.path]
+        shift = 3.0 if run.algo == "maddpgk" else 0.0
+        lines = ['#{"t_start": 0.0, "env_id": "simple_spread_v4"}', "r,l,t"]
+        lines += [f"{-150.0 + i + shift + run.seed},25,{i}" for i in range(8)]
+        (run.path / "monitor.csv").write_text("\n".join(lines) + "\n")
+        config = {"env": "simple_spread_v4", "seed": run.seed, "env_kwargs": run.env_kwargs, "hyperparams": {"k": 2}}
+        (run.path / "config.yml").write_text(yaml.safe_dump(config))
+        final = -140.0 + shift + run.seed + (1.0 if "128" in label else 0.0)
+        results = np.array([[-160.0] * 2, [final] * 2])
+        np.savez(run.path / "evaluations.npz", timesteps=np.array([100, 200]), results=results)
+    files = reproduce.write_figure(planned, tmp_path / "out", references=None)
+    with open(files["final"]) as f:
+        finals = {row["label"]: float(row["final_mean"]) for row in csv.DictReader(f)}
+    assert finals == {
+        "MADDPG-K critic 32x32": -136.0, "MADDPG critic 32x32": -139.0,
+        "MADDPG-K critic 64x64": -136.0, "MADDPG critic 64x64": -139.0,
+        "MADDPG-K critic 128x128": -135.0, "MADDPG critic 128x128": -138.0,
+    }
+    with open(files["compare"]) as f:
+        compared = [(row["a"], row["b"], float(row["difference"])) for row in csv.DictReader(f)]
+    assert compared == [
+        ("MADDPG-K critic 32x32", "MADDPG critic 32x32", 3.0),
+        ("MADDPG-K critic 64x64", "MADDPG critic 64x64", 3.0),
+        ("MADDPG-K critic 128x128", "MADDPG critic 128x128", 3.0),
+        ("MADDPG-K critic 32x32", "MADDPG critic 64x64", 3.0),
+    ]
+    text = files["md"].read_text()
+    assert "## The pairs compared" in text and "| MADDPG critic 128x128 | maddpg | policy_kwargs:" in text
+    with open(files["runs"]) as f:
+        assert {row["line"] for row in csv.DictReader(f)} == set(finals)

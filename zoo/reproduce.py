@@ -14,6 +14,16 @@ Figures (:data:`FIGURES`):
 - ``runtime``: training time per 100 episodes against the number of agents (simple_spread), MADDPG-K
   against MADDPG with the same networks, and mpe2 stepping alone.
 
+Ablations (figures with :attr:`FigureSpec.variants`, 5 seeds each, simple_spread N=5 unless ``--sizes``; each
+line trains into ``<log folder>/<variant>/<algo>/<run name>`` with its own overrides on top of the budget's):
+
+- ``ablation-k``: MADDPG-K with k in {2, 0, 1, 4} (k=4 is every other agent at N=5), each against k=2;
+- ``ablation-width``: the critic's hidden widths {32, 64, 128} (the actors stay 64x64), MADDPG-K (k=2)
+  against MADDPG at each width, and MADDPG-K at 32 against MADDPG at the paper's 64 (whether a smaller
+  critic suffices under k).
+
+``all`` names the paper's figures and ``ablations`` the ablations, for ``--dry-run``.
+
 MPE observations grow with n, so under MADDPG-K the critic input still grows with n through each
 agent's observation. ``spread`` and ``adversary`` therefore also run with bounded observations (mpe2's
 ``num_agent_neighbors`` and ``num_landmark_neighbors``, :data:`BOUNDED`), where the critic input of
@@ -99,8 +109,22 @@ OBSERVATIONS = ("full", "bounded")
 
 
 @dataclass(frozen=True)
+class Variant:
+    """One line of an ablation: an algorithm with hyperparameters of its own on top of the budget's."""
+
+    name: str
+    """Its folder under the log folder (``<log folder>/<name>/<algo>/<run name>``)."""
+    label: str
+    """Its line's label in the figure and tables."""
+    algo: str
+    hyperparams: tuple[str, ...] = ()
+    """``KEY:VALUE`` overrides (``zoo.train --hyperparams``)."""
+
+
+@dataclass(frozen=True)
 class FigureSpec:
-    """One learning figure of the paper: an environment, the algorithms, and the sizes it scales."""
+    """One learning figure of the paper: an environment, the algorithms, and the sizes it scales; or an
+    ablation: the lines of ``variants`` at the sizes of ``sizes`` (not the budget's) with ``n_seeds`` seeds."""
 
     name: str
     env_id: str
@@ -110,6 +134,12 @@ class FigureSpec:
     """Values of ``N`` (none: one size, the YAML's)."""
     bounded: Mapping[str, int] | None = None
     """Environment arguments of the bounded-observation runs (None: none)."""
+    variants: tuple[Variant, ...] = ()
+    """An ablation's lines (none: one line per algorithm of ``algos``)."""
+    pairs: tuple[tuple[str, str], ...] = ()
+    """The lines to compare, by label (none: the first line against each other one)."""
+    n_seeds: int | None = None
+    """An ablation's seeds: the first ``n_seeds`` of the budget's (None: all)."""
 
     def points(self, sizes: Sequence[int] | None, observations: Sequence[str]) -> list[dict[str, Any]]:
         """The environment arguments of each panel: ``sizes x observations`` (sizes None: the YAML's N)."""
@@ -149,6 +179,13 @@ class Budget:
         return self.episodes * MAX_CYCLES
 
 
+def _critic_width(width: int) -> str:
+    return f"policy_kwargs:{{net_arch:{{pi:[64,64],qf:[{width},{width}]}}}}"
+
+
+ABLATION_SEEDS = 5
+"""Seeds of each ablation line."""
+
 FIGURES: dict[str, FigureSpec] = {
     "tag": FigureSpec("tag", "simple_tag_v4", ("iddpg", "maddpg", "maddpgk"), "Simple Tag: DDPG, MADDPG and MADDPG-K"),
     "spread": FigureSpec(
@@ -167,10 +204,43 @@ FIGURES: dict[str, FigureSpec] = {
         (3, 5, 7, 9),
         BOUNDED["simple_adversary_v3"],
     ),
+    "ablation-k": FigureSpec(
+        "ablation-k",
+        "simple_spread_v4",
+        ("maddpgk",),
+        "Ablation: the critic's neighbours k, simple_spread N=5",
+        (5,),
+        variants=tuple(
+            Variant(f"k{k}", f"MADDPG-K k={k}", "maddpgk", (f"k:{k}",)) for k in (2, 0, 1, 4)
+        ),
+        n_seeds=ABLATION_SEEDS,
+    ),
+    "ablation-width": FigureSpec(
+        "ablation-width",
+        "simple_spread_v4",
+        ("maddpgk", "maddpg"),
+        "Ablation: critic width, MADDPG-K (k=2) and MADDPG, simple_spread N=5",
+        (5,),
+        variants=tuple(
+            Variant(f"{algo}_qf{width}", f"{label} critic {width}x{width}", algo, (_critic_width(width),))
+            for width in (32, 64, 128)
+            for algo, label in (("maddpgk", "MADDPG-K"), ("maddpg", "MADDPG"))
+        ),
+        pairs=tuple(
+            (f"MADDPG-K critic {width}x{width}", f"MADDPG critic {width}x{width}") for width in (32, 64, 128)
+        )
+        + (("MADDPG-K critic 32x32", "MADDPG critic 64x64"),),
+        n_seeds=ABLATION_SEEDS,
+    ),
 }
-"""The learning figures; ``runtime`` is measured by :func:`runtime`."""
+"""The learning figures and ablations; ``runtime`` is measured by :func:`runtime`."""
 
 FIGURE_NAMES = (*FIGURES, "runtime")
+
+PAPER_FIGURES = (*(name for name, spec in FIGURES.items() if not spec.variants), "runtime")
+"""The paper's figures (``all``); the ablations (``ablations``) are the others."""
+
+ABLATIONS = tuple(name for name, spec in FIGURES.items() if spec.variants)
 
 BUDGETS: dict[str, Budget] = {
     "paper": Budget(
@@ -214,6 +284,10 @@ class Plan:
     runs: list[sweep.Run] = field(default_factory=list)
     observations: dict[Path, str] = field(default_factory=dict)
     """Run folder -> ``full`` or ``bounded``."""
+    hyperparams: dict[Path, tuple[str, ...]] = field(default_factory=dict)
+    """Run folder -> its ``KEY:VALUE`` overrides (the budget's, then its variant's)."""
+    labels: dict[Path, str] = field(default_factory=dict)
+    """Run folder -> its line's label (an ablation's variant; none: the algorithm's)."""
 
 
 def _check_sizes(sizes: Sequence[int] | None) -> None:
@@ -263,29 +337,50 @@ def plan(
     if episodes is not None:
         check_int("episodes", episodes)
     if sizes is None and spec.sizes:
-        sizes = chosen.sizes or spec.sizes
+        sizes = spec.sizes if spec.variants else chosen.sizes or spec.sizes
+    if seeds is None:
+        seeds = chosen.seeds[: spec.n_seeds] if spec.n_seeds else chosen.seeds
     n_episodes = episodes or chosen.episodes
     n_timesteps = n_episodes * MAX_CYCLES
     eval_freq = min(chosen.eval_freq, n_timesteps)
     train_args = ["--eval-freq", str(eval_freq), "--eval-episodes", str(chosen.eval_episodes)]
     folder = Path(log_folder) if log_folder is not None else Path("logs") / "reproduce" / budget
     points = spec.points(sizes, list(dict.fromkeys(observations)))
-    runs = sweep.expand(
-        spec.algos,
-        [spec.env_id],
-        list(seeds if seeds is not None else chosen.seeds),
-        folder,
-        points,
-        None,
-        n_timesteps,
-        chosen.hyperparams,
-        threads,
-        prefix,
-        train_args,
-    )
+    lines = spec.variants or tuple(Variant("", "", algo) for algo in spec.algos)
+    runs, overrides, labels = [], {}, {}
+    for line in lines:
+        hyperparams = (*chosen.hyperparams, *line.hyperparams)
+        mine = sweep.expand(
+            [line.algo],
+            [spec.env_id],
+            list(seeds),
+            folder / line.name if line.name else folder,
+            points,
+            None,
+            n_timesteps,
+            hyperparams,
+            threads,
+            prefix,
+            train_args,
+        )
+        for run in mine:
+            overrides[run.path] = hyperparams
+            if line.label:
+                labels[run.path] = line.label
+        runs += mine
     bounded_keys = set(spec.bounded or ())
     kinds = {run.path: "bounded" if bounded_keys & set(run.env_kwargs) else "full" for run in runs}
-    return Plan(spec, chosen, n_timesteps, runs, kinds)
+    return Plan(spec, chosen, n_timesteps, runs, kinds, overrides, labels)
+
+
+def check_plan(planned: Plan) -> None:
+    """Load every distinct run's hyperparameters, its overrides on top, so that a bad one fails before any run
+    starts."""
+    by_overrides: dict[tuple[str, ...], list[sweep.Run]] = {}
+    for run in planned.runs:
+        by_overrides.setdefault(planned.hyperparams.get(run.path, planned.budget.hyperparams), []).append(run)
+    for hyperparams, runs in by_overrides.items():
+        sweep.check_hyperparams(runs, hyperparams)
 
 
 # ------------------------------------------------------------------------------------------------ results
@@ -323,6 +418,7 @@ def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
         config = load_run_config(run.path)
         row: dict[str, Any] = {
             "algo": run.algo,
+            **({"line": planned.labels[run.path]} if run.path in planned.labels else {}),
             "env": run.env_id,
             "N": run.env_kwargs.get("N", (config.get("env_kwargs") or {}).get("N", "")),
             "observations": planned.observations[run.path],
@@ -420,6 +516,7 @@ def write_figure(
     for curve in (*trained, *evaluated):
         # Panels are titled "N5" and "N5 bounded obs" rather than by every environment argument.
         curve.group = groups_of[curve.path]
+        curve.label = planned.labels.get(curve.path, curve.label)
     known = load_references(references) if references is not None and Path(references).is_file() else {}
     by_panel = panel_references(planned, known)
     thresholds = plot.gap_thresholds(by_panel, threshold_gap) if by_panel else None
@@ -450,9 +547,15 @@ def write_figure(
     write_csv(files["csv"], plot.curve_rows(curves), plot.CURVE_COLUMNS)
     table = plot.final_table(curves, thresholds, references=by_panel or None)
     write_csv(files["final"], table)
-    in_order = sorted(curves, key=lambda curve: planned.figure.algos.index(curve.algo))
+    variant_labels = [variant.label for variant in planned.figure.variants]
+    in_order = sorted(
+        curves,
+        key=lambda curve: variant_labels.index(curve.label)
+        if curve.label in variant_labels
+        else planned.figure.algos.index(curve.algo),
+    )
     labels = list(dict.fromkeys(curve.label for curve in in_order))
-    pairs = [(labels[0], other) for other in labels[1:]]
+    pairs = list(planned.figure.pairs) or [(labels[0], other) for other in labels[1:]]
     compared = plot.comparisons(curves, pairs, thresholds)
     write_csv(files["compare"], compared)
     rows = run_rows(planned)
@@ -470,6 +573,18 @@ def write_figure(
         f"{planned.n_timesteps} steps ({planned.n_timesteps // MAX_CYCLES} episodes) each, seeds {seeds}, "
         f"hyperparameters of zoo/hyperparams with {list(budget.hyperparams) or 'no overrides'}.\n"
     )
+    if planned.figure.variants:
+        text.write("\nThe lines, each with its overrides on top:\n\n")
+        text.write(
+            markdown_table(
+                [
+                    {"line": v.label, "algo": v.algo, "overrides": " ".join(v.hyperparams) or "none", "folder": v.name}
+                    for v in planned.figure.variants
+                ],
+                ("line", "algo", "overrides", "folder"),
+            )
+            + "\n"
+        )
     if machine:
         text.write(f"\n{machine}\n")
     text.write(f"\n![{name}]({files['png'].name})\n\n")
@@ -499,8 +614,9 @@ def write_figure(
         )
     text.write(".\n\n" + plot.final_markdown(table, source=source) + "\n\n")
     if compared:
+        against = f"{labels[0]} against the others" if not planned.figure.pairs else "The pairs compared"
         text.write(
-            f"## {labels[0]} against the others\n\nThe difference of the {final.lower()}s with a 95% bootstrap CI "
+            f"## {against}\n\nThe difference of the {final.lower()}s with a 95% bootstrap CI "
             "(each side's seeds resampled apart): a CI that holds 0 cannot tell the two apart. Steps to the "
             "threshold: per seed, its first evaluation at or above it (median over seeds, not reached if half of "
             "them never reach it).\n\n" + plot.comparisons_markdown(compared) + "\n\n"
@@ -514,7 +630,7 @@ def write_figure(
     )
     shown = [
         c
-        for c in ("algo", "N", "observations", "seed", "train_seconds", "final_train_return", "eval_return")
+        for c in ("algo", "line", "N", "observations", "seed", "train_seconds", "final_train_return", "eval_return")
         if c in columns
     ]
     shown += [c for c in columns if c.startswith("eval_") and c not in shown and c != "eval_steps"]
@@ -652,18 +768,20 @@ def rate_keys(planned: Plan) -> dict[Path, tuple[estimate.RateKey, dict[str, Any
     """Each run's step-rate key and checked hyperparameters (the budget's overrides on top), by run folder."""
     from zoo.config import load_hyperparams
 
-    loaded: dict[tuple[str, str], tuple[estimate.RateKey, dict[str, Any]]] = {}
+    loaded: dict[tuple[str, str, tuple[str, ...]], tuple[estimate.RateKey, dict[str, Any]]] = {}
     keys = {}
     for run in planned.runs:
-        point = (run.algo, kwargs_label(run.env_kwargs))
+        overrides = planned.hyperparams.get(run.path, planned.budget.hyperparams)
+        point = (run.algo, kwargs_label(run.env_kwargs), overrides)
         if point not in loaded:
-            hyperparams = load_hyperparams(run.algo, run.env_id, run.env_kwargs, planned.budget.hyperparams)
+            hyperparams = load_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides)
             loaded[point] = estimate.rate_key(run.algo, run.env_id, hyperparams), hyperparams
         keys[run.path] = loaded[point]
     return keys
 
 
 ESTIMATE_COLUMNS = (
+    "line",
     "algo",
     "env",
     "env_kwargs",
@@ -675,8 +793,8 @@ ESTIMATE_COLUMNS = (
     "cpu_hours",
     "status",
 )
-"""The printed columns of :func:`estimate_rows`; the CSV adds ``figure``, ``N``, ``observations``,
-``rates_measured`` and ``command``."""
+"""The printed columns of :func:`estimate_rows` (``line``: an ablation's variant, else the algorithm); the CSV
+adds ``figure``, ``N``, ``observations``, ``rates_measured`` and ``command``."""
 
 
 def estimate_rows(planned: Plan, rates: Mapping[estimate.RateKey, estimate.StepRate]) -> list[dict[str, Any]]:
@@ -696,6 +814,7 @@ def estimate_rows(planned: Plan, rates: Mapping[estimate.RateKey, estimate.StepR
         rows.append(
             {
                 "figure": planned.figure.name,
+                "line": planned.labels.get(run.path, run.algo),
                 "algo": run.algo,
                 "env": run.env_id,
                 "N": (hyperparams.get("env_kwargs") or {}).get("N", ""),
@@ -720,13 +839,14 @@ def estimate_summary(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     run has no rate)."""
     groups: dict[tuple, list[Mapping[str, Any]]] = {}
     for row in rows:
-        groups.setdefault((row["algo"], row["N"], row["observations"]), []).append(row)
+        groups.setdefault((row.get("line", row["algo"]), row["algo"], row["N"], row["observations"]), []).append(row)
     summary = []
-    for (algo, n, observations), mine in groups.items():
+    for (line, algo, n, observations), mine in groups.items():
         hours = [row["cpu_hours"] for row in mine]
         known = None not in hours
         summary.append(
             {
+                "line": line,
                 "algo": algo,
                 "N": n,
                 "observations": observations,
@@ -808,11 +928,16 @@ def dry_run(
         rows = estimate_rows(planned, rates)
         name = planned.figure.name
         print(f"\n## {name}: {len(rows)} runs, {planned.budget.name} budget\n")
-        print(markdown_table(_shown(rows), ESTIMATE_COLUMNS))
+        # A line is worth a column only in an ablation; elsewhere it is the algorithm.
+        drop = () if planned.figure.variants else ("line",)
+        print(markdown_table(_shown(rows), [column for column in ESTIMATE_COLUMNS if column not in drop]))
         print()
-        print(markdown_table(_shown(estimate_summary(rows))))
+        summary = [{k: v for k, v in row.items() if k not in drop} for row in estimate_summary(rows)]
+        print(markdown_table(_shown(summary)))
         hours = [row["cpu_hours"] for row in rows if row["status"] != "finished, skipped"]
-        lacking = sorted({f"{row['algo']} {row['env_kwargs']}" for row in rows if row["status"] == "no rate"})
+        lacking = sorted(
+            {f"{row['line']} {row['env_kwargs']}" for row in rows if row["status"] == "no rate"}
+        )
         cpu = None if lacking else sum(hours)
         wall = None if lacking else estimate.wall_hours(hours, slots)
         print(f"\n{name}: {len(hours)} runs to run ({len(rows) - len(hours)} finished, skipped)")
@@ -845,7 +970,10 @@ def make_parser() -> argparse.ArgumentParser:
         prog="python -m zoo.reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
-        "figure", choices=(*FIGURE_NAMES, "all"), help="the paper's figure ('all': every one, with --dry-run)"
+        "figure",
+        choices=(*FIGURE_NAMES, "all", "ablations"),
+        help="the paper's figure or an ablation ('all': the paper's figures, 'ablations': the ablations, with "
+        "--dry-run)",
     )
     parser.add_argument("--budget", choices=list(BUDGETS), default="quick")
     parser.add_argument("--sizes", type=int, nargs="+", default=None, help="values of N instead of the budget's")
@@ -905,15 +1033,16 @@ def make_parser() -> argparse.ArgumentParser:
 def _dry_run_main(parser: argparse.ArgumentParser, args: argparse.Namespace, log_folder: Path, out: Path | None) -> int:
     """``--dry-run``: the plans of the figure (or of every one), checked, and their estimate."""
     budget = BUDGETS[args.budget]
-    figures = list(FIGURE_NAMES) if args.figure == "all" else [args.figure]
+    groups = {"all": list(PAPER_FIGURES), "ablations": list(ABLATIONS)}
+    figures = groups.get(args.figure, [args.figure])
     plans = []
     try:
         for name in [figure for figure in figures if figure in FIGURES]:
-            sizes = args.sizes if FIGURES[name].sizes or args.figure != "all" else None
+            sizes = args.sizes if FIGURES[name].sizes or args.figure not in groups else None
             planned = plan(
                 name, args.budget, log_folder, sizes, args.seeds, args.observations, args.episodes, args.threads
             )
-            sweep.check_hyperparams(planned.runs, budget.hyperparams)
+            check_plan(planned)
             plans.append(planned)
         if "runtime" in figures:
             sizes = args.sizes or budget.runtime_sizes
@@ -947,8 +1076,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.cpus is not None and args.cpus < 1:
         parser.error(f"--cpus must be >= 1, got {args.cpus}")
     args.dry_run = args.dry_run or args.calibrate
-    if args.figure == "all" and not args.dry_run:
-        parser.error("'all' is for --dry-run or --calibrate; reproduce one figure at a time")
+    if args.figure in ("all", "ablations") and not args.dry_run:
+        parser.error(f"{args.figure!r} is for --dry-run or --calibrate; reproduce one figure at a time")
     budget = BUDGETS[args.budget]
     log_folder = Path(args.log_folder) if args.log_folder else Path("logs") / "reproduce" / args.budget
     out = Path(args.out) if args.out else log_folder / "figures"
@@ -985,7 +1114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.episodes,
             args.threads,
         )
-        sweep.check_hyperparams(planned.runs, budget.hyperparams)
+        check_plan(planned)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
     if not 0 < args.threshold_gap <= 1:
