@@ -135,3 +135,22 @@ def test_gpu_benchmark_stops_before_any_work_without_a_gpu(capsys):
 def test_update_on_the_gpu(tmp_path):
     rows = list(update.measure("bounded", [2], repeats=1, batch=16, algos=["maddpgk"], device="cuda"))
     assert rows[0]["device"].startswith("cuda") and rows[0]["seconds"] > 0
+
+
+def test_adapter_csv_has_the_speeds_behind_each_ratio(tmp_path):
+    from zoo.benchmark import adapter
+
+    out = tmp_path / "adapter.csv"
+    adapter.main(["--repeats", "2", "--agents", "3", "--steps", "60", "--subproc-steps", "60", "--out", str(out)])
+    with open(out) as f:
+        rows = {row["measure"]: row for row in csv.DictReader(f)}
+    assert set(rows) == {
+        "adapter_over_bare_time_ratio", "bare_steps_per_s", "adapter_steps_per_s",
+        "subproc_2_workers_speedup", "in_process_2_envs_steps_per_s", "subproc_2_workers_steps_per_s",
+    }
+    for row in rows.values():
+        assert row["n_agents"] == "3" and float(row["min"]) <= float(row["median"]) <= float(row["max"])
+    # Two rounds: the median of the ratios lies between the ratios of the two sides' slowest and fastest rounds.
+    bare, vec = rows["bare_steps_per_s"], rows["adapter_steps_per_s"]
+    ratio = float(rows["adapter_over_bare_time_ratio"]["median"])
+    assert float(bare["min"]) / float(vec["max"]) <= ratio <= float(bare["max"]) / float(vec["min"])

@@ -53,6 +53,15 @@ def vec_steps_per_second(n_agents: int, steps: int, n_envs: int = 1, vec: str = 
     return steps * n_envs / elapsed
 
 
+def _speed_rows(n: int, speeds: dict[str, list[float]]) -> list[dict[str, float]]:
+    """The absolute speeds behind a ratio: median, min and max of each side's rounds."""
+    rows = []
+    for measure, values in speeds.items():
+        median, low, high = summary(values)
+        rows.append({"n_agents": n, "measure": measure, "median": median, "min": low, "max": high})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=7)
@@ -86,6 +95,7 @@ def main(argv: list[str] | None = None) -> None:
         rows.append(
             {"n_agents": n, "measure": "adapter_over_bare_time_ratio", "median": ratio, "min": low, "max": high}
         )
+        rows += _speed_rows(n, {"bare_steps_per_s": results["bare"], "adapter_steps_per_s": results["adapter"]})
     for n in args.agents:
         results = interleaved(
             {
@@ -102,6 +112,9 @@ def main(argv: list[str] | None = None) -> None:
             f"(min {low:.2f}, max {high:.2f})"
         )
         rows.append({"n_agents": n, "measure": "subproc_2_workers_speedup", "median": speedup, "min": low, "max": high})
+        rows += _speed_rows(
+            n, {"in_process_2_envs_steps_per_s": results["dummy"], "subproc_2_workers_steps_per_s": results["subproc"]}
+        )
     write_csv(args.out, rows)
     print(f"wrote {args.out}")
 
