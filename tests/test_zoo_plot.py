@@ -1,5 +1,6 @@
 import csv
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -388,3 +389,32 @@ def test_cli_compares_the_lines_of_a_panel_at_a_threshold_of_the_gap(tmp_path, e
     with pytest.raises(SystemExit):
         plot.main([a for a in argv if a != str(references) and a != "--references"] + ["--threshold-gap", "0.5"])
     assert "--threshold-gap needs --references" in capsys.readouterr().err
+
+
+def test_evaluations_of_a_group_or_a_metric_and_their_references(tmp_path):
+    path = write_run(tmp_path, "maddpgk", 0, [50, 100], [[-1.0, -3.0], [5.0, 7.0]])
+    np.savez(
+        path / "evaluations.npz", timesteps=np.array([50, 100]), results=np.array([[-1.0, -3.0], [5.0, 7.0]]),
+        results_agent=np.array([[4.0, 2.0], [9.0, 11.0]]), agent_success=np.array([[np.nan, 0.0], [1.0, 1.0]]),
+    )
+    assert plot.load_evaluations(path, "maddpgk").returns.tolist() == [-2.0, 6.0]
+    agent = plot.load_evaluations(path, "maddpgk", "return_agent")
+    assert (agent.returns.tolist(), agent.measure) == ([3.0, 10.0], "return_agent")
+    # An episode where the metric is undefined (NaN) is left out of its evaluation's mean.
+    assert plot.load_evaluations(path, "maddpgk", "agent_success").returns.tolist() == [0.0, 1.0]
+    known = r"\['agent_success', 'return', 'return_agent'\]"
+    with pytest.raises(ValueError, match=rf"has no 'touches' .* its measures are {known}"):
+        plot.load_evaluations(path, "maddpgk", "touches")
+    (curve,) = plot.evaluation_curves([agent])
+    figure = plot.curves_figure([curve])
+    assert figure.axes[0].get_ylabel() == "evaluation return_agent"
+    references = {
+        ("simple_spread_v4", "N3"): {
+            "no-op": {"return_mean": -70.0, "return_agent_mean": 20.0},
+            "random": {"return_mean": -75.0, "return_agent_mean": math.nan},
+        }
+    }
+    assert plot.references_for(references, "return_agent") == {
+        ("simple_spread_v4", "N3"): {"no-op": {"return_mean": 20.0, "return_agent_mean": 20.0}}
+    }
+    assert plot.references_for(references, "return") == references

@@ -362,3 +362,39 @@ def test_an_ablation_figure_has_a_line_per_variant_and_compares_its_pairs(tmp_pa
     assert "## The pairs compared" in text and "| MADDPG critic 128x128 | maddpg | policy_kwargs:" in text
     with open(files["runs"]) as f:
         assert {row["line"] for row in csv.DictReader(f)} == set(finals)
+
+
+def test_the_adversary_figure_tables_each_groups_return_and_the_success_rates(tmp_path):
+    import numpy as np
+    import yaml
+
+    planned = reproduce.plan("adversary", "long", tmp_path, sizes=[3], seeds=[0, 1], observations=["full"], episodes=8)
+    for run in planned.runs:
+        run.path.mkdir(parents=True)
+        lines = ['#{"t_start": 0.0, "env_id": "simple_adversary_v3"}', "r,l,t"] + [f"{i},25,{i}" for i in range(8)]
+        (run.path / "monitor.csv").write_text("\n".join(lines) + "\n")
+        config = {"env": "simple_adversary_v3", "seed": run.seed, "env_kwargs": run.env_kwargs, "hyperparams": {}}
+        (run.path / "config.yml").write_text(yaml.safe_dump(config))
+        agent = 30.0 + (5.0 if run.algo == "maddpgk" else 0.0) + run.seed
+        np.savez(
+            run.path / "evaluations.npz", timesteps=np.array([100, 200]), results=np.array([[0.0, 0.0], [10.0, 12.0]]),
+            results_agent=np.array([[20.0, 20.0], [agent, agent]]),
+            results_adversary=np.array([[-20.0, -20.0], [-25.0, -25.0]]),
+            agent_success=np.array([[0.0, 0.0], [1.0, 0.0]]), adversary_success=np.array([[0.0, 0.0], [0.0, 0.0]]),
+        )
+    files = reproduce.write_figure(planned, tmp_path / "out")
+    with open(files["measures"]) as f:
+        rows = {(row["measure"], row["algo"]): row for row in csv.DictReader(f)}
+    measures = ("return_agent", "return_adversary", "agent_success", "adversary_success")
+    assert set(rows) == {(measure, algo) for measure in measures for algo in ("maddpgk", "maddpg")}
+    assert float(rows[("return_agent", "maddpgk")]["final_mean"]) == 35.5
+    assert float(rows[("agent_success", "maddpg")]["final_mean"]) == 0.5
+    # The references' own values of each measure: the agents' return under no-op, from references.csv.
+    noop = load_references(reproduce.REFERENCES_CSV)[("simple_adversary_v3", "N3")]["no-op"]["return_agent_mean"]
+    assert float(rows[("return_agent", "maddpg")]["noop_return"]) == pytest.approx(noop)
+    with open(files["measures_compare"]) as f:
+        compared = {row["measure"]: row for row in csv.DictReader(f)}
+    assert float(compared["return_agent"]["difference"]) == 5.0
+    for measure in measures:
+        assert (tmp_path / "out" / f"adversary_{measure}.png").stat().st_size > 0
+    assert "### agent_success" in files["md"].read_text()

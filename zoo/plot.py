@@ -43,6 +43,7 @@ import math
 import re
 import sys
 import textwrap
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,6 +88,8 @@ class RunCurve:
     returns: np.ndarray
     label: str = ""
     path: Path | None = None
+    measure: str = "return"
+    """What ``returns`` holds (:func:`load_evaluations`' ``measure``)."""
 
     def __post_init__(self) -> None:
         self.x = np.asarray(self.x, dtype=np.float64)
@@ -125,6 +128,8 @@ class Curve:
     finals: np.ndarray
     seeds: list[int | None] = field(default_factory=list)
     source: str = "training"
+    measure: str = "return"
+    """What the curve follows: the team return, a group's (``return_<group>``) or a benchmark metric."""
 
     @property
     def n_seeds(self) -> int:
@@ -205,12 +210,32 @@ def load_run(path: str | Path, algo: str, x: str = "steps") -> RunCurve:
     return RunCurve(algo, env_id, group, seed, xs, returns, label, path)
 
 
-def load_evaluations(path: str | Path, algo: str) -> RunCurve:
-    """The deterministic evaluations of the run in ``path`` (a folder with ``evaluations.npz``): ``x`` the
-    evaluation timesteps, ``returns`` the mean over each evaluation's episodes.
+def evaluation_key(measure: str) -> str:
+    """The ``evaluations.npz`` array of a measure: ``results`` for ``return`` (the team's), ``results_<group>``
+    for ``return_<group>``, the metric's own name for a benchmark metric (``agent_success``)."""
+    if measure == "return":
+        return "results"
+    if measure.startswith("return_"):
+        return f"results_{measure[len('return_'):]}"
+    return measure
 
-    :raises ValueError: the run has no ``evaluations.npz``, its arrays are not of SB3's shapes or its timesteps
-        do not increase
+
+def _measure_of(key: str) -> str | None:
+    if key == "results":
+        return "return"
+    if key.startswith("results_"):
+        return f"return_{key[len('results_'):]}"
+    return None if key in ("timesteps", "ep_lengths") else key
+
+
+def load_evaluations(path: str | Path, algo: str, measure: str = "return") -> RunCurve:
+    """The deterministic evaluations of the run in ``path`` (a folder with ``evaluations.npz``): ``x`` the
+    evaluation timesteps, ``returns`` the mean over each evaluation's episodes of ``measure`` (the team return,
+    a group's ``return_<group>``, or a benchmark metric such as ``agent_success``; episodes where a metric is
+    undefined, NaN, are left out of its mean).
+
+    :raises ValueError: the run has no ``evaluations.npz`` or not that measure, its arrays are not of SB3's shapes
+        or its timesteps do not increase
     """
     path = Path(path)
     file = path / EVALUATIONS_NAME
@@ -219,7 +244,11 @@ def load_evaluations(path: str | Path, algo: str) -> RunCurve:
     with np.load(file) as data:
         if "timesteps" not in data or "results" not in data:
             raise ValueError(f"{file} must hold the arrays 'timesteps' and 'results', got {sorted(data.files)}")
-        timesteps, results = np.asarray(data["timesteps"], dtype=np.float64), np.asarray(data["results"])
+        key = evaluation_key(measure)
+        if key not in data:
+            known = sorted(filter(None, (_measure_of(name) for name in data.files)))
+            raise ValueError(f"{file} has no {measure!r} (no array {key!r}); its measures are {known}")
+        timesteps, results = np.asarray(data["timesteps"], dtype=np.float64), np.asarray(data[key], dtype=np.float64)
     if timesteps.ndim != 1 or results.ndim != 2 or len(results) != len(timesteps):
         raise ValueError(
             f"{file}: results must be [n_evals, n_eval_episodes] with n_evals = len(timesteps), "
@@ -228,7 +257,10 @@ def load_evaluations(path: str | Path, algo: str) -> RunCurve:
     if np.any(np.diff(timesteps) <= 0):
         raise ValueError(f"{file}: the evaluation timesteps must increase, got {timesteps.tolist()}")
     env_id, group, seed, label = _run_identity(path, algo)
-    return RunCurve(algo, env_id, group, seed, timesteps, results.mean(axis=1), label, path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an evaluation where the metric is never defined
+        means = np.nanmean(results, axis=1) if measure != "return" else results.mean(axis=1)
+    return RunCurve(algo, env_id, group, seed, timesteps, means, label, path, measure)
 
 
 def default_source(runs: Sequence[RunCurve], x: str = "steps") -> str:
@@ -403,6 +435,7 @@ def evaluation_curves(
                 per_seed[:, -1].copy(),
                 [run.seed for run in members],
                 "evaluations",
+                members[0].measure,
             )
         )
     return curves
@@ -511,6 +544,20 @@ def final_markdown(
             line += ["-", "-"]
         cells.append(dict(zip(columns, line)))
     return markdown_table(cells, columns)
+
+
+def references_for(references: References, measure: str) -> dict[tuple[str, str], dict[str, dict[str, Any]]]:
+    """``references`` with each policy's ``return_mean`` replaced by its ``<measure>_mean`` (policies without
+    that measure dropped), so that the lines, the gap closed and the thresholds follow ``measure``."""
+    if measure == "return":
+        return {key: {policy: dict(row) for policy, row in by_policy.items()} for key, by_policy in references.items()}
+    picked: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
+    for key, by_policy in references.items():
+        for policy, row in by_policy.items():
+            value = row.get(f"{measure}_mean")
+            if isinstance(value, (int, float)) and not math.isnan(value):
+                picked.setdefault(key, {})[policy] = {**row, "return_mean": float(value)}
+    return picked
 
 
 def seed_steps_to_threshold(curve: Curve, threshold: float) -> np.ndarray:
@@ -630,7 +677,9 @@ def comparisons_markdown(rows: Sequence[Mapping[str, Any]], confidence: float = 
             f"{row['a']} − {row['b']}",
             f"{row['n_seeds_a']} / {row['n_seeds_b']}",
             f"{row['final_a']:.2f} / {row['final_b']:.2f}",
-            f"{row['difference']:+.2f} [{row['difference_low']:+.2f}, {row['difference_high']:+.2f}]",
+            f"{row['difference']:+.2f} [{row['difference_low']:+.2f}, {row['difference_high']:+.2f}]"
+            if not math.isnan(row["difference_low"])
+            else f"{row['difference']:+.2f} (no CI)",
             row["verdict"],
         ]
         if has_threshold and "threshold" in row:
@@ -773,7 +822,11 @@ def _draw_panel(
         ax.axhline(row["return_mean"], color="0.2", linestyle=style, linewidth=1, label=f"{policy} (eval)")
     ax.set_title(f"{env_id} {group}".strip())
     ax.set_xlabel(X_AXES.get(x, x))
-    ax.set_ylabel(" / ".join(SOURCES.get(source, source) for source in sorted(sources)) or "team return")
+    measures = {curve.measure for curve in curves if (curve.env_id, curve.group) == panel} - {"return"}
+    if measures:
+        ax.set_ylabel(f"evaluation {' / '.join(sorted(measures))}")
+    else:
+        ax.set_ylabel(" / ".join(SOURCES.get(source, source) for source in sorted(sources)) or "team return")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
 
@@ -816,6 +869,12 @@ def make_parser() -> argparse.ArgumentParser:
         default=None,
         help="what the curves and the final-return table follow (default: evaluations where every run has an "
         f"{EVALUATIONS_NAME} and --x is steps, else training)",
+    )
+    parser.add_argument(
+        "--measure",
+        default="return",
+        help="with evaluations: what the curves follow: the team 'return' (default), a group's 'return_<group>' "
+        "(return_agent, return_adversary) or a benchmark metric of evaluations.npz (agent_success, touches, ...)",
     )
     parser.add_argument(
         "--panels",
@@ -862,7 +921,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
     try:
-        references = load_references(args.references) if args.references else None
+        references = references_for(load_references(args.references), args.measure) if args.references else None
     except (OSError, ValueError) as error:
         parser.error(f"--references: {error}")
     if args.threshold_gap is not None:
@@ -881,13 +940,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"no runs with a {MONITOR_NAME} under {args.log_folder}/{{{','.join(args.algos)}}}/{args.run_glob}")
         return 1
     source = args.source or default_source(runs, args.x)
+    if args.measure != "return" and (source != "evaluations" or args.panels == "both"):
+        parser.error(
+            f"--measure {args.measure}: only the evaluations record it; use --source evaluations and --panels one"
+        )
     if (source == "evaluations" or args.panels == "both") and args.x != "steps":
         parser.error(
             f"--x {args.x}: evaluations are at timesteps, so --source evaluations and --panels both need --x steps"
         )
     try:
         evaluations = (
-            [load_evaluations(run.path, run.algo) for run in runs]
+            [load_evaluations(run.path, run.algo, args.measure) for run in runs]
             if source == "evaluations" or args.panels == "both"
             else []
         )

@@ -53,6 +53,9 @@ Then, in ``--out`` (default ``<log folder>/figures``):
   ``--threshold-gap`` of the way along that gap;
 - ``<figure>_compare.csv``: the first algorithm minus each other one, per panel: the difference of last
   evaluations with its bootstrap CI and each side's seeds' steps to the threshold (:func:`zoo.plot.comparisons`);
+- for ``tag`` and ``adversary``, whose team return adds up groups of opposite interests, the same for each
+  group's return and the benchmark metrics (:attr:`FigureSpec.measures`): ``<figure>_<measure>.png``,
+  ``<figure>_measures.csv`` and ``<figure>_measures_compare.csv``;
 - ``<figure>_runs.csv``: one row per run: critic input width, training seconds, final training return, and the last
   evaluation's return, each group's and the benchmark metrics (``evaluations.npz``);
 - ``<figure>.md``: the command, the budget, the machine and the tables, ready for ``docs/``.
@@ -140,6 +143,8 @@ class FigureSpec:
     """The lines to compare, by label (none: the first line against each other one)."""
     n_seeds: int | None = None
     """An ablation's seeds: the first ``n_seeds`` of the budget's (None: all)."""
+    measures: tuple[str, ...] = ()
+    """Evaluation measures drawn and tabled besides the team return (:func:`zoo.plot.load_evaluations`)."""
 
     def points(self, sizes: Sequence[int] | None, observations: Sequence[str]) -> list[dict[str, Any]]:
         """The environment arguments of each panel: ``sizes x observations`` (sizes None: the YAML's N)."""
@@ -187,7 +192,13 @@ ABLATION_SEEDS = 5
 """Seeds of each ablation line."""
 
 FIGURES: dict[str, FigureSpec] = {
-    "tag": FigureSpec("tag", "simple_tag_v4", ("iddpg", "maddpg", "maddpgk"), "Simple Tag: DDPG, MADDPG and MADDPG-K"),
+    "tag": FigureSpec(
+        "tag",
+        "simple_tag_v4",
+        ("iddpg", "maddpg", "maddpgk"),
+        "Simple Tag: DDPG, MADDPG and MADDPG-K",
+        measures=("return_adversary", "return_agent", "touches"),
+    ),
     "spread": FigureSpec(
         "spread",
         "simple_spread_v4",
@@ -203,6 +214,9 @@ FIGURES: dict[str, FigureSpec] = {
         "Simple Adversary: MADDPG-K (k=2) and MADDPG",
         (3, 5, 7, 9),
         BOUNDED["simple_adversary_v3"],
+        # The team return adds the agents' reward to the adversary's, of opposite signs: each group's return and
+        # the benchmark's success rates say who wins.
+        measures=("return_agent", "return_adversary", "agent_success", "adversary_success"),
     ),
     "ablation-k": FigureSpec(
         "ablation-k",
@@ -547,17 +561,16 @@ def write_figure(
     write_csv(files["csv"], plot.curve_rows(curves), plot.CURVE_COLUMNS)
     table = plot.final_table(curves, thresholds, references=by_panel or None)
     write_csv(files["final"], table)
-    variant_labels = [variant.label for variant in planned.figure.variants]
-    in_order = sorted(
-        curves,
-        key=lambda curve: variant_labels.index(curve.label)
-        if curve.label in variant_labels
-        else planned.figure.algos.index(curve.algo),
-    )
-    labels = list(dict.fromkeys(curve.label for curve in in_order))
-    pairs = list(planned.figure.pairs) or [(labels[0], other) for other in labels[1:]]
+    pairs = _pairs(planned, curves)
+    labels = [pair[0] for pair in pairs] or [curves[0].label]
     compared = plot.comparisons(curves, pairs, thresholds)
     write_csv(files["compare"], compared)
+    measured = {}
+    if evaluated:
+        ncols = max(2, len(sizes))
+        measured = _write_measures(planned, with_monitor, groups_of, panels, ncols, by_panel, threshold_gap, out)
+    if measured:
+        files.update(measured["files"])
     rows = run_rows(planned)
     columns = columns_of(rows)
     write_csv(files["runs"], rows, columns)
@@ -621,6 +634,16 @@ def write_figure(
             "threshold: per seed, its first evaluation at or above it (median over seeds, not reached if half of "
             "them never reach it).\n\n" + plot.comparisons_markdown(compared) + "\n\n"
         )
+    if measured:
+        text.write(
+            "## Each group's return and the benchmark metrics\n\nThe same evaluations, measure by measure "
+            f"({', '.join(planned.figure.measures)}; figures `{name}_<measure>.png`), with the references' values of "
+            "each measure where they have it.\n\n"
+        )
+        for measure, (table_md, compare_md) in measured["markdown"].items():
+            text.write(f"### {measure}\n\n![{measure}]({name}_{measure}.png)\n\n{table_md}\n\n")
+            if compare_md:
+                text.write(compare_md + "\n\n")
     text.write("## Critic input width\n\n" + critic_size_table(rows) + "\n\n## Runs\n\n")
     text.write(
         "`train_seconds` is a run's wall time as its monitor recorded it, with other runs sharing the machine: "
@@ -637,6 +660,70 @@ def write_figure(
     text.write(markdown_table(rows, shown) + "\n")
     atomic_write_text(files["md"], text.getvalue())
     return files
+
+
+def _write_measures(
+    planned: Plan,
+    runs: Sequence[sweep.Run],
+    groups_of: Mapping[Path, str],
+    panels: Sequence[tuple[str, str]],
+    ncols: int,
+    references: plot.References,
+    threshold_gap: float,
+    out: Path,
+) -> dict[str, Any]:
+    """The figure's :attr:`FigureSpec.measures` from the evaluations: a figure each, and their final and comparison
+    rows (a ``measure`` column first) in ``<figure>_measures.csv`` and ``<figure>_measures_compare.csv``."""
+    name = planned.figure.name
+    finals: list[dict[str, Any]] = []
+    compared: list[dict[str, Any]] = []
+    files: dict[str, Path] = {}
+    markdown: dict[str, tuple[str, str]] = {}
+    for measure in planned.figure.measures:
+        try:
+            loaded = [plot.load_evaluations(run.path, run.algo, measure) for run in runs]
+        except ValueError:
+            continue  # runs evaluated without this measure (an env without benchmark data)
+        for curve in loaded:
+            curve.group = groups_of[curve.path]
+            curve.label = planned.labels.get(curve.path, curve.label)
+        curves = plot.evaluation_curves(loaded)
+        mine = plot.references_for(references, measure)
+        thresholds = plot.gap_thresholds(mine, threshold_gap) if mine else None
+        png = out / f"{name}_{measure}.png"
+        plot.plot_curves(
+            curves, png, title=f"{planned.figure.title}: {measure}", panels=panels, ncols=ncols, references=mine or None
+        )
+        files[f"measure {measure}"] = png
+        table = plot.final_table(curves, thresholds, references=mine or None)
+        pairs = _pairs(planned, curves)
+        comparison = plot.comparisons(curves, pairs, thresholds)
+        finals += [{"measure": measure, **row} for row in table]
+        compared += [{"measure": measure, **row} for row in comparison]
+        markdown[measure] = (
+            plot.final_markdown(table, source="evaluations"),
+            plot.comparisons_markdown(comparison) if comparison else "",
+        )
+    if not markdown:
+        return {}
+    files["measures"] = out / f"{name}_measures.csv"
+    write_csv(files["measures"], finals, columns_of(finals))
+    files["measures_compare"] = out / f"{name}_measures_compare.csv"
+    write_csv(files["measures_compare"], compared, columns_of(compared))
+    return {"files": files, "markdown": markdown}
+
+
+def _pairs(planned: Plan, curves: Sequence[plot.Curve]) -> list[tuple[str, str]]:
+    """The lines a figure compares: its :attr:`FigureSpec.pairs`, else its first line against each other one."""
+    variant_labels = [variant.label for variant in planned.figure.variants]
+    in_order = sorted(
+        curves,
+        key=lambda curve: variant_labels.index(curve.label)
+        if curve.label in variant_labels
+        else planned.figure.algos.index(curve.algo),
+    )
+    labels = list(dict.fromkeys(curve.label for curve in in_order))
+    return list(planned.figure.pairs) or [(labels[0], other) for other in labels[1:]]
 
 
 # ------------------------------------------------------------------------------------------------ runtime
