@@ -1,5 +1,6 @@
 import csv
 import shlex
+from pathlib import Path
 
 import pytest
 
@@ -398,3 +399,40 @@ def test_the_adversary_figure_tables_each_groups_return_and_the_success_rates(tm
     for measure in measures:
         assert (tmp_path / "out" / f"adversary_{measure}.png").stat().st_size > 0
     assert "### agent_success" in files["md"].read_text()
+
+
+def _with_tuned_file(monkeypatch, name, path):
+    import dataclasses
+
+    spec = reproduce.FIGURES[name]
+    variants = tuple(
+        dataclasses.replace(v, conf_file=path) if v.conf_file is not None else v for v in spec.variants
+    )
+    monkeypatch.setitem(reproduce.FIGURES, name, dataclasses.replace(spec, variants=variants))
+
+
+def test_a_tuning_check_runs_both_settings_as_they_are_on_held_out_seeds(tmp_path, monkeypatch):
+    tuned = tmp_path / "maddpgk.yml"
+    _with_tuned_file(monkeypatch, "tuned-spread-n3", tuned)
+    with pytest.raises(ValueError, match=r"needs .*maddpgk.yml, which does not exist: tune maddpgk first"):
+        reproduce.check_plan(reproduce.plan("tuned-spread-n3", "quick", tmp_path))
+    # A tuned file replaces zoo/hyperparams/maddpgk.yml whole: the paper's default, then the tuned entries.
+    paper = (Path(reproduce.__file__).parent / "hyperparams" / "maddpgk.yml").read_text()
+    default = paper[: paper.index("\nsimple_spread_v4:")] + "\n"
+    tuned.write_text(default)
+    with pytest.raises(ValueError, match=r"has no entry for simple_spread_v4 \{N: 3\}: tune it first"):
+        reproduce.check_plan(reproduce.plan("tuned-spread-n3", "quick", tmp_path))
+    tuned.write_text(default + "simple_spread_v4:\n  env_kwargs: {N: 3, max_cycles: 25}\n  batch_size: 256\n  k: 1\n")
+    planned = reproduce.plan("tuned-spread-n3", "quick", tmp_path)
+    reproduce.check_plan(planned)
+    assert len(planned.runs) == 2 * 5 and {run.seed for run in planned.runs} == set(reproduce.TUNING_SEEDS)
+    for run in planned.runs:
+        assert _arg(run.command, "-n") == "150000"
+        assert "--hyperparams" not in run.command  # not even the quick budget's warm-up
+        is_tuned = planned.labels[run.path] == "MADDPG-K tuned"
+        assert ("--conf-file" in run.command) == is_tuned
+        assert (_arg(run.command, "--conf-file") == str(tuned)) if is_tuned else True
+    keys = reproduce.rate_keys(planned)
+    settings = {planned.labels[path]: hyperparams for path, (_, hyperparams) in keys.items()}
+    assert (settings["MADDPG-K tuned"]["batch_size"], settings["MADDPG-K tuned"]["k"]) == (256, 1)
+    assert (settings["MADDPG-K paper settings"]["batch_size"], settings["MADDPG-K paper settings"]["k"]) == (1024, 2)

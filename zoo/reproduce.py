@@ -22,7 +22,13 @@ line trains into ``<log folder>/<variant>/<algo>/<run name>`` with its own overr
   against MADDPG at each width, and MADDPG-K at 32 against MADDPG at the paper's 64 (whether a smaller
   critic suffices under k).
 
-``all`` names the paper's figures and ``ablations`` the ablations, for ``--dry-run``.
+Tuning checks (``tuned-spread-n3``, ``tuned-spread-n5``, ``tuned-tag``, ``tuned-adversary``): MADDPG-K with the
+paper's settings against the tuned entries of ``zoo/hyperparams/tuned/maddpgk.yml`` (:data:`TUNED_DIR`), each as it
+is (no budget overrides), on the held-out seeds :data:`TUNING_SEEDS`, for 150k steps at N=3 and 300k at N=5 (the
+goals' horizons; 250k for tag and adversary). Their steps-to-threshold column reads the goal (-40 at N=3, -120 at
+N=5). A check whose tuned file has no entry for its environment refuses to start.
+
+``all`` names the paper's figures, ``ablations`` the ablations and ``tuning`` the tuning checks, for ``--dry-run``.
 
 MPE observations grow with n, so under MADDPG-K the critic input still grows with n through each
 agent's observation. ``spread`` and ``adversary`` therefore also run with bounded observations (mpe2's
@@ -122,6 +128,9 @@ class Variant:
     algo: str
     hyperparams: tuple[str, ...] = ()
     """``KEY:VALUE`` overrides (``zoo.train --hyperparams``)."""
+    conf_file: Path | None = None
+    """A hyperparameter file instead of ``zoo/hyperparams/<algo>.yml`` (``zoo.train --conf-file``); it must have an
+    entry for the environment (or its variant), not only ``default``."""
 
 
 @dataclass(frozen=True)
@@ -145,6 +154,14 @@ class FigureSpec:
     """An ablation's seeds: the first ``n_seeds`` of the budget's (None: all)."""
     measures: tuple[str, ...] = ()
     """Evaluation measures drawn and tabled besides the team return (:func:`zoo.plot.load_evaluations`)."""
+    episodes: int | None = None
+    """Episodes per run instead of the budget's (``--episodes`` still chooses)."""
+    seeds: tuple[int, ...] | None = None
+    """Seeds instead of the budget's (``--seeds`` still chooses): a tuning check's held-out seeds."""
+    own_settings: bool = False
+    """Whether the lines train with their own settings alone, without the budget's overrides."""
+    goal: Mapping[int | None, float] | None = None
+    """A return to reach by the end, by N (None: the YAML's size): the threshold of its steps-to-threshold column."""
 
     def points(self, sizes: Sequence[int] | None, observations: Sequence[str]) -> list[dict[str, Any]]:
         """The environment arguments of each panel: ``sizes x observations`` (sizes None: the YAML's N)."""
@@ -184,6 +201,42 @@ class Budget:
         return self.episodes * MAX_CYCLES
 
 
+TUNED_DIR = Path(__file__).resolve().parent / "hyperparams" / "tuned"
+"""The tuned entries, one file per algorithm (``zoo.train --conf-file zoo/hyperparams/tuned/<algo>.yml``)."""
+
+TUNING_SEEDS = (100, 101, 102, 103, 104)
+"""Held-out seeds of the tuning checks: no study trains on them."""
+
+
+def _tuning_check(name: str, env_id: str, title: str, sizes: tuple[int, ...], episodes: int, goal=None):
+    return FigureSpec(
+        name,
+        env_id,
+        ("maddpgk",),
+        title,
+        sizes,
+        variants=(
+            Variant("paper", "MADDPG-K paper settings", "maddpgk"),
+            Variant("tuned", "MADDPG-K tuned", "maddpgk", conf_file=TUNED_DIR / "maddpgk.yml"),
+        ),
+        pairs=(("MADDPG-K tuned", "MADDPG-K paper settings"),),
+        episodes=episodes,
+        seeds=TUNING_SEEDS,
+        own_settings=True,
+        goal=goal,
+        measures=FIGURE_MEASURES.get(env_id, ()),
+    )
+
+
+FIGURE_MEASURES = {
+    "simple_tag_v4": ("return_adversary", "return_agent", "touches"),
+    # The team return adds the agents' reward to the adversary's, of opposite signs: each group's return and
+    # the benchmark's success rates say who wins.
+    "simple_adversary_v3": ("return_agent", "return_adversary", "agent_success", "adversary_success"),
+}
+"""The measures of each environment's figures besides the team return."""
+
+
 def _critic_width(width: int) -> str:
     return f"policy_kwargs:{{net_arch:{{pi:[64,64],qf:[{width},{width}]}}}}"
 
@@ -197,7 +250,7 @@ FIGURES: dict[str, FigureSpec] = {
         "simple_tag_v4",
         ("iddpg", "maddpg", "maddpgk"),
         "Simple Tag: DDPG, MADDPG and MADDPG-K",
-        measures=("return_adversary", "return_agent", "touches"),
+        measures=FIGURE_MEASURES["simple_tag_v4"],
     ),
     "spread": FigureSpec(
         "spread",
@@ -214,9 +267,7 @@ FIGURES: dict[str, FigureSpec] = {
         "Simple Adversary: MADDPG-K (k=2) and MADDPG",
         (3, 5, 7, 9),
         BOUNDED["simple_adversary_v3"],
-        # The team return adds the agents' reward to the adversary's, of opposite signs: each group's return and
-        # the benchmark's success rates say who wins.
-        measures=("return_agent", "return_adversary", "agent_success", "adversary_success"),
+        measures=FIGURE_MEASURES["simple_adversary_v3"],
     ),
     "ablation-k": FigureSpec(
         "ablation-k",
@@ -246,15 +297,30 @@ FIGURES: dict[str, FigureSpec] = {
         + (("MADDPG-K critic 32x32", "MADDPG critic 64x64"),),
         n_seeds=ABLATION_SEEDS,
     ),
+    # The goals: a mean over the held-out seeds of -40 within 150k steps at N=3, of -120 within 300k at N=5.
+    "tuned-spread-n3": _tuning_check(
+        "tuned-spread-n3", "simple_spread_v4", "Tuned against paper settings, simple_spread N=3", (3,), 6000, {3: -40.0}
+    ),
+    "tuned-spread-n5": _tuning_check(
+        "tuned-spread-n5", "simple_spread_v4", "Tuned against paper settings, simple_spread N=5", (5,), 12_000,
+        {5: -120.0},
+    ),
+    "tuned-tag": _tuning_check("tuned-tag", "simple_tag_v4", "Tuned against paper settings, simple_tag", (), 10_000),
+    "tuned-adversary": _tuning_check(
+        "tuned-adversary", "simple_adversary_v3", "Tuned against paper settings, simple_adversary N=3", (3,), 10_000
+    ),
 }
-"""The learning figures and ablations; ``runtime`` is measured by :func:`runtime`."""
+"""The learning figures, ablations and tuning checks; ``runtime`` is measured by :func:`runtime`."""
 
 FIGURE_NAMES = (*FIGURES, "runtime")
 
 PAPER_FIGURES = (*(name for name, spec in FIGURES.items() if not spec.variants), "runtime")
 """The paper's figures (``all``); the ablations (``ablations``) are the others."""
 
-ABLATIONS = tuple(name for name, spec in FIGURES.items() if spec.variants)
+ABLATIONS = tuple(name for name, spec in FIGURES.items() if spec.variants and not spec.own_settings)
+
+TUNING_CHECKS = tuple(name for name, spec in FIGURES.items() if spec.own_settings)
+"""The tuned settings against the paper's on held-out seeds (``tuning``)."""
 
 BUDGETS: dict[str, Budget] = {
     "paper": Budget(
@@ -302,6 +368,8 @@ class Plan:
     """Run folder -> its ``KEY:VALUE`` overrides (the budget's, then its variant's)."""
     labels: dict[Path, str] = field(default_factory=dict)
     """Run folder -> its line's label (an ablation's variant; none: the algorithm's)."""
+    conf_files: dict[Path, Path] = field(default_factory=dict)
+    """Run folder -> its hyperparameter file, where it is not ``zoo/hyperparams/<algo>.yml``."""
 
 
 def _check_sizes(sizes: Sequence[int] | None) -> None:
@@ -353,17 +421,18 @@ def plan(
     if sizes is None and spec.sizes:
         sizes = spec.sizes if spec.variants else chosen.sizes or spec.sizes
     if seeds is None:
-        seeds = chosen.seeds[: spec.n_seeds] if spec.n_seeds else chosen.seeds
-    n_episodes = episodes or chosen.episodes
+        seeds = spec.seeds or (chosen.seeds[: spec.n_seeds] if spec.n_seeds else chosen.seeds)
+    n_episodes = episodes or spec.episodes or chosen.episodes
     n_timesteps = n_episodes * MAX_CYCLES
     eval_freq = min(chosen.eval_freq, n_timesteps)
     train_args = ["--eval-freq", str(eval_freq), "--eval-episodes", str(chosen.eval_episodes)]
     folder = Path(log_folder) if log_folder is not None else Path("logs") / "reproduce" / budget
     points = spec.points(sizes, list(dict.fromkeys(observations)))
     lines = spec.variants or tuple(Variant("", "", algo) for algo in spec.algos)
-    runs, overrides, labels = [], {}, {}
+    runs, overrides, labels, conf_files = [], {}, {}, {}
     for line in lines:
-        hyperparams = (*chosen.hyperparams, *line.hyperparams)
+        hyperparams = (*(() if spec.own_settings else chosen.hyperparams), *line.hyperparams)
+        conf = ["--conf-file", str(line.conf_file)] if line.conf_file is not None else []
         mine = sweep.expand(
             [line.algo],
             [spec.env_id],
@@ -375,26 +444,43 @@ def plan(
             hyperparams,
             threads,
             prefix,
-            train_args,
+            [*train_args, *conf],
         )
         for run in mine:
             overrides[run.path] = hyperparams
+            if line.conf_file is not None:
+                conf_files[run.path] = line.conf_file
             if line.label:
                 labels[run.path] = line.label
         runs += mine
     bounded_keys = set(spec.bounded or ())
     kinds = {run.path: "bounded" if bounded_keys & set(run.env_kwargs) else "full" for run in runs}
-    return Plan(spec, chosen, n_timesteps, runs, kinds, overrides, labels)
+    return Plan(spec, chosen, n_timesteps, runs, kinds, overrides, labels, conf_files)
 
 
 def check_plan(planned: Plan) -> None:
     """Load every distinct run's hyperparameters, its overrides on top, so that a bad one fails before any run
     starts."""
-    by_overrides: dict[tuple[str, ...], list[sweep.Run]] = {}
+    from zoo.config import load_hyperparams, merge_hyperparams
+
+    seen = set()
     for run in planned.runs:
-        by_overrides.setdefault(planned.hyperparams.get(run.path, planned.budget.hyperparams), []).append(run)
-    for hyperparams, runs in by_overrides.items():
-        sweep.check_hyperparams(runs, hyperparams)
+        overrides = planned.hyperparams.get(run.path, planned.budget.hyperparams)
+        conf = planned.conf_files.get(run.path)
+        key = (run.algo, kwargs_label(run.env_kwargs), overrides, conf)
+        if key in seen:
+            continue
+        seen.add(key)
+        if conf is not None:
+            if not conf.is_file():
+                raise ValueError(f"{planned.figure.name} needs {conf}, which does not exist: tune {run.algo} first")
+            _, used = merge_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides, conf)
+            if used == ["default"] or not used:
+                raise ValueError(
+                    f"{conf} has no entry for {run.env_id} {to_yaml(run.env_kwargs, flow=True)}: tune it first "
+                    "(docs/reproducing.md, Tuning) and add its best.yml there"
+                )
+        load_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides, conf)
 
 
 # ------------------------------------------------------------------------------------------------ results
@@ -534,6 +620,13 @@ def write_figure(
     known = load_references(references) if references is not None and Path(references).is_file() else {}
     by_panel = panel_references(planned, known)
     thresholds = plot.gap_thresholds(by_panel, threshold_gap) if by_panel else None
+    if planned.figure.goal:
+        goals = {run.env_kwargs.get("N"): run for run in planned.runs}
+        thresholds = {
+            (planned.figure.env_id, groups_of[run.path]): planned.figure.goal[n]
+            for n, run in goals.items()
+            if n in planned.figure.goal
+        }
     files = {
         "png": out / f"{name}.png",
         "csv": out / f"{name}.csv",
@@ -855,13 +948,14 @@ def rate_keys(planned: Plan) -> dict[Path, tuple[estimate.RateKey, dict[str, Any
     """Each run's step-rate key and checked hyperparameters (the budget's overrides on top), by run folder."""
     from zoo.config import load_hyperparams
 
-    loaded: dict[tuple[str, str, tuple[str, ...]], tuple[estimate.RateKey, dict[str, Any]]] = {}
+    loaded: dict[tuple[str, str, tuple[str, ...], Path | None], tuple[estimate.RateKey, dict[str, Any]]] = {}
     keys = {}
     for run in planned.runs:
         overrides = planned.hyperparams.get(run.path, planned.budget.hyperparams)
-        point = (run.algo, kwargs_label(run.env_kwargs), overrides)
+        conf = planned.conf_files.get(run.path)
+        point = (run.algo, kwargs_label(run.env_kwargs), overrides, conf)
         if point not in loaded:
-            hyperparams = load_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides)
+            hyperparams = load_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides, conf)
             loaded[point] = estimate.rate_key(run.algo, run.env_id, hyperparams), hyperparams
         keys[run.path] = loaded[point]
     return keys
@@ -1058,9 +1152,9 @@ def make_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "figure",
-        choices=(*FIGURE_NAMES, "all", "ablations"),
-        help="the paper's figure or an ablation ('all': the paper's figures, 'ablations': the ablations, with "
-        "--dry-run)",
+        choices=(*FIGURE_NAMES, "all", "ablations", "tuning"),
+        help="the paper's figure, an ablation or a tuning check ('all': the paper's figures, 'ablations': the "
+        "ablations, 'tuning': the tuning checks, with --dry-run)",
     )
     parser.add_argument("--budget", choices=list(BUDGETS), default="quick")
     parser.add_argument("--sizes", type=int, nargs="+", default=None, help="values of N instead of the budget's")
@@ -1120,7 +1214,7 @@ def make_parser() -> argparse.ArgumentParser:
 def _dry_run_main(parser: argparse.ArgumentParser, args: argparse.Namespace, log_folder: Path, out: Path | None) -> int:
     """``--dry-run``: the plans of the figure (or of every one), checked, and their estimate."""
     budget = BUDGETS[args.budget]
-    groups = {"all": list(PAPER_FIGURES), "ablations": list(ABLATIONS)}
+    groups = {"all": list(PAPER_FIGURES), "ablations": list(ABLATIONS), "tuning": list(TUNING_CHECKS)}
     figures = groups.get(args.figure, [args.figure])
     plans = []
     try:
@@ -1163,7 +1257,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.cpus is not None and args.cpus < 1:
         parser.error(f"--cpus must be >= 1, got {args.cpus}")
     args.dry_run = args.dry_run or args.calibrate
-    if args.figure in ("all", "ablations") and not args.dry_run:
+    if args.figure in ("all", "ablations", "tuning") and not args.dry_run:
         parser.error(f"{args.figure!r} is for --dry-run or --calibrate; reproduce one figure at a time")
     budget = BUDGETS[args.budget]
     log_folder = Path(args.log_folder) if args.log_folder else Path("logs") / "reproduce" / args.budget
