@@ -3,7 +3,13 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from tests.toy_envs import LineWorld
-from wrappers import MPE_ENVS, AgentPositions, make_mpe_env, make_mpe_parallel_env
+from wrappers import (
+    MPE_ENVS,
+    AgentPositions,
+    make_mpe_env,
+    make_mpe_parallel_env,
+    mpe_positions_and_velocities,
+)
 
 
 @pytest.mark.parametrize("name", sorted(MPE_ENVS))
@@ -31,6 +37,37 @@ def test_positions_are_copies_not_views():
     for _ in range(3):
         env.step({a: 4 for a in env.agents})
     np.testing.assert_array_equal(infos["agent_0"]["position"], first)
+
+
+def test_positions_and_velocities_are_the_world_state_after_steps():
+    env = make_mpe_parallel_env("simple_spread_v4", N=3, position_fn=mpe_positions_and_velocities)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    world = env.unwrapped.world
+    for _ in range(4):
+        _, _, _, _, infos = env.step({a: int(rng.integers(1, 5)) for a in env.agents})
+        for i, agent in enumerate(env.possible_agents):
+            state = world.agents[i].state
+            reported = infos[agent]["position"]
+            assert reported.dtype == np.float64 and reported.shape == (4,)
+            np.testing.assert_array_equal(reported, [*state.p_pos, *state.p_vel])
+    # The agents move: the velocities are not all zero.
+    assert np.abs(np.stack([infos[a]["position"][2:] for a in env.possible_agents])).max() > 0
+    first = infos["agent_0"]["position"].copy()
+    env.step({a: 4 for a in env.agents})
+    np.testing.assert_array_equal(infos["agent_0"]["position"], first)  # copies, not views of the state
+
+
+def test_vec_env_positions_with_velocities_have_four_columns():
+    venv = make_mpe_env("simple_spread_v4", n_envs=2, seed=0, N=3, position_fn=mpe_positions_and_velocities)
+    venv.reset()
+    venv.step(np.ones((2, 3), dtype=np.int64))
+    positions = venv.positions()
+    assert positions.shape == (2, 3, 4)
+    for e, env in enumerate(venv.envs):
+        for i, agent in enumerate(env.unwrapped.world.agents):
+            np.testing.assert_array_equal(positions[e, i], [*agent.state.p_pos, *agent.state.p_vel])
+    venv.close()
 
 
 def test_user_position_fn():

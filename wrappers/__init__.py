@@ -1,7 +1,7 @@
 """Environment side of sb3-maddpgk: PettingZoo wrappers, environment ids, MPE and VMAS factories."""
 
 from wrappers.mpe import check_env_kwargs, make_mpe_env, make_mpe_parallel_env
-from wrappers.positions import AgentPositions, mpe_positions
+from wrappers.positions import AgentPositions, mpe_positions, mpe_positions_and_velocities
 from wrappers.registry import MPE_ENVS, RetiredEnvError, UnknownEnvError, canonical_env_id, resolve_env
 from wrappers.vmas import make_vmas_env, vmas_scenarios
 
@@ -16,6 +16,7 @@ __all__ = [
     "make_mpe_parallel_env",
     "make_vmas_env",
     "mpe_positions",
+    "mpe_positions_and_velocities",
     "resolve_env",
     "vmas_scenarios",
 ]

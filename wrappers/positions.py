@@ -22,6 +22,20 @@ def mpe_positions(env) -> dict[str, np.ndarray]:
     return {agent.name: np.array(agent.state.p_pos, dtype=np.float64) for agent in world.agents}
 
 
+def mpe_positions_and_velocities(env) -> dict[str, np.ndarray]:
+    """Positions and velocities of an MPE (mpe2) env's agents, ``[p_x, p_y, v_x, v_y]`` from
+    ``world.agents[i].state.p_pos`` and ``state.p_vel``.
+
+    A ``position_fn`` for metrics that look at where agents are heading, such as
+    :class:`~sb3_maddpgk.common.neighbors.Lookahead`: with it the vec env's ``positions()`` are
+    ``[n_envs, n_agents, 4]``. Copies, as :func:`mpe_positions`.
+    """
+    world = env.unwrapped.world
+    return {
+        agent.name: np.concatenate([agent.state.p_pos, agent.state.p_vel]).astype(np.float64) for agent in world.agents
+    }
+
+
 def has_mpe_world(env) -> bool:
     """Whether ``env`` has an mpe2-style simulator world whose agents carry ``state.p_pos``."""
     world = getattr(env.unwrapped, "world", None)
