@@ -6,9 +6,10 @@ import torch as th
 import sb3_maddpgk.maddpgk.maddpgk as maddpgk_module
 from sb3_maddpgk import IDDPG, MADDPG, MADDPGK, __version__
 from sb3_maddpgk.common.evaluation import evaluate_policy
+from sb3_maddpgk.common.neighbors import Embedding, Lookahead
 from sb3_maddpgk.common.vec_env import PettingZooVecEnv
 from tests.toy_envs import LineWorld
-from wrappers import make_mpe_env
+from wrappers import make_mpe_env, mpe_positions_and_velocities
 
 TINY = dict(learning_starts=40, batch_size=32, train_freq=20, buffer_size=1000, policy_kwargs=dict(net_arch=[16]))
 
@@ -115,6 +116,41 @@ def test_save_load_same_predictions_and_training_resumes(tmp_path):
     assert loaded.replay_buffer.size() == model.replay_buffer.size()
     loaded.learn(40, reset_num_timesteps=False)
     assert loaded.num_timesteps == model.num_timesteps + 40 and loaded._n_updates > model._n_updates
+
+
+def _ranked(points, i, k):
+    """Agent i, then its k nearest agents by (squared distance, index)."""
+    order = sorted(range(len(points)), key=lambda j: (j != i, float(np.sum((points[j] - points[i]) ** 2)), j))
+    return order[: k + 1]
+
+
+def test_lookahead_metric_trains_saves_and_loads(tmp_path):
+    env = make_mpe_env("simple_spread_v4", N=3, seed=0, position_fn=mpe_positions_and_velocities)
+    model = MADDPGK("MlpPolicy", env, k=1, metric=Embedding(Lookahead(1.0)), seed=0, **TINY)
+    model.learn(300)
+    assert model.num_timesteps == 300 and model._n_updates > 0
+    # simple_spread observes [v, p, ...] of the agent: the stored index sets rank the agents by p + 1.0 * v.
+    buffer = model.replay_buffer
+    differ = 0
+    for field, nb_field in (("observations", "neighbors"), ("next_observations", "next_neighbors")):
+        obs = buffer.storage[field][: buffer.size(), 0].astype(np.float64)
+        neighbors = buffer.storage[nb_field][: buffer.size(), 0]
+        for t in range(buffer.size()):
+            velocity, position = obs[t, :, 0:2], obs[t, :, 2:4]
+            for i in range(3):
+                assert neighbors[t, i].tolist() == _ranked(position + velocity, i, 1), (field, t, i)
+                differ += _ranked(position, i, 1) != _ranked(position + velocity, i, 1)
+    assert differ > 0  # where the agents stand would have given other neighbours
+    model.save(tmp_path / "lookahead")
+    loaded = MADDPGK.load(tmp_path / "lookahead", env=env)
+    assert loaded.metric == Embedding(Lookahead(1.0)) and loaded.search.metric_kind == "embedding"
+    obs = env.reset(seed=3)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    positions = env.positions()
+    assert positions.shape == (1, 3, 4)
+    np.testing.assert_array_equal(loaded.search(positions), model.search(positions))
+    loaded.learn(40, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 340
 
 
 def test_load_without_env_predicts(tmp_path):

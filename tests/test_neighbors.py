@@ -1,3 +1,7 @@
+import dataclasses
+import pickle
+import re
+
 import numpy as np
 import pytest
 import torch as th
@@ -8,7 +12,7 @@ from hypothesis.extra import numpy as hnp
 
 from sb3_maddpgk.common import neighbors
 from sb3_maddpgk.common.agent_groups import AgentGroups
-from sb3_maddpgk.common.neighbors import Distance, Embedding, NeighborSearch, index_dtype
+from sb3_maddpgk.common.neighbors import Distance, Embedding, Lookahead, NeighborSearch, index_dtype
 
 EXAMPLES = settings(max_examples=60, deadline=None)
 
@@ -149,6 +153,102 @@ def test_embedding_may_return_a_torch_tensor():
     positions = np.array([[[0.0, 5.0], [1.0, 0.0], [3.0, 1.0]]])
     search = NeighborSearch(1, metric=Embedding(lambda x: th.as_tensor(x[..., 1:]).requires_grad_()))
     np.testing.assert_array_equal(search(positions)[0], [[0, 2], [1, 2], [2, 1]])
+
+
+def test_lookahead_moves_each_position_along_its_velocity():
+    # [p_x, p_y, v_x, v_y] of three agents in two envs
+    states = np.array(
+        [
+            [[0.0, 0.0, 1.0, 0.0], [1.0, 1.0, 0.0, -1.0], [2.0, -3.0, 0.5, 0.25]],
+            [[0.0, 0.0, 0.0, 0.0], [-1.0, 2.0, 2.0, 2.0], [4.0, 4.0, -4.0, 0.0]],
+        ]
+    )
+    got = Lookahead(2.0)(states)
+    assert got.shape == (2, 3, 2) and got.dtype == np.float64
+    np.testing.assert_array_equal(got, [[[2.0, 0.0], [1.0, -1.0], [3.0, -2.5]], [[0.0, 0.0], [3.0, 6.0], [-4.0, 4.0]]])
+    # Integer states, one coordinate and three coordinates.
+    np.testing.assert_array_equal(Lookahead(0.5, dim=1)(np.array([[[2, 4]]])), [[[4.0]]])
+    three = Lookahead(1, dim=3)(np.array([[[1.0, 2.0, 3.0, -1.0, 0.0, 1.0]]]))
+    np.testing.assert_array_equal(three, [[[0.0, 2.0, 4.0]]])
+    assert Lookahead(1).horizon == 1.0 and isinstance(Lookahead(1).horizon, float)
+
+
+@pytest.mark.parametrize("horizon", [0, 0.0, -1.0, float("nan"), float("inf"), -float("inf"), "1", None, True])
+def test_lookahead_horizon_must_be_finite_and_positive(horizon):
+    with pytest.raises(ValueError, match=r"Lookahead horizon must be .*got " + re.escape(repr(horizon))):
+        Lookahead(horizon)
+
+
+@pytest.mark.parametrize("dim", [0, -2, 1.5, True])
+def test_lookahead_dim_must_be_a_positive_integer(dim):
+    with pytest.raises(ValueError, match=r"Lookahead dim must be an integer >= 1.*got " + re.escape(repr(dim))):
+        Lookahead(1.0, dim=dim)
+
+
+@pytest.mark.parametrize(
+    "shape, got",
+    [
+        ((1, 3, 3), r"got 3 columns \(shape \(1, 3, 3\)\)"),  # odd: no split into [p, v]
+        ((1, 3, 2), r"got 2 columns"),  # positions alone: the default position_fn
+        ((2, 5), r"got 5 columns"),
+        ((), r"got a scalar"),
+    ],
+)
+def test_lookahead_names_the_states_it_expects_and_their_position_fn(shape, got):
+    with pytest.raises(ValueError, match=r"4 columns \(\[p_x, p_y, v_x, v_y\].*" + got) as error:
+        Lookahead(1.0)(np.zeros(shape))
+    assert "position_fn=wrappers.mpe_positions_and_velocities" in str(error.value)
+
+
+def test_lookahead_through_the_search_refuses_positions_without_velocities():
+    search = NeighborSearch(1, metric=Embedding(Lookahead(1.0)))
+    with pytest.raises(ValueError, match="mpe_positions_and_velocities"):
+        search(np.zeros((1, 3, 2)))
+
+
+def test_lookahead_is_frozen_and_pickles():
+    lookahead = Lookahead(0.5)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        lookahead.horizon = 2.0
+    metric = pickle.loads(pickle.dumps(Embedding(lookahead)))
+    assert metric == Embedding(Lookahead(0.5)) and metric.fn.horizon == 0.5
+    states = np.array([[[0.0, 1.0, 2.0, 3.0]]])
+    np.testing.assert_array_equal(metric(states), lookahead(states))
+
+
+def _lookahead_oracle(states, k, horizon):
+    """Brute force by hand: each agent's extrapolated position, then (distance, index) ranking."""
+    future = [[[s[0] + horizon * s[2], s[1] + horizon * s[3]] for s in env] for env in states.tolist()]
+    return oracle(np.array(future), k)
+
+
+def test_lookahead_neighbours_are_where_agents_will_be_not_where_they_are():
+    # Agent 0 stands still at the origin; agent 1 is next to it but moving away at 3 units/s; agent 2
+    # stands twice as far; agent 3 is far but coming straight at agent 0.
+    states = np.array([[[0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 3.0, 0.0], [-2.0, 0.0, 0.0, 0.0], [0.0, 5.0, 0.0, -4.5]]])
+    euclidean = NeighborSearch(3)(states[..., :2])
+    np.testing.assert_array_equal(euclidean[0, 0], [0, 1, 2, 3])
+    for strategy in ("brute", "kdtree", "grid", "auto"):
+        got = NeighborSearch(3, strategy=strategy, metric=Embedding(Lookahead(1.0)))(states)
+        np.testing.assert_array_equal(got[0, 0], [0, 3, 2, 1], err_msg=strategy)  # (0, 0.5), (-2, 0), (4, 0)
+        np.testing.assert_array_equal(got, _lookahead_oracle(states, 3, 1.0), err_msg=strategy)
+    # A short horizon changes little: at 0.1 s agent 1 is still the nearest.
+    short = NeighborSearch(1, metric=Embedding(Lookahead(0.1)))(states)
+    np.testing.assert_array_equal(short[0, 0], [0, 1])
+    np.testing.assert_array_equal(short, _lookahead_oracle(states, 1, 0.1))
+
+
+@EXAMPLES
+@given(
+    states=hnp.arrays(np.float64, st.tuples(st.integers(1, 3), st.integers(3, 20), st.just(4)), elements=coordinates),
+    k=st.integers(0, 6),
+    horizon=st.sampled_from([0.1, 0.5, 1.0, 3.0]),
+)
+def test_lookahead_search_equals_brute_force_on_the_extrapolated_positions(states, k, horizon):
+    expected = _lookahead_oracle(states, k, horizon)
+    for strategy in ("brute", "kdtree", "grid", "auto"):
+        got = NeighborSearch(k, strategy=strategy, metric=Embedding(Lookahead(horizon)))(states)
+        np.testing.assert_array_equal(got, expected, err_msg=strategy)
 
 
 def test_self_first_even_behind_duplicates_of_lower_index():

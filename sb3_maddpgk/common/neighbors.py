@@ -24,7 +24,9 @@ Metrics: ``"euclidean"`` on the positions; a plain callable or :class:`Distance`
 function ``f(a [..., d], b [..., d]) -> [...]`` broadcasting over the leading axes (brute force
 only); an :class:`Embedding` for a map ``f(x [E, n, d_in]) -> [E, n, d_out]`` after which the
 Euclidean search runs in the embedded space (any strategy; the learned metric of the paper's
-future work fits here).
+future work fits here). :class:`Lookahead` is a hand-made one: ``Embedding(Lookahead(h))`` ranks
+agents by where they will be in ``h`` seconds if they keep their velocities, on states
+``[p, v]`` (an env made with ``position_fn=wrappers.mpe_positions_and_velocities``).
 """
 
 from __future__ import annotations
@@ -109,6 +111,54 @@ class Embedding:
         if hasattr(out, "detach"):
             out = out.detach().cpu().numpy()
         return np.asarray(out)
+
+
+@dataclass(frozen=True)
+class Lookahead:
+    """Where each agent will be in ``horizon`` seconds if it keeps its velocity: ``p + horizon * v``.
+
+    A map for :class:`Embedding` from states ``x [E, n, 2 * dim]``, each agent's position then its
+    velocity ``[p, v]``, to ``[E, n, dim]``. For mpe2 (``dim=2``) the states are
+    ``[p_x, p_y, v_x, v_y]``, what ``wrappers.mpe_positions_and_velocities`` reports:
+    ``MADDPGK(..., env=make_mpe_env(..., position_fn=mpe_positions_and_velocities),
+    metric=Embedding(Lookahead(1.0)))``. Two agents moving apart rank farther than they stand, two
+    closing in nearer; a still agent ranks by its position. Picklable, so a model saved with it loads.
+
+    :param horizon: seconds ahead, finite and > 0 (mpe2 steps 0.1 s at a time)
+    :param dim: coordinates of a position (2 in mpe2); the states have twice as many columns
+    :raises ValueError: for a horizon that is not a finite number > 0, or a ``dim`` below 1
+    """
+
+    horizon: float
+    dim: int = 2
+
+    def __post_init__(self):
+        horizon = self.horizon
+        if isinstance(horizon, bool) or not isinstance(horizon, numbers.Real) or not math.isfinite(horizon):
+            raise ValueError(f"Lookahead horizon must be a finite number of seconds > 0, got {horizon!r}")
+        if horizon <= 0:
+            raise ValueError(f"Lookahead horizon must be > 0 seconds, got {horizon!r}")
+        if not _is_int(self.dim) or self.dim < 1:
+            raise ValueError(f"Lookahead dim must be an integer >= 1 (coordinates of a position), got {self.dim!r}")
+        object.__setattr__(self, "horizon", float(horizon))
+        object.__setattr__(self, "dim", int(self.dim))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """``x [..., 2 * dim]`` -> ``[..., dim]``: ``x[..., :dim] + horizon * x[..., dim:]``.
+
+        :raises ValueError: if the last axis does not hold ``2 * dim`` columns, saying which
+            ``position_fn`` gives them
+        """
+        x = np.asarray(x, dtype=np.float64)
+        width = 2 * self.dim
+        if x.ndim == 0 or x.shape[-1] != width:
+            got = "a scalar" if x.ndim == 0 else f"{x.shape[-1]} columns (shape {x.shape})"
+            raise ValueError(
+                f"Lookahead(dim={self.dim}) expects each agent's position and velocity [p, v], {width} columns "
+                f"([p_x, p_y, v_x, v_y] in mpe2), got {got}: make the env with "
+                "position_fn=wrappers.mpe_positions_and_velocities, or a position_fn of your own that reports [p, v]"
+            )
+        return x[..., : self.dim] + self.horizon * x[..., self.dim :]
 
 
 def _is_int(value) -> bool:
@@ -205,7 +255,7 @@ class NeighborSearch:
         have ``groups.n_agents`` agents
     :param strategy: ``"auto"``, ``"brute"``, ``"kdtree"`` or ``"grid"``
     :param metric: ``"euclidean"``, a distance callable (or :class:`Distance`), or an
-        :class:`Embedding`
+        :class:`Embedding` (e.g. ``Embedding(Lookahead(1.0))``)
     """
 
     #: ``"auto"`` uses brute force up to this many agents per environment, ...

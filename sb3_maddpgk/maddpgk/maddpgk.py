@@ -180,7 +180,9 @@ class MADDPGK(OffPolicyAlgorithm):
     :param k: neighbours in each critic's input (see above)
     :param neighbor_search: neighbour search strategy: ``"auto"``, ``"brute"``, ``"kdtree"`` or ``"grid"``
     :param metric: ``"euclidean"`` on positions, a distance callable, or a
-        :class:`~sb3_maddpgk.common.neighbors.Embedding`
+        :class:`~sb3_maddpgk.common.neighbors.Embedding`, such as
+        ``Embedding(Lookahead(1.0))`` (neighbours by where agents will be in 1 s, on an env made with
+        ``position_fn=wrappers.mpe_positions_and_velocities``)
     :param max_grad_norm: each agent's gradient norm is clipped to this (``None``: no clipping)
     :param actor_regularization: weight of the mean squared actor output (logits), as in MADDPG's code
     :param stats_window_size: window of the rollout logging averages, in episodes
