@@ -78,10 +78,12 @@ def test_environment_without_entry_uses_default():
     assert load_hyperparams("maddpgk", "simple_push_v3")["learning_rate"] == 0.01
 
 
+@pytest.mark.parametrize("override", ["k:2", "neighbor_search:brute", "metric:euclidean"])
 @pytest.mark.parametrize("algo", ["maddpg", "iddpg"])
-def test_k_is_unknown_where_it_is_fixed(algo):
-    with pytest.raises(ValueError, match=r"Unknown hyperparameter 'k' for " + algo):
-        load_hyperparams(algo, "simple_spread_v4", overrides=["k:2"])
+def test_neighbour_keys_are_unknown_where_k_is_fixed(algo, override):
+    key = override.partition(":")[0]
+    with pytest.raises(ValueError, match=rf"Unknown hyperparameter '{key}' for {algo}"):
+        load_hyperparams(algo, "simple_spread_v4", overrides=[override])
 
 
 def test_unknown_key_is_named_with_the_valid_ones():

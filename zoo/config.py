@@ -86,19 +86,18 @@ _SHARED_ALGO_KEYS = (
     "replay_buffer_class",
     "replay_buffer_kwargs",
     "policy_kwargs",
-    "neighbor_search",
-    "metric",
     "max_grad_norm",
     "actor_regularization",
     "stats_window_size",
     "check_finite",
 )
 ALGO_KEYS: dict[str, tuple[str, ...]] = {
-    "maddpgk": (*_SHARED_ALGO_KEYS, "k"),
+    "maddpgk": (*_SHARED_ALGO_KEYS, "k", "neighbor_search", "metric"),
     "maddpg": _SHARED_ALGO_KEYS,
     "iddpg": _SHARED_ALGO_KEYS,
 }
-"""Constructor arguments each algorithm takes from a hyperparameter file (``k`` is fixed for maddpg, iddpg)."""
+"""Constructor arguments each algorithm takes from a hyperparameter file (maddpg and iddpg fix ``k`` and so
+search no neighbours: no ``neighbor_search``, ``metric``)."""
 
 ZOO_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy")
 """Keys the train script reads itself; it passes the others to the algorithm."""
