@@ -1,6 +1,9 @@
 import pytest
 import torch as th
 
+from sb3_maddpgk.common.neighbors import Embedding, Lookahead
+from wrappers import mpe_positions_and_velocities
+from zoo import algos
 from zoo.config import (
     ALGO_KEYS,
     ALGOS,
@@ -78,7 +81,7 @@ def test_environment_without_entry_uses_default():
     assert load_hyperparams("maddpgk", "simple_push_v3")["learning_rate"] == 0.01
 
 
-@pytest.mark.parametrize("override", ["k:2", "neighbor_search:brute", "metric:euclidean"])
+@pytest.mark.parametrize("override", ["k:2", "neighbor_search:brute", "metric:euclidean", "lookahead_horizon:1.0"])
 @pytest.mark.parametrize("algo", ["maddpg", "iddpg"])
 def test_neighbour_keys_are_unknown_where_k_is_fixed(algo, override):
     key = override.partition(":")[0]
@@ -118,6 +121,12 @@ def test_unknown_key_in_a_file_names_the_entry(tmp_path):
         ("action_noise:{type: pink, sigma: 0.1}", r"action_noise.type: expected one of"),
         ("action_noise:{type: normal, sigma: 0.1, theta: 0.2}", r"normal noise takes no 'theta'"),
         ("neighbor_search:octree", r"neighbor_search: expected one of \['auto', 'brute', 'kdtree', 'grid'\]"),
+        ("metric:manhattan", r"metric: expected one of \['euclidean', 'lookahead'\], got 'manhattan'"),
+        ("lookahead_horizon:0", r"lookahead_horizon: expected a number > 0, got 0"),
+        ("lookahead_horizon:-1.5", r"lookahead_horizon: expected a number > 0, got -1.5"),
+        ("lookahead_horizon:.inf", r"lookahead_horizon: expected a number > 0, finite"),
+        ("lookahead_horizon:soon", r"lookahead_horizon: expected a number > 0, got 'soon'"),
+        ("lookahead_horizon:2.0", r"lookahead_horizon: only used with metric: lookahead, but metric is 'euclidean'"),
         ("replay_buffer_class:NoSuch", r"replay_buffer_class: expected a dotted import path"),
         ("env_kwargs:{N: 0}", r"N must be an integer >= 1, got 0"),
         ("env_kwargs:{num_good: 2}", r"simple_spread_v4 takes no argument 'num_good'"),
@@ -150,6 +159,27 @@ def test_values_are_converted_for_the_algorithm():
     zoo, algo_kwargs = split_hyperparams(hyperparams)
     assert set(zoo) == {"n_timesteps", "n_envs", "env_kwargs", "policy"}
     assert "learning_rate" in algo_kwargs and not set(algo_kwargs) & set(zoo)
+
+
+def test_lookahead_metric_and_its_horizon(tmp_path):
+    hyperparams = load_hyperparams("maddpgk", "simple_spread_v4", overrides=["metric:lookahead"])
+    assert hyperparams["metric"] == "lookahead" and "lookahead_horizon" not in hyperparams
+    assert algos.make_metric(hyperparams) == Embedding(Lookahead(1.0))
+    assert algos.env_position_fn(hyperparams) is mpe_positions_and_velocities
+    hyperparams = load_hyperparams(
+        "maddpgk", "simple_spread_v4", overrides=["metric:lookahead", "lookahead_horizon:0.25"]
+    )
+    assert hyperparams["lookahead_horizon"] == 0.25
+    assert algos.make_metric(hyperparams) == Embedding(Lookahead(0.25))
+    euclidean = load_hyperparams("maddpgk", "simple_spread_v4", overrides=["metric:euclidean"])
+    assert algos.make_metric(euclidean) == "euclidean" and algos.env_position_fn(euclidean) is None
+    assert algos.env_position_fn(load_hyperparams("maddpg", "simple_spread_v4")) is None
+    # The two may come from different entries; the horizon without the lookahead metric is refused.
+    path = tmp_path / "lookahead.yml"
+    path.write_text("default: {metric: lookahead}\nsimple_spread_v4: {lookahead_horizon: 0.5}\n")
+    assert load_hyperparams("maddpgk", "simple_spread_v4", path=path)["lookahead_horizon"] == 0.5
+    with pytest.raises(ValueError, match=r"lookahead_horizon: only used with metric: lookahead, but metric is 'euc"):
+        load_hyperparams("maddpgk", "simple_spread_v4", overrides=["metric:euclidean"], path=path)
 
 
 def test_precedence_default_env_variant_overrides(toy_file):

@@ -130,7 +130,8 @@ def near_values(key: str, small: bool = False) -> st.SearchStrategy:
         ),
         "k": st.none() | number | st.dictionaries(choice(["agent", "adversary"]), number, min_size=1, max_size=2),
         "neighbor_search": choice(STRATEGIES),
-        "metric": choice(["euclidean"]),
+        "metric": choice(["euclidean", "lookahead"]),
+        "lookahead_horizon": number,
     }
     strategy = plausible.get(key, number)
     return strategy if small else strategy | yaml_values

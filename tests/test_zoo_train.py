@@ -7,9 +7,10 @@ import pytest
 import torch as th
 
 from sb3_maddpgk import MADDPGK
+from sb3_maddpgk.common.neighbors import Embedding, Lookahead
 from tests.zoo_fast import FAST_HYPERPARAMS
 from wrappers.mpe import make_mpe_env
-from zoo import algos, callbacks, train
+from zoo import algos, callbacks, enjoy, train
 from zoo.experiment import ExperimentManager
 from zoo.utils import load_monitor, load_run_config, load_yaml, run_dir
 
@@ -147,6 +148,9 @@ def test_resume_refuses_other_hyperparameters(tmp_path, monkeypatch, capsys):
         (["--hyperparams", "train_freq:[1, month]"], "train_freq: expected an integer >= 1 or [n, step | episode]"),
         (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
         (["--hyperparams", "k:{adversary: 1}"], "adversary"),
+        (["--hyperparams", "metric:manhattan"], "metric: expected one of ['euclidean', 'lookahead'], got 'manhattan'"),
+        (["--hyperparams", "metric:lookahead", "lookahead_horizon:0"], "lookahead_horizon: expected a number > 0"),
+        (["--hyperparams", "lookahead_horizon:2"], "lookahead_horizon: only used with metric: lookahead"),
     ],
 )
 def test_bad_config_fails_before_training(tmp_path, capsys, extra, message):
@@ -155,6 +159,35 @@ def test_bad_config_fails_before_training(tmp_path, capsys, extra, message):
     assert error.value.code == 2
     assert message in capsys.readouterr().err
     assert not tmp_path.joinpath("maddpgk").exists()
+
+
+def test_a_lookahead_run_ranks_by_velocities_in_training_evaluation_and_enjoy(tmp_path, monkeypatch, capsys):
+    args, hyperparams = train.prepare(argv(tmp_path, "--hyperparams", "metric:lookahead", "lookahead_horizon:0.5"))
+    experiment = ExperimentManager(args, hyperparams, "python -m zoo.train ...")
+    model = experiment.setup_experiment()
+    assert model.metric == Embedding(Lookahead(0.5))
+    for env in (experiment.env, experiment.eval_env):
+        env.reset()
+        assert env.positions().shape == (1, 3, 4)  # [p_x, p_y, v_x, v_y]
+    assert experiment.learn(model)
+    experiment.save_trained_model(model)
+    config = load_run_config(experiment.path)
+    assert config["hyperparams"]["metric"] == "lookahead" and config["hyperparams"]["lookahead_horizon"] == 0.5
+    assert MADDPGK.load(experiment.path / "simple_spread_v4.zip").metric == Embedding(Lookahead(0.5))
+
+    played = []
+    evaluate = enjoy.evaluate
+
+    def record_env(model, env, *args, **kwargs):
+        env.reset()
+        played.append((model.metric, env.positions().shape))
+        return evaluate(model, env, *args, **kwargs)
+
+    monkeypatch.setattr(enjoy, "evaluate", record_env)
+    enjoy_argv = ["--algo", "maddpgk", "--env", "simple_spread_v4", "-f", str(tmp_path), "--run-name", "spread_s0"]
+    assert enjoy.main([*enjoy_argv, "--n-episodes", "1", "--no-render"]) == 0
+    assert played == [(Embedding(Lookahead(0.5)), (1, 3, 4))]
+    assert "1 episode, deterministic actions" in capsys.readouterr().out
 
 
 def test_unknown_env_and_algo_fail_before_training(tmp_path, capsys):

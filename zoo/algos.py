@@ -13,7 +13,9 @@ import numpy as np
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
 from sb3_maddpgk import IDDPG, MADDPG, MADDPGK
-from zoo.config import split_hyperparams
+from sb3_maddpgk.common.neighbors import Embedding, Lookahead
+from wrappers.positions import PositionFn, mpe_positions_and_velocities
+from zoo.config import DEFAULT_LOOKAHEAD_HORIZON, split_hyperparams
 
 ALGO_CLASSES: dict[str, type[MADDPGK]] = {"maddpgk": MADDPGK, "maddpg": MADDPG, "iddpg": IDDPG}
 """The class of each algorithm of :data:`zoo.config.ALGOS`."""
@@ -31,9 +33,25 @@ def make_action_noise(spec: Mapping[str, Any] | None, n_agents: int, action_max:
     return OrnsteinUhlenbeckActionNoise(mean, sigma, **extra)
 
 
+def env_position_fn(hyperparams: Mapping[str, Any]) -> PositionFn | None:
+    """The ``position_fn`` of every env of a run with checked ``hyperparams`` (``make_mpe_env(...,
+    position_fn=...)``): positions and velocities for ``metric: lookahead``, else None (positions alone)."""
+    return mpe_positions_and_velocities if hyperparams.get("metric") == "lookahead" else None
+
+
+def make_metric(hyperparams: Mapping[str, Any]) -> str | Embedding:
+    """The algorithm's ``metric`` for checked ``hyperparams``: ``"euclidean"``, or for ``metric: lookahead``
+    ``Embedding(Lookahead(lookahead_horizon))``."""
+    if hyperparams.get("metric") == "lookahead":
+        return Embedding(Lookahead(hyperparams.get("lookahead_horizon", DEFAULT_LOOKAHEAD_HORIZON)))
+    return hyperparams.get("metric", "euclidean")
+
+
 def create_model(algo: str, env, hyperparams: Mapping[str, Any], **kwargs: Any) -> MADDPGK:
     """``algo`` on the multi-agent vec env ``env`` with checked ``hyperparams`` (:func:`zoo.config.load_hyperparams`):
-    the zoo's keys are taken out (``policy`` names the policy), ``action_noise`` is built for the env's agents.
+    the zoo's keys are taken out (``policy`` names the policy), ``action_noise`` is built for the env's agents,
+    ``metric`` and ``lookahead_horizon`` become the algorithm's ``metric`` (:func:`make_metric`; the env must be
+    made with :func:`env_position_fn`).
 
     :param kwargs: further constructor arguments (``seed``, ``device``, ``verbose``, ``tensorboard_log``)
     :raises ValueError: what the algorithm rejects (e.g. a ``k`` naming a group the environment lacks)
@@ -41,4 +59,7 @@ def create_model(algo: str, env, hyperparams: Mapping[str, Any], **kwargs: Any) 
     zoo_params, algo_kwargs = split_hyperparams(hyperparams)
     groups = env.agent_groups
     algo_kwargs["action_noise"] = make_action_noise(algo_kwargs.get("action_noise"), groups.n_agents, groups.action_max)
+    algo_kwargs.pop("lookahead_horizon", None)
+    if "metric" in algo_kwargs:
+        algo_kwargs["metric"] = make_metric(hyperparams)
     return ALGO_CLASSES[algo](zoo_params.get("policy", "MlpPolicy"), env, **algo_kwargs, **kwargs)

@@ -33,6 +33,14 @@ Keys are the algorithm's constructor arguments (:data:`ALGO_KEYS`) and the zoo's
 - ``env_kwargs``: the environment's arguments, checked by :func:`wrappers.mpe.check_env_kwargs`;
 - ``policy``: the policy name, ``MlpPolicy``.
 
+MADDPG-K's ``metric`` ranks neighbours: ``euclidean`` (the default) by where the agents stand, ``lookahead``
+by where they will be in ``lookahead_horizon`` seconds (a number > 0, default 1.0; only with ``metric:
+lookahead``) if they keep their velocities. With ``lookahead`` the zoo makes the training and evaluation envs
+with ``position_fn=wrappers.mpe_positions_and_velocities`` and the model with
+``metric=Embedding(Lookahead(lookahead_horizon))`` (:mod:`sb3_maddpgk.common.neighbors`); ``zoo.enjoy`` makes
+a saved run's env the same way. ``neighbor_search`` picks the search strategy (``auto``, ``brute``,
+``kdtree``, ``grid``). maddpg and iddpg take none of the three: their critics' agents are fixed.
+
 Values the algorithm takes as Python objects are written as names: ``policy_kwargs.activation_fn``
 (``ReLU``, ``Tanh``, ... see :data:`ACTIVATIONS`), ``policy_kwargs.optimizer_class`` (``Adam``, ...)
 and ``replay_buffer_class`` (the dotted import path of a ``NeighborReplayBuffer`` subclass, whose arguments
@@ -92,12 +100,20 @@ _SHARED_ALGO_KEYS = (
     "check_finite",
 )
 ALGO_KEYS: dict[str, tuple[str, ...]] = {
-    "maddpgk": (*_SHARED_ALGO_KEYS, "k", "neighbor_search", "metric"),
+    "maddpgk": (*_SHARED_ALGO_KEYS, "k", "neighbor_search", "metric", "lookahead_horizon"),
     "maddpg": _SHARED_ALGO_KEYS,
     "iddpg": _SHARED_ALGO_KEYS,
 }
 """Constructor arguments each algorithm takes from a hyperparameter file (maddpg and iddpg fix ``k`` and so
-search no neighbours: no ``neighbor_search``, ``metric``)."""
+search no neighbours: no ``neighbor_search``, ``metric``), and ``lookahead_horizon``, which
+:func:`zoo.algos.create_model` puts into the metric."""
+
+METRICS = ("euclidean", "lookahead")
+"""Values of ``metric``: neighbours by where agents stand, or by where they will be in ``lookahead_horizon``
+seconds if they keep their velocities (:class:`~sb3_maddpgk.common.neighbors.Lookahead`)."""
+
+DEFAULT_LOOKAHEAD_HORIZON = 1.0
+"""``lookahead_horizon`` of ``metric: lookahead`` when none is given, in seconds (10 mpe2 steps)."""
 
 ZOO_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy")
 """Keys the train script reads itself; it passes the others to the algorithm."""
@@ -437,7 +453,8 @@ VALIDATORS: dict[str, Validator] = {
     "policy_kwargs": _optional(_policy_kwargs),
     "k": _k,
     "neighbor_search": _choice(STRATEGIES),
-    "metric": _choice(("euclidean",)),
+    "metric": _choice(METRICS),
+    "lookahead_horizon": _float(0.0, low_open=True),
     "max_grad_norm": _float(0.0, low_open=True),
     "actor_regularization": _float(0.0),
     "stats_window_size": _int(1),
@@ -638,7 +655,18 @@ def _check_values(algo: str, hyperparams: Mapping[str, Any]) -> dict[str, Any]:
     hyperparams = _check_keys(hyperparams, _check_algo(algo), algo, "hyperparams")
     checked = {key: VALIDATORS[key](key, value) for key, value in hyperparams.items()}
     _check_replay_buffer_kwargs(checked)
+    _check_lookahead_horizon(checked)
     return checked
+
+
+def _check_lookahead_horizon(hyperparams: Mapping[str, Any]) -> None:
+    """``lookahead_horizon`` only with ``metric: lookahead``: with another metric it would be silently unused."""
+    metric = hyperparams.get("metric", "euclidean")
+    if "lookahead_horizon" in hyperparams and metric != "lookahead":
+        raise ValueError(
+            f"lookahead_horizon: only used with metric: lookahead, but metric is {metric!r}; "
+            "set metric: lookahead or leave lookahead_horizon out"
+        )
 
 
 def merge_hyperparams(

@@ -10,7 +10,8 @@ The flags follow rl-baselines3-zoo's ``enjoy.py``. The run is ``<log folder>/<al
 ``python -m zoo.train`` writes it: ``--run-name``, or ``--exp-id N`` for ``<env id>_<N>`` (0, the default:
 the largest ``N``). The model is the run's final ``<env id>.zip``, or with ``--load-checkpoint STEPS`` /
 ``--load-last-checkpoint`` one of ``checkpoints/``. The environment gets the arguments the run was trained
-with (``config.yml``), updated by ``--env-kwargs``.
+with (``config.yml``), updated by ``--env-kwargs``, and reports what the run's metric ranks neighbours by
+(velocities too for ``metric: lookahead``).
 
 The model plays ``--n-episodes`` complete episodes (or episodes until ``-n`` steps have been played) and the
 mean and standard deviation of the team return (the sum over agents), of each group's return and of the
@@ -39,7 +40,7 @@ import torch as th
 from sb3_maddpgk.common.checks import check_int
 from wrappers.benchmark import EpisodeBenchmark, has_benchmark, make_benchmark
 from wrappers.mpe import check_env_kwargs, make_mpe_env, make_mpe_parallel_env
-from zoo.algos import ALGO_CLASSES
+from zoo.algos import ALGO_CLASSES, env_position_fn
 from zoo.callbacks import CHECKPOINT_DIR, INTERRUPTED, checkpoint_steps
 from zoo.config import ALGOS, env_arg, parse_kv
 from zoo.utils import atomic_write_bytes, check_run_name, get_latest_run_id, load_run_config, model_name
@@ -490,7 +491,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         # The MADDPG paper's metrics need mpe2's benchmark data, which changes nothing else.
         measured = has_benchmark(args.env) and "benchmark_data" not in env_kwargs
         eval_kwargs = {**env_kwargs, "benchmark_data": True} if measured else env_kwargs
-        env = make_mpe_env(args.env, n_envs=1, seed=args.seed, **eval_kwargs)
+        position_fn = env_position_fn(config.get("hyperparams") or {})
+        env = make_mpe_env(args.env, n_envs=1, seed=args.seed, position_fn=position_fn, **eval_kwargs)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
     try:

@@ -172,7 +172,7 @@ def calibrate(
     no updates), then ``update_steps`` more with the run's updates, both rounded up to whole ``train_freq``.
     """
     from wrappers.mpe import make_mpe_env
-    from zoo.algos import create_model
+    from zoo.algos import create_model, env_position_fn
     from zoo.benchmark.common import machine_line
 
     check_int("warmup_steps", warmup_steps)
@@ -186,7 +186,13 @@ def calibrate(
         update_steps = -(-update_steps // train_freq) * train_freq
     hyperparams["learning_starts"] = warmup_steps
     measured = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    env = make_mpe_env(env_id, n_envs=hyperparams.get("n_envs", 1), seed=seed, **hyperparams.get("env_kwargs", {}))
+    env = make_mpe_env(
+        env_id,
+        n_envs=hyperparams.get("n_envs", 1),
+        seed=seed,
+        position_fn=env_position_fn(hyperparams),
+        **hyperparams.get("env_kwargs", {}),
+    )
     try:
         model = create_model(algo, env, hyperparams, seed=seed)
         start = time.perf_counter()

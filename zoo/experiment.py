@@ -23,7 +23,8 @@ from sb3_maddpgk import MADDPGK
 from sb3_maddpgk.common.vec_env import EnvWorkerError
 from wrappers.benchmark import has_benchmark
 from wrappers.mpe import make_mpe_env
-from zoo.algos import ALGO_CLASSES, create_model
+from wrappers.positions import PositionFn
+from zoo.algos import ALGO_CLASSES, create_model, env_position_fn
 from zoo.callbacks import (
     CHECKPOINT_DIR,
     INTERRUPTED,
@@ -69,15 +70,18 @@ def n_timesteps_of(algo: str, env_id: str, hyperparams: Mapping[str, Any]) -> in
     return int(n_timesteps)
 
 
-def make_eval_env(env_id: str, seed: int, env_kwargs: Mapping[str, Any], benchmark: bool = True):
+def make_eval_env(
+    env_id: str, seed: int, env_kwargs: Mapping[str, Any], benchmark: bool = True, position_fn: PositionFn | None = None
+):
     """The evaluation env: one copy, seeded with ``seed + EVAL_SEED_OFFSET``.
 
     :param benchmark: made with mpe2's ``benchmark_data=True`` where the environment has the MADDPG paper's
         benchmark metrics (:mod:`wrappers.benchmark`); only the evaluation env is, the training env is left as
         configured
+    :param position_fn: the training env's (:func:`zoo.algos.env_position_fn`)
     """
     kwargs = {**env_kwargs, "benchmark_data": True} if benchmark and has_benchmark(env_id) else dict(env_kwargs)
-    return make_mpe_env(env_id, n_envs=1, seed=seed + EVAL_SEED_OFFSET, **kwargs)
+    return make_mpe_env(env_id, n_envs=1, seed=seed + EVAL_SEED_OFFSET, position_fn=position_fn, **kwargs)
 
 
 class ExperimentManager:
@@ -125,12 +129,18 @@ class ExperimentManager:
         self.checkpoint = self._checkpoint_to_resume()
         start_steps = checkpoint_steps(self.checkpoint) if self.checkpoint is not None else 0
         # A resumed run's env gets a fresh seed so it does not replay the first episodes.
+        position_fn = env_position_fn(self.hyperparams)
         self.env = make_mpe_env(
-            args.env, n_envs=self.n_envs, vec=args.vec, seed=args.seed + start_steps, **self.env_kwargs
+            args.env,
+            n_envs=self.n_envs,
+            vec=args.vec,
+            seed=args.seed + start_steps,
+            position_fn=position_fn,
+            **self.env_kwargs,
         )
         try:
             if args.eval_freq > 0:
-                self.eval_env = make_eval_env(args.env, args.seed, self.env_kwargs)
+                self.eval_env = make_eval_env(args.env, args.seed, self.env_kwargs, position_fn=position_fn)
             model = self._load_checkpoint() if self.checkpoint is not None else self._create_model()
         except BaseException:
             self.close()

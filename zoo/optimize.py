@@ -49,7 +49,7 @@ from optuna.trial import TrialState
 
 from sb3_maddpgk.common.checks import one_line
 from wrappers.mpe import make_mpe_env
-from zoo.algos import create_model
+from zoo.algos import create_model, env_position_fn
 from zoo.callbacks import TrialEvalCallback
 from zoo.config import (
     MERGED_KEYS,
@@ -231,7 +231,14 @@ class Objective:
     def make_env(self):
         """The training env (``n_envs`` copies seeded from ``seed``)."""
         args = self.args
-        return make_mpe_env(args.env, n_envs=self.n_envs, vec=args.vec, seed=args.seed, **self.env_kwargs)
+        return make_mpe_env(
+            args.env,
+            n_envs=self.n_envs,
+            vec=args.vec,
+            seed=args.seed,
+            position_fn=env_position_fn(self.hyperparams),
+            **self.env_kwargs,
+        )
 
     def make_model(self, env, hyperparams: Mapping[str, Any]):
         """The algorithm on ``env`` with checked ``hyperparams`` (seeded with ``seed``)."""
@@ -246,7 +253,9 @@ class Objective:
             env = self.make_env()
             self.n_agents = env.agent_groups.n_agents
             _, hyperparams = trial_hyperparams(args.algo, args.env, self.hyperparams, trial, self.n_agents)
-            eval_env = make_eval_env(args.env, args.seed, self.env_kwargs, benchmark=False)
+            eval_env = make_eval_env(
+                args.env, args.seed, self.env_kwargs, benchmark=False, position_fn=env_position_fn(self.hyperparams)
+            )
             model = self.make_model(env, hyperparams)
             callback = TrialEvalCallback(
                 eval_env, trial, args.eval_episodes, self.eval_freq, verbose=1 if args.verbose >= 2 else 0

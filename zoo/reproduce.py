@@ -528,11 +528,12 @@ def write_figure(
 
 def _runtime_model(algo: str, n: int, seed: int = 0, overrides: Mapping[str, Any] | None = None):
     from wrappers.mpe import make_mpe_env
-    from zoo.algos import create_model
+    from zoo.algos import create_model, env_position_fn
     from zoo.config import load_hyperparams
 
     hyperparams = load_hyperparams(algo, "simple_spread_v4", {"N": n}, overrides)
-    env = make_mpe_env("simple_spread_v4", seed=seed, **hyperparams.get("env_kwargs", {}))
+    position_fn = env_position_fn(hyperparams)
+    env = make_mpe_env("simple_spread_v4", seed=seed, position_fn=position_fn, **hyperparams.get("env_kwargs", {}))
     # Warm up past one batch rather than the paper's 25 600 random steps: only the timed part counts.
     hyperparams.update(learning_starts=hyperparams["batch_size"], action_noise=None)
     return create_model(algo, env, hyperparams, seed=seed)

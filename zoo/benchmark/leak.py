@@ -41,7 +41,7 @@ from pathlib import Path
 from stable_baselines3.common.callbacks import BaseCallback, EveryNTimesteps
 
 from wrappers import make_mpe_env
-from zoo.algos import create_model
+from zoo.algos import create_model, env_position_fn
 from zoo.benchmark.common import (
     BENCHMARK_DIR,
     least_squares_slope,
@@ -247,8 +247,11 @@ def train(hyperparams: Mapping, steps: int, every: int, eval_freq: int, eval_epi
     zoo_params, _ = split_hyperparams(hyperparams)
     env_kwargs = dict(zoo_params.get("env_kwargs") or {})
     with tempfile.TemporaryDirectory(prefix="zoo-leak-") as folder:
-        env = make_mpe_env(ENV_ID, n_envs=int(zoo_params.get("n_envs", 1)), seed=seed, **env_kwargs)
-        eval_env = make_eval_env(ENV_ID, seed, env_kwargs)
+        position_fn = env_position_fn(hyperparams)
+        env = make_mpe_env(
+            ENV_ID, n_envs=int(zoo_params.get("n_envs", 1)), seed=seed, position_fn=position_fn, **env_kwargs
+        )
+        eval_env = make_eval_env(ENV_ID, seed, env_kwargs, position_fn=position_fn)
         model = create_model(ALGO, env, hyperparams, seed=seed, tensorboard_log=folder, verbose=0, device="cpu")
         sampler = MemorySampler(every, read_rss, verbose=1)
         callbacks = [
