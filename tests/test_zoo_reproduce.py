@@ -323,6 +323,13 @@ def test_ablation_plans_are_their_variants_at_n5_with_five_seeds(tmp_path):
     reproduce.check_plan(quick)
     hyperparams = load_hyperparams("maddpg", "simple_spread_v4", {"N": 3}, widths["MADDPG critic 32x32"])
     assert hyperparams["policy_kwargs"]["net_arch"] == {"pi": [64, 64], "qf": [32, 32]}
+    metric = reproduce.plan("ablation-metric", "long", tmp_path)
+    reproduce.check_plan(metric)
+    assert sorted({metric.labels[run.path] for run in metric.runs}) == ["MADDPG-K Euclidean", "MADDPG-K lookahead 1 s"]
+    lookahead = [run for run in metric.runs if metric.labels[run.path] == "MADDPG-K lookahead 1 s"]
+    assert len(lookahead) == 5 and _arg(lookahead[0].command, "--hyperparams") == "metric:lookahead"
+    settings = load_hyperparams("maddpgk", "simple_spread_v4", {"N": 5}, metric.hyperparams[lookahead[0].path])
+    assert (settings["metric"], settings["lookahead_horizon"]) == ("lookahead", 1.0)
 
 
 def test_an_ablation_figure_has_a_line_per_variant_and_compares_its_pairs(tmp_path):

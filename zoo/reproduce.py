@@ -20,7 +20,9 @@ line trains into ``<log folder>/<variant>/<algo>/<run name>`` with its own overr
 - ``ablation-k``: MADDPG-K with k in {2, 0, 1, 4} (k=4 is every other agent at N=5), each against k=2;
 - ``ablation-width``: the critic's hidden widths {32, 64, 128} (the actors stay 64x64), MADDPG-K (k=2)
   against MADDPG at each width, and MADDPG-K at 32 against MADDPG at the paper's 64 (whether a smaller
-  critic suffices under k).
+  critic suffices under k);
+- ``ablation-metric``: MADDPG-K (k=2) with Euclidean neighbours against the hand-made ``Embedding`` metric
+  ``Lookahead(1.0)`` (neighbours by where each agent will be in 1 s at its velocity).
 
 Tuning checks (``tuned-spread-n3``, ``tuned-spread-n5``, ``tuned-tag``, ``tuned-adversary``): MADDPG-K with the
 paper's settings against the tuned entries of ``zoo/hyperparams/tuned/maddpgk.yml`` (:data:`TUNED_DIR`), each as it
@@ -295,6 +297,19 @@ FIGURES: dict[str, FigureSpec] = {
             (f"MADDPG-K critic {width}x{width}", f"MADDPG critic {width}x{width}") for width in (32, 64, 128)
         )
         + (("MADDPG-K critic 32x32", "MADDPG critic 64x64"),),
+        n_seeds=ABLATION_SEEDS,
+    ),
+    "ablation-metric": FigureSpec(
+        "ablation-metric",
+        "simple_spread_v4",
+        ("maddpgk",),
+        "Ablation: the neighbour metric, MADDPG-K (k=2), simple_spread N=5",
+        (5,),
+        variants=(
+            Variant("euclidean", "MADDPG-K Euclidean", "maddpgk"),
+            # Neighbours by where the agents will be in 1 s (10 steps) at their velocity: Embedding(Lookahead(1.0)).
+            Variant("lookahead", "MADDPG-K lookahead 1 s", "maddpgk", ("metric:lookahead", "lookahead_horizon:1.0")),
+        ),
         n_seeds=ABLATION_SEEDS,
     ),
     # The goals: a mean over the held-out seeds of -40 within 150k steps at N=3, of -120 within 300k at N=5.
