@@ -361,7 +361,8 @@ def test_gap_thresholds_and_a_threshold_per_panel():
     assert rows[0]["threshold"] == -60.0 and rows[0]["steps_to_threshold"] == 20.0
     assert "threshold" not in rows[1]
     table = plot.final_markdown(rows, source="evaluations")
-    assert "steps to the threshold" in table and "| 20 (to -60.00) |" in table and table.endswith("| - |")
+    assert "steps to the threshold" in table and "| 20 (to -60.00) |" in table
+    assert "| N5 | maddpgk | 1 | -50.00 [-50.00, -50.00] | - |" in table
 
 
 def test_cli_compares_the_lines_of_a_panel_at_a_threshold_of_the_gap(tmp_path, evaluated, capsys):
@@ -418,3 +419,19 @@ def test_evaluations_of_a_group_or_a_metric_and_their_references(tmp_path):
         ("simple_spread_v4", "N3"): {"no-op": {"return_mean": 20.0, "return_agent_mean": 20.0}}
     }
     assert plot.references_for(references, "return") == references
+
+
+def test_late_slope_is_each_seeds_fit_over_the_tail_per_100k_steps():
+    steps = np.arange(0, 250_001, 10_000, dtype=np.float64)
+    # Seed 0 rises 4 per 100k steps throughout; seed 1 rises early and is flat over the last 40%.
+    rising = -150 + 4 * steps / 100_000
+    flat = np.where(steps < 150_000, -150 + steps / 10_000, -135.0)
+    curve = _curve("maddpgk", [rising, flat], steps=steps)
+    slope, low, high = plot.late_slope(curve, n_resamples=200)
+    assert slope == pytest.approx(2.0) and low == pytest.approx(0.0, abs=1e-9) and high == pytest.approx(4.0)
+    (row,) = plot.final_table([curve], n_resamples=200)
+    assert row["late_slope"] == pytest.approx(2.0)
+    assert "slope, last 40% (per 100k steps)" in plot.final_markdown([row], source="evaluations")
+    assert np.isnan(plot.late_slope(_curve("maddpgk", [[-1.0, -2.0]], steps=(1.0, 2.0)))[0])
+    with pytest.raises(ValueError, match="tail must be a fraction in \\(0, 1\\], got 0"):
+        plot.late_slope(curve, tail=0)

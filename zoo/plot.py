@@ -457,6 +457,34 @@ def steps_to_threshold(curve: Curve, threshold: float) -> float | None:
     return float(curve.steps[reached[0]]) if len(reached) else None
 
 
+SLOPE_STEPS = 100_000
+"""The unit of :func:`late_slope`: return per this many steps."""
+
+
+def late_slope(
+    curve: Curve, tail: float = 0.4, confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    """How much a curve still rises at its end: each seed's least-squares slope over the last ``tail`` of the steps
+    (at least 3 points), in return per :data:`SLOPE_STEPS` steps; the mean over seeds and its bootstrap interval.
+    NaN where fewer than 3 points lie in the tail."""
+    if not 0 < tail <= 1:
+        raise ValueError(f"tail must be a fraction in (0, 1], got {tail!r}")
+    start = curve.steps[-1] - tail * (curve.steps[-1] - curve.steps[0])
+    inside = curve.steps >= start
+    if inside.sum() < 3:
+        inside = np.zeros_like(inside)
+        inside[-3:] = True
+    if inside.sum() < 3:
+        return math.nan, math.nan, math.nan
+    x = curve.steps[inside] / SLOPE_STEPS
+    y = curve.per_seed[:, inside]
+    slopes = np.array([np.polyfit(x, row, 1)[0] for row in y if not np.isnan(row).any()])
+    if not len(slopes):
+        return math.nan, math.nan, math.nan
+    low, high = _bootstrap(slopes[:, None], confidence, n_resamples, seed)
+    return float(slopes.mean()), float(low[0]), float(high[0])
+
+
 def final_table(
     curves: Sequence[Curve],
     threshold: Thresholds = None,
@@ -491,6 +519,10 @@ def final_table(
             "final_low": final_low,
             "final_high": final_high,
         }
+        if curve.source == "evaluations":
+            row["late_slope"], row["late_slope_low"], row["late_slope_high"] = late_slope(
+                curve, confidence=confidence, n_resamples=n_resamples, seed=seed
+            )
         own = _threshold_of(threshold, curve.env_id, curve.group)
         if own is not None:
             row["threshold"] = own
@@ -523,6 +555,9 @@ def final_markdown(
     has_gap = any("gap_closed" in row for row in rows)
     if has_gap:
         columns += ["no-op / reference", "gap closed"]
+    has_slope = any(not math.isnan(row.get("late_slope", math.nan)) for row in rows)
+    if has_slope:
+        columns.append(f"slope, last 40% (per {SLOPE_STEPS // 1000}k steps)")
     cells = []
     for row in rows:
         line = [
@@ -542,6 +577,9 @@ def final_markdown(
             line += [f"{row['noop_return']:.2f} / {row['reference_return']:.2f}", f"{row['gap_closed']:.2f}"]
         elif has_gap:
             line += ["-", "-"]
+        if has_slope:
+            slope, low, high = (row.get(f"late_slope{end}", math.nan) for end in ("", "_low", "_high"))
+            line.append("-" if math.isnan(slope) else f"{slope:+.2f} [{low:+.2f}, {high:+.2f}]")
         cells.append(dict(zip(columns, line)))
     return markdown_table(cells, columns)
 
