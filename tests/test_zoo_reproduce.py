@@ -268,7 +268,9 @@ def test_reproduction_trains_plots_and_records_the_critic_input_width(tmp_path, 
         assert row["observations"] == "bounded"
         assert row["finished"] == "True"
         assert float(row["eval_return"]) < 0
-        config = load_run_config(row["run_dir"])
+        # Outside the working directory a run is named from its log folder, never by a local path.
+        assert row["run_dir"].startswith("<log folder>/")
+        config = load_run_config(tmp_path / "logs" / row["run_dir"].removeprefix("<log folder>/"))
         assert config["env_kwargs"]["num_agent_neighbors"] == 2
         assert config["n_agents"] == int(row["N"])
     text = (out / "spread.md").read_text()

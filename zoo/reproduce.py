@@ -385,6 +385,8 @@ class Plan:
     """Run folder -> its line's label (an ablation's variant; none: the algorithm's)."""
     conf_files: dict[Path, Path] = field(default_factory=dict)
     """Run folder -> its hyperparameter file, where it is not ``zoo/hyperparams/<algo>.yml``."""
+    folder: Path | None = None
+    """The log folder the runs are under."""
 
 
 def _check_sizes(sizes: Sequence[int] | None) -> None:
@@ -470,7 +472,7 @@ def plan(
         runs += mine
     bounded_keys = set(spec.bounded or ())
     kinds = {run.path: "bounded" if bounded_keys & set(run.env_kwargs) else "full" for run in runs}
-    return Plan(spec, chosen, n_timesteps, runs, kinds, overrides, labels, conf_files)
+    return Plan(spec, chosen, n_timesteps, runs, kinds, overrides, labels, conf_files, folder.resolve())
 
 
 def check_plan(planned: Plan) -> None:
@@ -553,8 +555,14 @@ def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
         row["train_seconds"] = seconds
         row["final_train_return"] = final
         row.update(_evaluation_summary(run.path))
-        # Relative to where the reproduction was started, so that a committed table names no local path.
-        row["run_dir"] = str(run.path.relative_to(Path.cwd())) if run.path.is_relative_to(Path.cwd()) else str(run.path)
+        # Relative to where the reproduction was started, else to its log folder (``<log folder>/...``), so that a
+        # committed table names no local path.
+        if run.path.is_relative_to(Path.cwd()):
+            row["run_dir"] = str(run.path.relative_to(Path.cwd()))
+        elif planned.folder is not None and run.path.is_relative_to(planned.folder):
+            row["run_dir"] = str(Path("<log folder>") / run.path.relative_to(planned.folder))
+        else:
+            row["run_dir"] = str(run.path)
         rows.append(row)
     return rows
 
