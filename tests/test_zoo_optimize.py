@@ -1,5 +1,6 @@
 import csv
 
+import numpy as np
 import optuna
 import pytest
 from optuna.trial import TrialState
@@ -43,9 +44,11 @@ def test_study_runs_resumes_and_writes_its_outputs(tmp_path, capsys):
         # Two evaluations, reported as steps 1 and 2; the value is the last one's mean return.
         assert sorted(trial.intermediate_values) == [1, 2]
         assert trial.value == trial.intermediate_values[2]
-        assert trial.user_attrs["timesteps"] == 300
+        # Without --trial-seeds, one model of --seed: no per-seed attributes.
+        assert trial.user_attrs == {"timesteps": 300}
     settings = study.user_attrs["settings"]
     assert settings["n_evaluations"] == 2 and settings["eval_episodes"] == 1
+    assert "trial_seeds" not in settings
     assert settings["hyperparams"]["n_timesteps"] == 300 and settings["hyperparams"]["learning_starts"] == 50
 
     out = tmp_path / "maddpgk" / "optuna" / STUDY
@@ -92,7 +95,151 @@ def test_study_runs_resumes_and_writes_its_outputs(tmp_path, capsys):
         train.main(argv(tmp_path, n=400))
     assert error.value.code == 2
     assert "['hyperparams.n_timesteps'] differ" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        train.main(argv(tmp_path, "--trial-seeds", "0", "1"))
+    assert error.value.code == 2
+    assert "['trial_seeds'] differ (its trials were scored on --seed alone, without --trial-seeds)" in (
+        capsys.readouterr().err
+    )
     assert len(load_study(tmp_path).trials) == 3
+
+
+FIXED = {
+    "net_arch": "small", "learning_rate": 1e-3, "batch_size": 64, "tau": 0.01, "gamma": 0.95, "train_freq": 1,
+    "gradient_steps": 1, "max_grad_norm": 1.0, "actor_regularization": 1e-3, "k": 1,
+}  # fmt: skip
+"""One sample of MADDPG-K's hyperparameters, for trials enqueued with it."""
+
+
+def test_study_on_several_seeds_scores_a_trial_by_the_mean_over_its_seeds(tmp_path, capsys):
+    # The seeds in any order: the study keeps them sorted.
+    assert train.main(argv(tmp_path, "--n-trials", "2", "--trial-seeds", "1", "0")) == 0
+    study = load_study(tmp_path)
+    assert [trial.state for trial in study.trials] == [TrialState.COMPLETE] * 2
+    for trial in study.trials:
+        returns = [trial.user_attrs["seed_0_return"], trial.user_attrs["seed_1_return"]]
+        assert trial.value == np.mean(returns)
+        assert sorted(trial.intermediate_values) == [1, 2] and trial.intermediate_values[2] == trial.value
+        # Two models, each on its own seeds.
+        assert returns[0] != returns[1]
+        assert trial.user_attrs["timesteps"] == 300
+    assert study.user_attrs["settings"]["trial_seeds"] == [0, 1]
+
+    out = tmp_path / "maddpgk" / "optuna" / STUDY
+    rows = read_csv(out / "trials.csv")
+    for row, trial in zip(rows, study.trials, strict=True):
+        assert float(row["user_attrs_seed_0_return"]) == trial.user_attrs["seed_0_return"]
+        assert float(row["user_attrs_seed_1_return"]) == trial.user_attrs["seed_1_return"]
+    best = study.best_trial
+    assert check_hyperparams_file("maddpgk", out / "best.yml")["simple_spread_v4"]["k"] == best.params["k"]
+    assert f"mean team return {best.value:.6g} (mean over --trial-seeds 0 1)." in (out / "best.yml").read_text()
+
+    # The same seeds continue the study (here capped: nothing more runs); others are refused.
+    assert train.main(argv(tmp_path, "--trial-seeds", "0", "1", "--max-total-trials", "2")) == 0
+    for extra in (["--trial-seeds", "0", "2"], ["--trial-seeds", "0"], []):
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as error:
+            train.main(argv(tmp_path, *extra))
+        assert error.value.code == 2
+        assert "['trial_seeds'] differ (its trials were scored on --trial-seeds 0 1)" in capsys.readouterr().err
+    assert len(load_study(tmp_path).trials) == 2
+
+
+def recording_envs(monkeypatch):
+    """Record the seed of every training and evaluation env a trial makes, and which envs were closed."""
+    made = {"train": [], "eval": [], "open": []}
+
+    def recorded(make, kind, seed_of):
+        def make_and_record(*args, **kwargs):
+            env = make(*args, **kwargs)
+            made[kind].append(seed_of(args, kwargs))
+            made["open"].append(env)
+            close = env.close
+
+            def close_and_record():
+                made["open"].remove(env)
+                close()
+
+            env.close = close_and_record
+            return env
+
+        return make_and_record
+
+    monkeypatch.setattr(optimize, "make_mpe_env", recorded(optimize.make_mpe_env, "train", lambda a, kw: kw["seed"]))
+    monkeypatch.setattr(optimize, "make_eval_env", recorded(optimize.make_eval_env, "eval", lambda a, kw: a[1]))
+    return made
+
+
+def test_several_seeds_train_in_lockstep_and_report_the_mean_over_seeds(tmp_path, monkeypatch):
+    evaluated = []
+
+    def known_return(self):
+        # A stub evaluation: 10 * seed + the evaluation's number for the model of that seed.
+        self.n_done = getattr(self, "n_done", 0) + 1
+        self.last_mean_reward = 10.0 * self.model.seed + self.n_done
+        evaluated.append((self.model.seed, self.model.num_timesteps))
+        return True
+
+    monkeypatch.setattr(callbacks.EvalCallback, "evaluate", known_return)
+    made = recording_envs(monkeypatch)
+    args, hyperparams = train.prepare(argv(tmp_path, "--trial-seeds", "3", "0"))
+    objective = optimize.Objective(args, hyperparams, n_evaluations=2)
+    study = optuna.create_study(direction="maximize", pruner=optuna.pruners.NopPruner())
+    study.enqueue_trial(FIXED)
+    study.optimize(objective, n_trials=1)
+    trial = study.trials[0]
+    # Evaluation 1 of both seeds, then evaluation 2 of both (train_freq 1: at the periods' ends exactly).
+    assert evaluated == [(0, 150), (3, 150), (0, 300), (3, 300)]
+    assert trial.intermediate_values == {1: (1 + 31) / 2, 2: (2 + 32) / 2}
+    assert trial.value == 17.0
+    assert trial.user_attrs == {"seed_0_return": 2.0, "seed_3_return": 32.0, "timesteps": 300}
+    # One training env and one evaluation env per seed (the latter seeded seed + EVAL_SEED_OFFSET), all closed.
+    assert made["train"] == [0, 3] and made["eval"] == [0, 3] and made["open"] == []
+
+    # Pruning sees the mean over seeds, and the trial keeps the seeds' returns of its last evaluation.
+    evaluated.clear()
+    study = optuna.create_study(direction="maximize", pruner=AlwaysPrune())
+    study.enqueue_trial(FIXED)
+    trial = study.ask()
+    with pytest.raises(optuna.TrialPruned, match=r"pruned at evaluation 1 \(150 steps\)"):
+        objective(trial)
+    study.tell(trial, state=TrialState.PRUNED)
+    assert evaluated == [(0, 150), (3, 150)]
+    assert study.trials[0].intermediate_values == {1: 16.0}
+    assert study.trials[0].user_attrs == {"seed_0_return": 1.0, "seed_3_return": 31.0, "timesteps": 150}
+    assert made["open"] == []
+
+
+def test_each_seed_trains_as_it_would_beside_other_seeds(tmp_path):
+    # A model seeds the global generators (python's, NumPy's, torch's) and draws from them as it trains; each
+    # gets its own back before it trains, so seed 1's model is the same beside seed 0 as beside seed 2.
+    def seed_1_return(*seeds):
+        args, hyperparams = train.prepare(argv(tmp_path, "--trial-seeds", *seeds))
+        study = optuna.create_study(direction="maximize")
+        study.enqueue_trial(FIXED)
+        study.optimize(optimize.Objective(args, hyperparams, n_evaluations=1), n_trials=1)
+        return study.trials[0].user_attrs["seed_1_return"]
+
+    assert seed_1_return("0", "1") == seed_1_return("1", "2")
+
+
+def test_a_failing_seed_fails_the_trial(tmp_path, monkeypatch):
+    create_model = optimize.create_model
+
+    def second_seed_fails(algo, env, hyperparams, **kwargs):
+        if kwargs["seed"] == 1:
+            raise ValueError("cannot build this model")
+        return create_model(algo, env, hyperparams, **kwargs)
+
+    monkeypatch.setattr(optimize, "create_model", second_seed_fails)
+    made = recording_envs(monkeypatch)
+    args, hyperparams = train.prepare(argv(tmp_path, "--trial-seeds", "0", "1", "2"))
+    study = optuna.create_study(direction="maximize")
+    study.optimize(optimize.Objective(args, hyperparams, n_evaluations=2), n_trials=1, catch=optimize.CAUGHT)
+    assert study.trials[0].state == TrialState.FAIL
+    assert study.trials[0].user_attrs == {"error": "ValueError: cannot build this model (seed 1)"}
+    # Seed 2 was never built; what seeds 0 and 1 made is closed.
+    assert made["train"] == [0, 1] and made["eval"] == [0, 1] and made["open"] == []
 
 
 @pytest.mark.parametrize("sampler", ["random", "tpe"])
@@ -272,6 +419,11 @@ def test_names_follow_the_env_kwargs(tmp_path):
         (["--n-startup-trials", "-1"], "--n-startup-trials must be >= 0, got -1"),
         (["--n-evaluations", "0"], "--n-evaluations must be >= 1, got 0"),
         (["--n-evaluations", "301"], "--n-evaluations 301: expected at most n_timesteps // n_envs = 300"),
+        (["--trial-seeds", "0", "-1"], "--trial-seeds must be integers >= 0, got -1 in [0, -1]"),
+        (["--trial-seeds", "0", "1", "0"], "--trial-seeds repeats a value: [0, 1, 0]"),
+        (["--trial-seeds", "0", "x"], "argument --trial-seeds: invalid int value: 'x'"),
+        (["--trial-seeds"], "argument --trial-seeds: expected at least one argument"),
+        (["--trial-seeds", str(2**32)], "--trial-seeds must be in [0, 2**32 - 1] as --seed, got 4294967296"),
         (["--sampler", "nope"], "argument --sampler: invalid choice: 'nope'"),
         (["--pruner", "nope"], "argument --pruner: invalid choice: 'nope'"),
         (["--resume"], "--optimize cannot be combined with --resume"),
@@ -300,6 +452,10 @@ def test_tuning_flags_need_optimize(tmp_path, capsys):
         train.main(argv(tmp_path, "--n-trials", "5", tune=False))
     assert error.value.code == 2
     assert "--n-trials 5 is for hyperparameter tuning: add --optimize" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        train.main(argv(tmp_path, "--trial-seeds", "0", "1", tune=False))
+    assert error.value.code == 2
+    assert "--trial-seeds [0, 1] is for hyperparameter tuning: add --optimize" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
 
 

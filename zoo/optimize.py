@@ -4,6 +4,7 @@
     python -m zoo.train --algo maddpgk --env simple_spread_v4 --optimize --n-trials 20 --sampler tpe --pruner median
     python -m zoo.train --algo maddpg --env simple_tag_v4 -n 50000 --optimize --max-total-trials 100 \\
         --storage postgresql://user@host/optuna --study-name maddpg_tag
+    python -m zoo.train --algo maddpgk --env simple_spread_v4 -n 25000 --optimize --trial-seeds 0 1 2
 
 Each trial takes the run's hyperparameters (``zoo/hyperparams/<algo>.yml`` with ``--env-kwargs``,
 ``--hyperparams``, ``-n`` and ``--n-envs``, see :mod:`zoo.config`), replaces the keys a sampler draws
@@ -11,14 +12,25 @@ Each trial takes the run's hyperparameters (``zoo/hyperparams/<algo>.yml`` with 
 ``--n-evaluations`` times, evenly spaced, on a separate env seeded with ``seed + zoo.experiment.EVAL_SEED_OFFSET``
 (``--eval-episodes`` episodes each). The mean team return of each evaluation is reported to the pruner,
 which may stop the trial there; a trial's value is the mean team return of its last evaluation and the
-study maximises it. Every trial uses ``--seed``, so trials differ by their hyperparameters only. A trial
-that fails (e.g. a sampled combination the algorithm rejects) is recorded as failed and the study goes on.
+study maximises it. Every trial uses ``--seed`` (or the same ``--trial-seeds``, below), so trials differ
+by their hyperparameters only. A trial that fails (e.g. a sampled combination the algorithm rejects) is
+recorded as failed and the study goes on.
+
+With ``--trial-seeds S [S ...]`` a trial is scored on several seeds rather than on one it may over-fit:
+it trains one model per seed on the same sample (each with its own training and evaluation envs, seeded as
+above) in lockstep, each of the ``--n-evaluations`` periods training every model to the period's end (the
+end of the rollout that reaches it), then evaluating it. The pruner sees the mean over seeds of each
+evaluation and the trial's value is that mean at the last one; each seed's last evaluation is the user
+attribute ``seed_<s>_return``. Each model keeps its own state of python's, NumPy's and torch's global
+generators, so a seed's model does not depend on the other seeds. A trial costs the seeds times the steps,
+and holds as many models and replay buffers at once; ``--seed`` still seeds the sampler.
 
 The study lives in ``--storage`` (default: the SQLite file ``<log folder>/<algo>/optuna/<env id>[_<label>].db``,
 ``<label>`` being :func:`zoo.utils.kwargs_label` of ``--env-kwargs``) under ``--study-name`` (default
 ``<algo>_<env id>[_<label>]``). Running the same command again continues the study; any database URL
 Optuna takes (PostgreSQL, MySQL, ...) lets several machines share one. A study remembers the settings
-its trials were run with (hyperparameters, ``--n-evaluations``, ``--eval-episodes``) and refuses others.
+its trials were run with (hyperparameters, ``--n-evaluations``, ``--eval-episodes``, ``--trial-seeds`` in any
+order when given) and refuses others.
 ``--n-trials`` trials run each time, and no more once the study holds ``--max-total-trials`` complete or
 pruned trials.
 
@@ -28,7 +40,8 @@ After the study, in ``<log folder>/<algo>/optuna/<study name>/`` (written atomic
   ``value``, ``datetime_start``, ``datetime_complete``, ``duration`` in seconds, ``params_<name>``,
   ``user_attrs_<name>``, ``state``);
 - ``best.yml``: the best trial's hyperparameters as an entry of a hyperparameter file, named by the
-  environment (or its variant ``<env id>_<label>``), ready to paste into ``zoo/hyperparams/<algo>.yml``.
+  environment (or its variant ``<env id>_<label>``), ready to paste into ``zoo/hyperparams/<algo>.yml``;
+  its first comment gives the trial's value (with the ``--trial-seeds`` it is the mean over).
 
 Exit status: 0, 1 when no trial completed, 130 when stopped by Ctrl-C or SIGTERM (the files are still written).
 """
@@ -36,6 +49,7 @@ Exit status: 0, 1 when no trial completed, 130 when stopped by Ctrl-C or SIGTERM
 from __future__ import annotations
 
 import argparse
+import random
 import re
 import sys
 import warnings
@@ -44,13 +58,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import optuna
+import torch as th
 from optuna.trial import TrialState
 
 from sb3_maddpgk.common.checks import one_line
 from wrappers.mpe import make_mpe_env
 from zoo.algos import create_model
-from zoo.callbacks import TrialEvalCallback
+from zoo.callbacks import EvalCallback, TrialEvalCallback
 from zoo.config import (
     MERGED_KEYS,
     hyperparams_path,
@@ -207,11 +223,47 @@ def make_pruner(name: str, n_startup_trials: int = 10, n_evaluations: int = 1) -
 # ------------------------------------------------------------------------------------------------ objective
 
 
-class Objective:
-    """Train and evaluate one trial's hyperparameters; the value is the last evaluation's mean team return.
+def _global_rng_state() -> tuple[Any, ...]:
+    """The state of the generators a model draws from besides its own: python's, NumPy's, torch's (CUDA's)."""
+    cuda = th.cuda.get_rng_state_all() if th.cuda.is_available() and th.cuda.is_initialized() else None
+    return random.getstate(), np.random.get_state(), th.get_rng_state(), cuda
 
-    :param args: the arguments of :func:`zoo.train.prepare` (``algo``, ``env``, ``seed``, ``vec``,
-        ``device``, ``verbose``, ``eval_episodes``)
+
+def _set_global_rng_state(state: tuple[Any, ...]) -> None:
+    python, numpy, torch, cuda = state
+    random.setstate(python)
+    np.random.set_state(numpy)
+    th.set_rng_state(torch)
+    if cuda is not None:
+        th.cuda.set_rng_state_all(cuda)
+
+
+@dataclass
+class _SeedRun:
+    """One seed's model in a trial of several seeds, its evaluator, and the state of the global generators as the
+    model left them: a model seeds them and draws from them, so each model gets its own back before it trains,
+    and trains as it would with no other seed beside it."""
+
+    seed: int
+    model: Any
+    evaluator: EvalCallback
+    rng: tuple[Any, ...]
+
+    def step(self, end: int, first: bool) -> None:
+        """Train to step ``end`` (to the end of the rollout that reaches it), then evaluate."""
+        _set_global_rng_state(self.rng)
+        if self.model.num_timesteps < end:  # else a rollout of the previous period went past this one's end
+            self.model.learn(end - self.model.num_timesteps, callback=self.evaluator, reset_num_timesteps=first)
+        self.evaluator.evaluate()
+        self.rng = _global_rng_state()
+
+
+class Objective:
+    """Train and evaluate one trial's hyperparameters; the value is the last evaluation's mean team return
+    (with several ``--trial-seeds``, its mean over the seeds).
+
+    :param args: the arguments of :func:`zoo.train.prepare` (``algo``, ``env``, ``seed``, ``trial_seeds``,
+        ``vec``, ``device``, ``verbose``, ``eval_episodes``)
     :param hyperparams: the run's checked hyperparameters, which the sample updates
     :param n_evaluations: evaluations per trial, evenly spaced over ``n_timesteps``
     """
@@ -225,29 +277,39 @@ class Objective:
         self.n_envs = int(zoo_params.get("n_envs", 1))
         self.env_kwargs = dict(zoo_params.get("env_kwargs") or {})
         self.eval_freq = self.n_timesteps // n_evaluations
+        self.seeds: list[int] = sorted(args.trial_seeds) if args.trial_seeds is not None else [args.seed]
+        """The seeds each trial trains a model with (``--trial-seeds``, else ``--seed``)."""
         self.n_agents: int | None = None
         """Agents of the environment, once an env was made."""
 
-    def make_env(self):
-        """The training env (``n_envs`` copies seeded from ``seed``)."""
+    def make_env(self, seed: int | None = None):
+        """The training env (``n_envs`` copies seeded from ``seed``, default ``--seed``)."""
         args = self.args
-        return make_mpe_env(args.env, n_envs=self.n_envs, vec=args.vec, seed=args.seed, **self.env_kwargs)
+        seed = args.seed if seed is None else seed
+        return make_mpe_env(args.env, n_envs=self.n_envs, vec=args.vec, seed=seed, **self.env_kwargs)
 
-    def make_model(self, env, hyperparams: Mapping[str, Any]):
-        """The algorithm on ``env`` with checked ``hyperparams`` (seeded with ``seed``)."""
+    def make_model(self, env, hyperparams: Mapping[str, Any], seed: int | None = None):
+        """The algorithm on ``env`` with checked ``hyperparams`` (seeded with ``seed``, default ``--seed``)."""
         args = self.args
         verbose = args.verbose if args.verbose >= 2 else 0
-        return create_model(args.algo, env, hyperparams, verbose=verbose, seed=args.seed, device=args.device)
+        seed = args.seed if seed is None else seed
+        return create_model(args.algo, env, hyperparams, verbose=verbose, seed=seed, device=args.device)
 
     def __call__(self, trial: optuna.Trial) -> float:
+        if len(self.seeds) == 1:
+            return self._one_seed(trial, self.seeds[0])
+        return self._several_seeds(trial)
+
+    def _one_seed(self, trial: optuna.Trial, seed: int) -> float:
+        """One model, evaluated by a :class:`TrialEvalCallback` as it trains."""
         args = self.args
         env = eval_env = None
         try:
-            env = self.make_env()
+            env = self.make_env(seed)
             self.n_agents = env.agent_groups.n_agents
             _, hyperparams = trial_hyperparams(args.algo, args.env, self.hyperparams, trial, self.n_agents)
-            eval_env = make_eval_env(args.env, args.seed, self.env_kwargs, benchmark=False)
-            model = self.make_model(env, hyperparams)
+            eval_env = make_eval_env(args.env, seed, self.env_kwargs, benchmark=False)
+            model = self.make_model(env, hyperparams, seed)
             callback = TrialEvalCallback(
                 eval_env, trial, args.eval_episodes, self.eval_freq, verbose=1 if args.verbose >= 2 else 0
             )
@@ -256,6 +318,8 @@ class Objective:
                 # With several env copies the last step may not cross an evaluation boundary.
                 callback.evaluate()
             trial.set_user_attr("timesteps", int(model.num_timesteps))
+            if args.trial_seeds is not None:
+                trial.set_user_attr(f"seed_{seed}_return", callback.last_mean_reward)
         except CAUGHT as error:
             # Kept with the failed trial, so trials.csv tells why it failed.
             trial.set_user_attr("error", f"{type(error).__name__}: {error}")
@@ -268,6 +332,63 @@ class Objective:
         if callback.is_pruned:
             raise optuna.TrialPruned(f"pruned at evaluation {callback.eval_idx} ({model.num_timesteps} steps)")
         return callback.last_mean_reward
+
+    def _several_seeds(self, trial: optuna.Trial) -> float:
+        """One model per seed, trained in lockstep: each period, every model trains to the period's end and is
+        evaluated, and the mean over seeds is reported to the pruner."""
+        args = self.args
+        envs = []  # every env made, closed at the end
+        runs: list[_SeedRun] = []
+        current = None  # the seed whose model is being built, trained or evaluated, named by an error
+        pruned = False
+        try:
+            hyperparams = None
+            for seed in self.seeds:
+                env = self.make_env(seed)
+                envs.append(env)
+                if hyperparams is None:
+                    self.n_agents = env.agent_groups.n_agents
+                    _, hyperparams = trial_hyperparams(args.algo, args.env, self.hyperparams, trial, self.n_agents)
+                current = seed
+                eval_env = make_eval_env(args.env, seed, self.env_kwargs, benchmark=False)
+                envs.append(eval_env)
+                model = self.make_model(env, hyperparams, seed)  # seeds python's, NumPy's and torch's generators
+                # Never due by itself (eval_freq 0): evaluated by _SeedRun.step at the end of each period.
+                evaluator = EvalCallback(
+                    eval_env, n_eval_episodes=args.eval_episodes, eval_freq=0, benchmark=None, verbose=0
+                )
+                runs.append(_SeedRun(seed, model, evaluator, _global_rng_state()))
+                current = None
+            for index in range(1, self.n_evaluations + 1):
+                end = self.n_timesteps if index == self.n_evaluations else index * self.eval_freq
+                for run in runs:
+                    current = run.seed
+                    run.step(end, first=index == 1)
+                current = None
+                returns = {run.seed: run.evaluator.last_mean_reward for run in runs}
+                mean = float(np.mean([returns[s] for s in self.seeds]))
+                steps = int(runs[0].model.num_timesteps)
+                trial.report(mean, index)
+                if args.verbose >= 2:
+                    each = ", ".join(f"{s}: {value:.2f}" for s, value in returns.items())
+                    print(f"Trial {trial.number}: {steps} steps, team return {mean:.2f} (seeds {each})")
+                if trial.should_prune():
+                    pruned = True
+                    break
+            for s, value in returns.items():
+                trial.set_user_attr(f"seed_{s}_return", value)
+            trial.set_user_attr("timesteps", steps)
+        except CAUGHT as error:
+            where = "" if current is None else f" (seed {current})"
+            trial.set_user_attr("error", f"{type(error).__name__}: {error}{where}")
+            raise
+        finally:
+            runs.clear()
+            for env in envs:
+                env.close()
+        if pruned:
+            raise optuna.TrialPruned(f"pruned at evaluation {index} ({steps} steps)")
+        return mean
 
 
 # ------------------------------------------------------------------------------------------------ study
@@ -296,13 +417,17 @@ def default_study_name(args: argparse.Namespace) -> str:
 
 def study_settings(args: argparse.Namespace, hyperparams: Mapping[str, Any], n_evaluations: int) -> dict[str, Any]:
     """What a trial's value depends on besides its sample, as plain YAML values (stored with the study)."""
-    return {
+    settings = {
         "algo": args.algo,
         "env": args.env,
         "hyperparams": load_yaml(to_yaml(dict(hyperparams))),
         "n_evaluations": n_evaluations,
         "eval_episodes": args.eval_episodes,
     }
+    if args.trial_seeds is not None:
+        # Not recorded without --trial-seeds, so that the studies run before it continue as they were.
+        settings["trial_seeds"] = sorted(args.trial_seeds)
+    return settings
 
 
 def shown_url(url: str) -> str:
@@ -371,8 +496,11 @@ def best_yaml(args: argparse.Namespace, study: optuna.Study, storage: str, n_age
     trial = study.best_trial
     name, entry = best_entry(args, trial, n_agents)
     overrides = {key: value for key, value in parse_kv(args.hyperparams).items() if key not in entry}
+    seeds = study.user_attrs["settings"].get("trial_seeds")
+    over = f" (mean over --trial-seeds {' '.join(map(str, seeds))})" if seeds else ""
     lines = [
-        f"# Best trial {trial.number} of the study {study.study_name} ({storage}): mean team return {trial.value:.6g}.",
+        f"# Best trial {trial.number} of the study {study.study_name} ({storage}): mean team return "
+        f"{trial.value:.6g}{over}.",
         f"# Tuned with n_timesteps {study.user_attrs['settings']['hyperparams'].get('n_timesteps')}"
         + (f" and --hyperparams {to_yaml(overrides, flow=True)}" if overrides else "")
         + f"; paste into zoo/hyperparams/{args.algo}.yml.",
@@ -523,9 +651,17 @@ def prepare_study(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> S
             changed.remove("hyperparams")
             changed += sorted(f"hyperparams.{k}" for k in {*asked, *had} if asked.get(k) != had.get(k))
         if changed:
+            seeds = ""
+            if "trial_seeds" in changed:
+                had_seeds = saved.get("trial_seeds")
+                seeds = (
+                    f" (its trials were scored on --trial-seeds {' '.join(map(str, had_seeds))})"
+                    if had_seeds
+                    else " (its trials were scored on --seed alone, without --trial-seeds)"
+                )
             raise ValueError(
-                f"the study {study_name!r} in {shown_url(storage_url)} was run with other settings: {changed} differ; "
-                "run it with its own, or pick another --study-name"
+                f"the study {study_name!r} in {shown_url(storage_url)} was run with other settings: {changed} differ"
+                f"{seeds}; run it with its own, or pick another --study-name"
             )
     n_trials = args.n_trials
     if args.max_total_trials is not None:

@@ -58,7 +58,7 @@ from sb3_maddpgk.common.checks import one_line
 from wrappers.mpe import VEC_ENV_CLASSES
 from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv
 from zoo.experiment import ExperimentManager
-from zoo.utils import EXIT_FAILED, EXIT_INTERRUPTED, check_run_name
+from zoo.utils import EXIT_FAILED, EXIT_INTERRUPTED, check_ints, check_run_name
 
 # ------------------------------------------------------------------------------------------------ arguments
 
@@ -137,6 +137,15 @@ def make_parser() -> argparse.ArgumentParser:
         help="evaluations of each trial, evenly spaced (default: one per 25000 steps, at least 1)",
     )
     tuning.add_argument(
+        "--trial-seeds",
+        nargs="+",
+        type=int,
+        default=None,
+        metavar="S",
+        help="score each trial on these seeds: one model per seed, trained in lockstep, the value and each "
+        "evaluation the mean over seeds (default: --seed alone)",
+    )
+    tuning.add_argument(
         "--storage",
         default=None,
         help="database URL of the study, e.g. postgresql://user@host/db for several machines "
@@ -202,6 +211,7 @@ def _check_args(args: argparse.Namespace) -> None:
         "pruner": "median",
         "n_startup_trials": 10,
         "n_evaluations": None,
+        "trial_seeds": None,
         "storage": None,
         "study_name": None,
     }
@@ -224,6 +234,11 @@ def _check_args(args: argparse.Namespace) -> None:
             value = getattr(args, name)
             if value is not None and value < least:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= {least}, got {value}")
+        if args.trial_seeds is not None:
+            check_ints("--trial-seeds", args.trial_seeds)
+            too_large = [seed for seed in args.trial_seeds if seed >= 2**32]
+            if too_large:
+                raise ValueError(f"--trial-seeds must be in [0, 2**32 - 1] as --seed, got {too_large[0]}")
         if args.storage is not None and "://" not in args.storage:
             raise ValueError(
                 "--storage must be a database URL such as sqlite:///study.db or postgresql://user@host/db, "
