@@ -445,3 +445,19 @@ def test_a_tuning_check_runs_both_settings_as_they_are_on_held_out_seeds(tmp_pat
     settings = {planned.labels[path]: hyperparams for path, (_, hyperparams) in keys.items()}
     assert (settings["MADDPG-K tuned"]["batch_size"], settings["MADDPG-K tuned"]["k"]) == (256, 1)
     assert (settings["MADDPG-K paper settings"]["batch_size"], settings["MADDPG-K paper settings"]["k"]) == (1024, 2)
+
+
+def test_a_stopped_reproduction_exits_130_with_what_is_left_and_no_traceback(tmp_path, capsys, monkeypatch):
+    def stopped(runs, jobs, timeout, on_result):
+        on_result(sweep.RunResult(runs[0], "finished", 1.0))
+        on_result(sweep.RunResult(runs[1], "stopped", 2.0))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "run_local", stopped)
+    argv = ["tag", "--seeds", "0", "--episodes", "4", "-f", str(tmp_path / "logs"), "--out", str(tmp_path / "out")]
+    assert reproduce.main(argv) == 130
+    err = capsys.readouterr().err
+    assert "interrupted: 2 runs not finished; the same command runs them again" in err
+    assert "Traceback" not in err
+    with open(tmp_path / "logs" / "tag_sweep.csv") as f:
+        assert [row["status"] for row in csv.DictReader(f)] == ["finished", "stopped"]

@@ -72,6 +72,10 @@ Then, in ``--out`` (default ``<log folder>/figures``):
 (min-max) over ``repeats`` interleaved measurements of ``learn()`` over ``episodes`` episodes after a
 warm-up past ``learning_starts``, scaled to 100 episodes.
 
+Exit status: 0 when every run finished (now or before), 1 when some failed (the figure is drawn from the others),
+2 for bad arguments (nothing run), 130 when Ctrl-C or SIGTERM stopped it: the running runs stop after their
+rollout and save a checkpoint, the figure is drawn from the runs there are, and the same command continues.
+
 ``--dry-run`` checks the plan and prints every run (algorithm, environment arguments, seed, steps) with
 its CPU-hours on one core, from the step rates of ``--rates`` (default ``docs/results/step_rates.csv``,
 which says when and where each was measured; see :mod:`zoo.estimate`), then the CPU-hours of the figure
@@ -102,7 +106,16 @@ from sb3_maddpgk.common.checks import check_int
 from zoo import estimate, plot, sweep
 from zoo.references import load_references
 from zoo.tables import columns_of, markdown_table, write_csv
-from zoo.utils import atomic_write_bytes, atomic_write_text, check_ints, kwargs_label, load_run_config, to_yaml
+from zoo.utils import (
+    EXIT_INTERRUPTED,
+    atomic_write_bytes,
+    atomic_write_text,
+    check_ints,
+    kwargs_label,
+    load_run_config,
+    sigterm_as_keyboard_interrupt,
+    to_yaml,
+)
 
 MAX_CYCLES = 25
 """Steps of an MPE episode (the paper's, and mpe2's default)."""
@@ -1331,34 +1344,50 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (OSError, ValueError) as error:
             parser.error(f"--references: {error}")
     results: list[sweep.RunResult] = []
+    interrupted = False
     if not args.plot_only:
         done = iter(range(1, len(planned.runs) + 1))
 
         def report(result: sweep.RunResult) -> None:
-            where = f"  log: {result.log}" if result.status == "failed" else ""
+            results.append(result)
+            where = f"  log: {result.log}" if result.status in ("failed", "stopped") else ""
             print(
                 f"[{next(done)}/{len(planned.runs)}] {result.status:8} {result.run.algo}/{result.run.name} "
                 f"{result.seconds:.1f} s{where}",
                 flush=True,
             )
 
-        if args.backend == "ray":
-            init_kwargs = {"num_cpus": args.jobs} if args.address is None and args.jobs is not None else {}
-            results = sweep.run_ray(planned.runs, args.address, args.timeout, report, args.threads, **init_kwargs)
-        else:
-            jobs = args.jobs or max(1, (os.cpu_count() or 1) // args.threads)
-            results = sweep.run_local(planned.runs, jobs, args.timeout, report)
+        try:
+            # The sweep stops its runs on Ctrl-C or SIGTERM (each saves a checkpoint) and raises the interrupt.
+            with sigterm_as_keyboard_interrupt():
+                if args.backend == "ray":
+                    init_kwargs = {"num_cpus": args.jobs} if args.address is None and args.jobs is not None else {}
+                    sweep.run_ray(planned.runs, args.address, args.timeout, report, args.threads, **init_kwargs)
+                else:
+                    jobs = args.jobs or max(1, (os.cpu_count() or 1) // args.threads)
+                    sweep.run_local(planned.runs, jobs, args.timeout, report)
+        except KeyboardInterrupt:
+            interrupted = True
         sweep.write_csv(log_folder / f"{args.figure}_{sweep.CSV_NAME}", results)
+        if interrupted:
+            unfinished = len(planned.runs) - sum(result.status in ("finished", "skipped") for result in results)
+            print(
+                f"interrupted: {unfinished} runs not finished; the same command runs them again and skips the "
+                "finished ones. The figure below is drawn from the runs there are.",
+                file=sys.stderr,
+            )
     try:
         files = write_figure(planned, out, command, machine_line(), references, args.threshold_gap)
     except ValueError as error:
         print(error, file=sys.stderr)
-        return 1
+        return EXIT_INTERRUPTED if interrupted else 1
     print(Path(files["md"]).read_text())
     print("\n".join(f"{kind}: {path}" for kind, path in files.items()))
     failed = [result for result in results if result.status == "failed"]
     for result in failed:
         print(f"failed: {result.run.algo}/{result.run.name}: {result.error}; log: {result.log}", file=sys.stderr)
+    if interrupted:
+        return EXIT_INTERRUPTED
     return 1 if failed else 0
 
 
