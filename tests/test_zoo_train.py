@@ -384,3 +384,15 @@ def test_sizes_beyond_memory_are_one_line_of_usage_error(tmp_path, capsys, overr
     assert err.splitlines()[-1].startswith("python -m zoo.train: error: maddpgk on simple_spread_v4: ")
     assert message in err.splitlines()[-1] and "Traceback" not in err
     assert not tmp_path.joinpath("maddpgk").exists()
+
+
+def test_a_run_started_again_from_scratch_drops_the_earlier_attempts_evaluations(tmp_path):
+    assert train.main(argv(tmp_path)) == 0
+    path = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "spread_s0")
+    assert (path / "evaluations.npz").is_file()
+    # An attempt that did not finish (no final model), started again without --resume and never evaluated: no
+    # evaluation of the first attempt is left.
+    (path / "simple_spread_v4.zip").unlink()
+    assert train.main(argv(tmp_path, "--eval-freq", "-1")) == 0
+    assert not (path / "evaluations.npz").exists()
+    assert len(load_monitor(path / "monitor.csv")["r"]) == 8

@@ -39,6 +39,7 @@ from zoo.callbacks import (
 )
 from zoo.config import split_hyperparams
 from zoo.utils import (
+    EVALUATIONS_NAME,
     MONITOR_NAME,
     atomic_save_yaml,
     atomic_write_text,
@@ -235,6 +236,9 @@ class ExperimentManager:
         args = self.args
         # Without --run-name the id is claimed only now, so a run that failed its checks takes none.
         self.path = run_dir(args.log_folder, args.algo, args.env, args.run_name, create=True)
+        if self.checkpoint is None:
+            # An earlier attempt's evaluations would stand for this run's until its first evaluation, or for good.
+            (self.path / EVALUATIONS_NAME).unlink(missing_ok=True)
         save_run_config(
             self.path,
             args.algo,

@@ -58,7 +58,7 @@ from wrappers.registry import RetiredEnvError, module_style_id
 from zoo.config import zoo_env_id
 from zoo.references import gap_closed, load_references
 from zoo.tables import markdown_table, write_csv
-from zoo.utils import MONITOR_NAME, atomic_write_bytes, kwargs_label, load_monitor, load_run_config
+from zoo.utils import EVALUATIONS_NAME, MONITOR_NAME, atomic_write_bytes, kwargs_label, load_monitor, load_run_config
 
 X_AXES = {"steps": "environment steps", "episodes": "episodes", "time": "seconds"}
 """What the x axis may count, with its axis label."""
@@ -66,8 +66,6 @@ X_AXES = {"steps": "environment steps", "episodes": "episodes", "time": "seconds
 SOURCES = {"evaluations": "evaluation return", "training": "training episode return"}
 """What a curve may follow, with its y label: the deterministic evaluations or the training episodes."""
 
-EVALUATIONS_NAME = "evaluations.npz"
-"""The file of a run's deterministic evaluations (:class:`zoo.callbacks.EvalCallback`)."""
 
 REFERENCE_STYLES = {"no-op": ":", "random": "-.", "reference": "--"}
 """Line style of each reference policy's return."""

@@ -31,6 +31,8 @@ from sb3_maddpgk.common.save_util import atomic_write
 
 MONITOR_NAME = "monitor.csv"
 """Episode statistics of a run, in Stable-Baselines3's monitor format."""
+EVALUATIONS_NAME = "evaluations.npz"
+"""A run's deterministic evaluations (:class:`zoo.callbacks.EvalCallback`, SB3's format and more)."""
 CONFIG_NAME = "config.yml"
 """The run's algorithm, environment, seed, env_kwargs and merged hyperparameters."""
 
