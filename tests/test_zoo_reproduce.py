@@ -231,6 +231,20 @@ def test_bad_command_line_exits_2_before_any_run(tmp_path, capsys):
     assert exit_info.value.code == 2
     assert "sizes must be >= 2 agents" in capsys.readouterr().err
     assert not tmp_path.exists() or not any(tmp_path.iterdir())
+    bad_references = tmp_path.parent / f"{tmp_path.name}_references.csv"
+    bad_references.write_text("env,policy\nsimple_spread_v4,no-op\n")
+    for extra, message in (
+        (["--threshold-gap", "0"], "--threshold-gap must be a fraction in (0, 1], got 0.0"),
+        (["--threshold-gap", "1.5"], "--threshold-gap must be a fraction in (0, 1], got 1.5"),
+        (["--references", str(bad_references)], "--references: "),
+        (["ablations"], "'ablations' is for --dry-run or --calibrate"),
+    ):
+        figure = [] if extra == ["ablations"] else ["spread"]
+        with pytest.raises(SystemExit) as exit_info:
+            reproduce.main([*figure, *extra, "-f", str(tmp_path)])
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
+        assert not tmp_path.exists() or not any(tmp_path.iterdir())
 
 
 def test_reproduction_trains_plots_and_records_the_critic_input_width(tmp_path, capsys):
