@@ -1,10 +1,11 @@
-"""The main job: train MADDPG-K (k=2) on MPE simple_spread, save it, and compare it with random play.
+"""The main job: train MADDPG-K (k=2) on MPE simple_spread, save it, and compare it with doing nothing and random play.
 
     python -m zoo.quickstart                     # N=3, 50k steps, a few minutes on one core
     python -m zoo.quickstart --N 5 --timesteps 100000 --tensorboard-log runs/
 
-Prints the mean team return (the sum over agents, per 25-step episode) of random joint actions
-and of the trained policy, on the same evaluation seeds, and saves the model zip.
+Prints the mean team return (the sum over agents, per 25-step episode) of every agent idle (no-op: on MPE
+standing still beats random play), of random joint actions and of the trained policy, on the same evaluation
+seeds, and saves the model zip.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import torch as th
 from sb3_maddpgk import MADDPGK
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers import make_mpe_env
+from zoo.references import NoOpPolicy
 
 
 class RandomPolicy:
@@ -47,6 +49,9 @@ def main(argv: list[str] | None = None) -> None:
 
     env = make_mpe_env("simple_spread_v4", N=args.N, seed=args.seed)
     eval_seed = 10_000 + args.seed
+    noop_env = make_mpe_env("simple_spread_v4", N=args.N, seed=eval_seed)
+    noop_mean, noop_std = evaluate_policy(NoOpPolicy(noop_env), noop_env, n_eval_episodes=args.eval_episodes)
+    print(f"simple_spread_v4 N={args.N}: no-op (every agent idle) team return {noop_mean:.1f} +- {noop_std:.1f}")
     random_mean, random_std = evaluate_policy(
         RandomPolicy(env.action_space, args.seed), make_mpe_env("simple_spread_v4", N=args.N, seed=eval_seed),
         n_eval_episodes=args.eval_episodes,
@@ -65,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(
         f"MADDPG-K k={args.k} after {model.num_timesteps} steps ({elapsed:.0f} s): team return {mean:.1f} +- {std:.1f} "
-        f"(random {random_mean:.1f}); model saved to {args.out}.zip"
+        f"(no-op {noop_mean:.1f}, random {random_mean:.1f}); model saved to {args.out}.zip"
     )
 
 
