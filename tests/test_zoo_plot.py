@@ -310,6 +310,15 @@ def _curve(label, per_seed, steps=(10.0, 20.0, 30.0), group="N3"):
     )
 
 
+def test_the_interval_of_a_difference_of_median_steps_resamples_each_sides_seeds():
+    a = _curve("maddpgk", [[-90, -50, -40], [-90, -50, -40], [-90, -90, -40]])  # reach -55 at 20, 20, 30
+    b = _curve("maddpg", [[-90, -90, -40], [-90, -90, -40], [-90, -90, -40]])  # at 30, 30, 30
+    (row,) = plot.comparisons([a, b], thresholds=-55.0, n_resamples=400)
+    assert row["median_steps_difference"] == -10.0
+    # a's resampled medians are 20 or 30, b's always 30.
+    assert -10.0 <= row["median_steps_difference_low"] <= row["median_steps_difference_high"] <= 0.0
+
+
 def test_each_seeds_steps_to_threshold_is_its_first_crossing_or_never():
     curve = _curve("maddpgk", [[-80, -50, -40], [-60, -70, -65], [-90, -90, -45]])
     np.testing.assert_array_equal(plot.seed_steps_to_threshold(curve, -50), [20.0, np.inf, 30.0])
@@ -329,6 +338,8 @@ def test_comparison_is_the_difference_of_finals_with_its_interval_and_the_seeds_
     # a reaches -55 at step 20 on every seed; b never does.
     assert (row["reached_a"], row["reached_b"], row["median_steps_a"]) == (4, 0, 20.0)
     assert row["median_steps_b"] == np.inf and row["mean_curve_steps_b"] is None
+    # A side with seeds that never reach the threshold has no difference of medians to give an interval for.
+    assert math.isnan(row["median_steps_difference"]) and math.isnan(row["median_steps_difference_low"])
     swapped = plot.comparisons([a, b], pairs=[("maddpg", "maddpgk (k=2)")], n_resamples=500)[0]
     assert swapped["difference"] == pytest.approx(-20.0) and swapped["verdict"] == "maddpgk (k=2) higher"
     assert "threshold" not in swapped
@@ -384,6 +395,9 @@ def test_cli_compares_the_lines_of_a_panel_at_a_threshold_of_the_gap(tmp_path, e
     # Halfway from -70 to -30 is -50: maddpgk's seeds reach it at 100, maddpg's at 150.
     assert float(row["threshold"]) == -50.0
     assert (float(row["median_steps_a"]), float(row["median_steps_b"])) == (150.0, 100.0)
+    # Every seed of a side reaches it at the same step: the difference of medians, 50, has no spread.
+    assert [float(row[f"median_steps_difference{end}"]) for end in ("", "_low", "_high")] == [50.0, 50.0, 50.0]
+    assert "| 150 / 100 | +50 [+50, +50] |" in out
     with pytest.raises(SystemExit):
         plot.main([*argv, "--threshold-gap", "0.5", "--threshold", "-50"])
     assert "give --threshold or --threshold-gap, not both" in capsys.readouterr().err

@@ -439,6 +439,22 @@ def evaluation_curves(
     return curves
 
 
+def _median_difference_interval(
+    a: np.ndarray, b: np.ndarray, confidence: float, n_resamples: int, seed: int
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``median(a) - median(b)``, each side's seeds resampled apart; NaN unless
+    every seed of both sides has a finite value (a seed that never reached the threshold has none) and each side
+    has two."""
+    if len(a) < 2 or len(b) < 2 or not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    ra = np.median(rng.choice(a, size=(n_resamples, len(a))), axis=1)
+    rb = np.median(rng.choice(b, size=(n_resamples, len(b))), axis=1)
+    tail = (1 - confidence) / 2 * 100
+    low, high = np.percentile(ra - rb, [tail, 100 - tail])
+    return float(low), float(high)
+
+
 Thresholds = float | Mapping[tuple[str, str], float] | None
 """One threshold for every panel, one per ``(env id, group)``, or none."""
 
@@ -682,12 +698,18 @@ def comparisons(
             threshold = _threshold_of(thresholds, env_id, group)
             if threshold is not None:
                 steps_a, steps_b = seed_steps_to_threshold(a, threshold), seed_steps_to_threshold(b, threshold)
+                steps_low, steps_high = _median_difference_interval(steps_a, steps_b, confidence, n_resamples, seed)
                 row.update(
                     threshold=threshold,
                     reached_a=int(np.isfinite(steps_a).sum()),
                     reached_b=int(np.isfinite(steps_b).sum()),
                     median_steps_a=float(np.median(steps_a)),
                     median_steps_b=float(np.median(steps_b)),
+                    median_steps_difference=float(np.median(steps_a) - np.median(steps_b))
+                    if np.isfinite(steps_a).all() and np.isfinite(steps_b).all()
+                    else math.nan,
+                    median_steps_difference_low=steps_low,
+                    median_steps_difference_high=steps_high,
                     mean_curve_steps_a=steps_to_threshold(a, threshold),
                     mean_curve_steps_b=steps_to_threshold(b, threshold),
                 )
@@ -704,7 +726,7 @@ def comparisons_markdown(rows: Sequence[Mapping[str, Any]], confidence: float = 
     columns = ["env", "group", "a − b", "seeds", "final a / b", f"difference ({confidence:.0%} CI)", "verdict"]
     has_threshold = any("threshold" in row for row in rows)
     if has_threshold:
-        columns += ["threshold", "seeds reaching it, a / b", "median steps to it, a / b"]
+        columns += ["threshold", "seeds reaching it, a / b", "median steps to it, a / b", "a − b (95% CI)"]
     cells = []
     for row in rows:
         line = [
@@ -723,9 +745,13 @@ def comparisons_markdown(rows: Sequence[Mapping[str, Any]], confidence: float = 
                 f"{row['threshold']:.2f}",
                 f"{row['reached_a']}/{row['n_seeds_a']} / {row['reached_b']}/{row['n_seeds_b']}",
                 f"{_steps_cell(row['median_steps_a'])} / {_steps_cell(row['median_steps_b'])}",
+                "-"
+                if math.isnan(row["median_steps_difference_low"])
+                else f"{row['median_steps_difference']:+g} [{row['median_steps_difference_low']:+g}, "
+                f"{row['median_steps_difference_high']:+g}]",
             ]
         elif has_threshold:
-            line += ["-", "-", "-"]
+            line += ["-", "-", "-", "-"]
         cells.append(dict(zip(columns, line)))
     return markdown_table(cells, columns)
 
