@@ -286,13 +286,16 @@ def find_runs(
     return runs
 
 
+def _bootstrap_rng(seed: int) -> dict[str, np.random.Generator]:
+    """``stats.bootstrap``'s generator argument (scipy renamed ``random_state`` to ``rng`` in 1.15)."""
+    key = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
+    return {key: np.random.default_rng(seed)}
+
+
 def _bootstrap(data: np.ndarray, confidence: float, n_resamples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Percentile bootstrap interval of the mean over axis 0, column by column."""
     if data.shape[0] < 2:
         return data.mean(axis=0), data.mean(axis=0)
-    rng = np.random.default_rng(seed)
-    # scipy renamed random_state to rng in 1.15.
-    key = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
     result = stats.bootstrap(
         (data,),
         np.mean,
@@ -301,7 +304,7 @@ def _bootstrap(data: np.ndarray, confidence: float, n_resamples: int, seed: int)
         confidence_level=confidence,
         n_resamples=n_resamples,
         method="percentile",
-        **{key: rng},
+        **_bootstrap_rng(seed),
     )
     return result.confidence_interval.low, result.confidence_interval.high
 
@@ -625,7 +628,6 @@ def _difference_interval(
     """Percentile bootstrap interval of ``mean(a) - mean(b)``, the seeds of each side resampled apart."""
     if len(a) < 2 or len(b) < 2:
         return math.nan, math.nan
-    key = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
     result = stats.bootstrap(
         (a, b),
         lambda x, y, axis=-1: np.mean(x, axis=axis) - np.mean(y, axis=axis),
@@ -634,7 +636,7 @@ def _difference_interval(
         confidence_level=confidence,
         n_resamples=n_resamples,
         method="percentile",
-        **{key: np.random.default_rng(seed)},
+        **_bootstrap_rng(seed),
     )
     return float(result.confidence_interval.low), float(result.confidence_interval.high)
 

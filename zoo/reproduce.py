@@ -649,10 +649,7 @@ def write_figure(
     trained = [plot.load_run(run.path, run.algo) for run in with_monitor]
     source = plot.default_source(trained)
     evaluated = [plot.load_evaluations(run.path, run.algo) for run in with_monitor] if source == "evaluations" else []
-    for curve in (*trained, *evaluated):
-        # Panels are titled "N5" and "N5 bounded obs" rather than by every environment argument.
-        curve.group = groups_of[curve.path]
-        curve.label = planned.labels.get(curve.path, curve.label)
+    _name_lines(planned, groups_of, (*trained, *evaluated))
     known = load_references(references) if references is not None and Path(references).is_file() else {}
     by_panel = panel_references(planned, known)
     thresholds = plot.gap_thresholds(by_panel, threshold_gap) if by_panel else None
@@ -791,6 +788,14 @@ def write_figure(
     return files
 
 
+def _name_lines(planned: Plan, groups_of: Mapping[Path, str], curves: Sequence[plot.RunCurve]) -> None:
+    """Title each run's panel ``"N5"`` or ``"N5 bounded obs"`` rather than by every environment argument, and
+    label its line by its variant where it has one."""
+    for curve in curves:
+        curve.group = groups_of[curve.path]
+        curve.label = planned.labels.get(curve.path, curve.label)
+
+
 def _write_measures(
     planned: Plan,
     runs: Sequence[sweep.Run],
@@ -813,9 +818,7 @@ def _write_measures(
             loaded = [plot.load_evaluations(run.path, run.algo, measure) for run in runs]
         except ValueError:
             continue  # runs evaluated without this measure (an env without benchmark data)
-        for curve in loaded:
-            curve.group = groups_of[curve.path]
-            curve.label = planned.labels.get(curve.path, curve.label)
+        _name_lines(planned, groups_of, loaded)
         curves = plot.evaluation_curves(loaded)
         mine = plot.references_for(references, measure)
         thresholds = plot.gap_thresholds(mine, threshold_gap) if mine else None
