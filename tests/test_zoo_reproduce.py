@@ -443,8 +443,17 @@ def test_a_tuning_check_runs_both_settings_as_they_are_on_held_out_seeds(tmp_pat
     paper = (Path(reproduce.__file__).parent / "hyperparams" / "maddpgk.yml").read_text()
     default = paper[: paper.index("\nsimple_spread_v4:")] + "\n"
     tuned.write_text(default)
-    with pytest.raises(ValueError, match=r"has no entry for simple_spread_v4 \{N: 3\}: tune it first"):
+    missing = r"has no entry for simple_spread_v4 \{N: 3\} \(or it holds the paper's settings\): tune it first"
+    with pytest.raises(ValueError, match=missing):
         reproduce.check_plan(reproduce.plan("tuned-spread-n3", "quick", tmp_path))
+    # Nor do the paper's own entries, copied: an N=5 entry beside them leaves N=3 at the paper's settings.
+    n5 = "simple_spread_v4_N5:\n  env_kwargs: {N: 5}\n"
+    assert n5 in paper
+    tuned.write_text(paper.replace(n5, n5 + "  batch_size: 256\n"))
+    with pytest.raises(ValueError, match=r"has no entry for simple_spread_v4 \{N: 3\}"):
+        reproduce.check_plan(reproduce.plan("tuned-spread-n3", "quick", tmp_path))
+    _with_tuned_file(monkeypatch, "tuned-spread-n5", tuned)
+    reproduce.check_plan(reproduce.plan("tuned-spread-n5", "quick", tmp_path))
     tuned.write_text(default + "simple_spread_v4:\n  env_kwargs: {N: 3, max_cycles: 25}\n  batch_size: 256\n  k: 1\n")
     planned = reproduce.plan("tuned-spread-n3", "quick", tmp_path)
     reproduce.check_plan(planned)
@@ -475,3 +484,21 @@ def test_a_stopped_reproduction_exits_130_with_what_is_left_and_no_traceback(tmp
     assert "Traceback" not in err
     with open(tmp_path / "logs" / "tag_sweep.csv") as f:
         assert [row["status"] for row in csv.DictReader(f)] == ["finished", "stopped"]
+
+
+def test_the_committed_tuned_file_tunes_spread_n3_alone(tmp_path):
+    from zoo.config import load_hyperparams
+
+    conf = reproduce.TUNED_DIR / "maddpgk.yml"
+    tuned = load_hyperparams("maddpgk", "simple_spread_v4", {"N": 3}, None, conf)
+    paper = load_hyperparams("maddpgk", "simple_spread_v4", {"N": 3})
+    assert (tuned["k"], tuned["train_freq"], tuned["n_timesteps"]) == (1, 10, 150000)
+    assert (paper["k"], paper["train_freq"]) == (2, 100)
+    # Elsewhere it holds the paper's settings.
+    assert load_hyperparams("maddpgk", "simple_spread_v4", {"N": 5}, None, conf) == load_hyperparams(
+        "maddpgk", "simple_spread_v4", {"N": 5}
+    )
+    reproduce.check_plan(reproduce.plan("tuned-spread-n3", "long", tmp_path))
+    for name in ("tuned-spread-n5", "tuned-tag", "tuned-adversary"):
+        with pytest.raises(ValueError, match="has no entry for"):
+            reproduce.check_plan(reproduce.plan(name, "long", tmp_path))

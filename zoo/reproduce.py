@@ -504,11 +504,14 @@ def check_plan(planned: Plan) -> None:
         if conf is not None:
             if not conf.is_file():
                 raise ValueError(f"{planned.figure.name} needs {conf}, which does not exist: tune {run.algo} first")
-            _, used = merge_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides, conf)
-            if used == ["default"] or not used:
+            # The tuned file stands alone, so it repeats the paper's entries: what it must hold for this run is
+            # settings of its own, wherever they come from.
+            tuned, used = merge_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides, conf)
+            paper, _ = merge_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides)
+            if used == ["default"] or not used or tuned == paper:
                 raise ValueError(
-                    f"{conf} has no entry for {run.env_id} {to_yaml(run.env_kwargs, flow=True)}: tune it first "
-                    "(docs/reproducing.md, Tuning) and add its best.yml there"
+                    f"{conf} has no entry for {run.env_id} {to_yaml(run.env_kwargs, flow=True)} (or it holds the "
+                    "paper's settings): tune it first (docs/reproducing.md, Tuning) and add its best.yml there"
                 )
         load_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides, conf)
 

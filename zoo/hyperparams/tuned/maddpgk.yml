@@ -1,0 +1,45 @@
+# Tuned MADDPG-K entries: zoo.train --algo maddpgk --conf-file zoo/hyperparams/tuned/maddpgk.yml.
+# The file stands alone (default and environment entries as in zoo/hyperparams/maddpgk.yml); each tuned
+# entry says where it comes from. `python -m zoo.reproduce tuned-spread-n3` checks one against the paper's
+# settings on held-out seeds (docs/reproducing.md, "Tuned entries that beat the paper's").
+
+default:
+  policy: MlpPolicy
+  n_timesteps: 250000
+  n_envs: 1
+  learning_rate: 0.01
+  buffer_size: 100000
+  learning_starts: 25600
+  batch_size: 1024
+  tau: 0.01
+  gamma: 0.95
+  train_freq: 100
+  gradient_steps: 1
+  max_grad_norm: 0.5
+  actor_regularization: 0.001
+  policy_kwargs:
+    net_arch: [64, 64]
+    activation_fn: ReLU
+  k: 2
+
+simple_spread_v4:
+  env_kwargs: {N: 3, max_cycles: 25}
+  k: 2
+
+# The best trial of a 25k-step Optuna study at N=3 (docs/results/tuning/best.yml, -51.6 on its seed), with the
+# 1024 warm-up steps it was tuned with.
+simple_spread_v4_N3:
+  env_kwargs: {N: 3}
+  n_timesteps: 150000
+  learning_starts: 1024
+  learning_rate: 0.0009339014290782491
+  batch_size: 128
+  tau: 0.05
+  gamma: 0.95
+  train_freq: 10
+  gradient_steps: 4
+  max_grad_norm: 10.0
+  actor_regularization: 2.4232243900608922e-05
+  policy_kwargs:
+    net_arch: [256, 256]
+  k: 1
