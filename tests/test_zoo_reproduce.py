@@ -383,7 +383,8 @@ def test_an_ablation_figure_has_a_line_per_variant_and_compares_its_pairs(tmp_pa
         ("MADDPG-K critic 32x32", "MADDPG critic 64x64", 3.0),
     ]
     text = files["md"].read_text()
-    assert "## The pairs compared" in text and "| MADDPG critic 128x128 | maddpg | policy_kwargs:" in text
+    assert "## The pairs compared" in text
+    assert "| MADDPG critic 128x128 | maddpg | zoo/hyperparams/maddpg.yml | policy_kwargs:" in text
     with open(files["runs"]) as f:
         assert {row["line"] for row in csv.DictReader(f)} == set(finals)
 
@@ -499,6 +500,8 @@ def test_the_committed_tuned_file_tunes_spread_n3_alone(tmp_path):
         "maddpgk", "simple_spread_v4", {"N": 5}
     )
     reproduce.check_plan(reproduce.plan("tuned-spread-n3", "long", tmp_path))
+    settings = [reproduce._settings_file(v) for v in reproduce.FIGURES["tuned-spread-n3"].variants]
+    assert settings == ["zoo/hyperparams/maddpgk.yml", "zoo/hyperparams/tuned/maddpgk.yml"]
     for name in ("tuned-spread-n5", "tuned-tag", "tuned-adversary"):
         with pytest.raises(ValueError, match="has no entry for"):
             reproduce.check_plan(reproduce.plan(name, "long", tmp_path))

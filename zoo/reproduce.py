@@ -223,6 +223,16 @@ TUNING_SEEDS = (100, 101, 102, 103, 104)
 """Held-out seeds of the tuning checks: no study trains on them."""
 
 
+def _settings_file(variant: Variant) -> str:
+    """Where a line's hyperparameters come from: its ``conf_file`` (from the repository root where it lies
+    there), else ``zoo/hyperparams/<algo>.yml``."""
+    if variant.conf_file is None:
+        return f"zoo/hyperparams/{variant.algo}.yml"
+    root = Path(__file__).resolve().parent.parent
+    path = Path(variant.conf_file).resolve()
+    return str(path.relative_to(root)) if path.is_relative_to(root) else str(variant.conf_file)
+
+
 def _tuning_check(name: str, env_id: str, title: str, sizes: tuple[int, ...], episodes: int, goal=None):
     return FigureSpec(
         name,
@@ -713,17 +723,27 @@ def write_figure(
     text.write(
         f"{len(planned.runs)} runs ({sum(r.finished for r in planned.runs)} finished): "
         f"{planned.n_timesteps} steps ({planned.n_timesteps // MAX_CYCLES} episodes) each, seeds {seeds}, "
-        f"hyperparameters of zoo/hyperparams with {list(budget.hyperparams) or 'no overrides'}.\n"
+        + (
+            "each line's settings as they are (no budget overrides).\n"
+            if planned.figure.own_settings
+            else f"hyperparameters of zoo/hyperparams with {list(budget.hyperparams) or 'no overrides'}.\n"
+        )
     )
     if planned.figure.variants:
-        text.write("\nThe lines, each with its overrides on top:\n\n")
+        text.write("\nThe lines, each with its settings and the overrides on top:\n\n")
         text.write(
             markdown_table(
                 [
-                    {"line": v.label, "algo": v.algo, "overrides": " ".join(v.hyperparams) or "none", "folder": v.name}
+                    {
+                        "line": v.label,
+                        "algo": v.algo,
+                        "settings": _settings_file(v),
+                        "overrides": " ".join(v.hyperparams) or "none",
+                        "folder": v.name,
+                    }
                     for v in planned.figure.variants
                 ],
-                ("line", "algo", "overrides", "folder"),
+                ("line", "algo", "settings", "overrides", "folder"),
             )
             + "\n"
         )
