@@ -449,3 +449,9 @@ def test_late_slope_is_each_seeds_fit_over_the_tail_per_100k_steps():
     assert np.isnan(plot.late_slope(_curve("maddpgk", [[-1.0, -2.0]], steps=(1.0, 2.0)))[0])
     with pytest.raises(ValueError, match="tail must be a fraction in \\(0, 1\\], got 0"):
         plot.late_slope(curve, tail=0)
+
+
+def test_a_steps_axis_reads_in_thousands():
+    from zoo.plot import _thousands
+
+    assert [_thousands(v, 0) for v in (0, 2500, 150_000, 1_250_000)] == ["0", "2.5k", "150k", "1250k"]

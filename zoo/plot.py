@@ -861,6 +861,11 @@ def curves_figure(
     return figure
 
 
+def _thousands(value: float, _position: int) -> str:
+    """A steps axis' tick label: 150k, not 150000 (six-digit labels run into each other on a narrow panel)."""
+    return f"{value / 1000:g}k" if value else "0"
+
+
 def _draw_panel(
     ax: Any,
     curves: Sequence[Curve],
@@ -886,6 +891,8 @@ def _draw_panel(
         ax.axhline(row["return_mean"], color="0.2", linestyle=style, linewidth=1, label=f"{policy} (eval)")
     ax.set_title(f"{env_id} {group}".strip())
     ax.set_xlabel(X_AXES.get(x, x))
+    if x == "steps":
+        ax.xaxis.set_major_formatter(_thousands)
     measures = {curve.measure for curve in curves if (curve.env_id, curve.group) == panel} - {"return"}
     if measures:
         ax.set_ylabel(f"evaluation {' / '.join(sorted(measures))}")
