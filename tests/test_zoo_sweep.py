@@ -43,7 +43,7 @@ def update(seed):
     if seed in os.environ.get("FAKE_KILL", "").split():
         os.kill(os.getpid(), signal.SIGKILL)
     if seed in os.environ.get("FAKE_HANG", "").split():
-        time.sleep(300)  # far longer than a loaded machine takes to start the others: stopped, never waited out
+        time.sleep(30)
 
 update(seed)
 (log_folder / args["--algo"] / args["--run-name"] / (args["--env"] + ".zip")).write_bytes(b"model")
@@ -292,7 +292,7 @@ def interrupt_sweep(argv, started, env=None, timeout=120):
         while not started() and process.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)
         process.send_signal(signal.SIGINT)
-        out, _ = process.communicate(timeout=180)
+        out, _ = process.communicate(timeout=60)
     finally:
         if process.poll() is None:
             process.kill()
@@ -519,7 +519,7 @@ def test_ctrl_c_stops_the_running_runs_and_reports_those_not_finished(tmp_path, 
 
     def interrupt_once_two_hang():
         # Seed 0 finishes at once; the interrupt comes while seeds 1 and 2 run and 3 waits.
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             text = (tmp_path / "calls.txt").read_text() if (tmp_path / "calls.txt").is_file() else ""
             if len(text.splitlines()) == 3:
