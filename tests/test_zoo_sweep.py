@@ -276,6 +276,12 @@ def test_ray_backend_runs_each_run_as_a_task(tmp_path, monkeypatch):
     assert calls(tmp_path)[0] == [1, 2]
 
 
+def _default_sigint():
+    # A shell's background job inherits SIGINT ignored, and Python then keeps it ignored: the sweep under
+    # test must get Ctrl-C as a terminal would give it.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupt_sweep(argv, started, env=None, timeout=120):
     """Run ``python -m zoo.sweep argv``, send it SIGINT once ``started()`` holds, and return its exit status
     and output."""
@@ -286,6 +292,7 @@ def interrupt_sweep(argv, started, env=None, timeout=120):
         text=True,
         cwd=sweep.REPO_ROOT,
         env=env,
+        preexec_fn=_default_sigint,
     )
     try:
         deadline = time.monotonic() + timeout
@@ -514,6 +521,8 @@ def test_every_kind_of_failure_is_a_failed_result_and_the_others_finish(tmp_path
 
 def test_ctrl_c_stops_the_running_runs_and_reports_those_not_finished(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(sweep, "TRAIN_COMMAND", FAULTY)
+    # Ctrl-C raises KeyboardInterrupt here even where this process inherited SIGINT ignored.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     monkeypatch.setenv("FAKE_HANG", "1 2 3")
     argv = ["--envs", "simple_spread_v4", "--seeds", "0", "1", "2", "3", "-f", str(tmp_path), "--jobs", "2"]
 
@@ -533,6 +542,7 @@ def test_ctrl_c_stops_the_running_runs_and_reports_those_not_finished(tmp_path, 
         code = sweep.main(argv)
     finally:
         trigger.join()
+        signal.signal(signal.SIGINT, previous)
     assert code == EXIT_INTERRUPTED
     seeds, pids = calls(tmp_path)
     assert seeds == [0, 1, 2] and running(pids) == []
