@@ -224,13 +224,12 @@ TUNING_SEEDS = (100, 101, 102, 103, 104)
 
 
 def _settings_file(variant: Variant) -> str:
-    """Where a line's hyperparameters come from: its ``conf_file`` (from the repository root where it lies
-    there), else ``zoo/hyperparams/<algo>.yml``."""
-    if variant.conf_file is None:
-        return f"zoo/hyperparams/{variant.algo}.yml"
-    root = Path(__file__).resolve().parent.parent
-    path = Path(variant.conf_file).resolve()
-    return str(path.relative_to(root)) if path.is_relative_to(root) else str(variant.conf_file)
+    """Where a line's hyperparameters come from (:func:`zoo.config.hyperparams_path`), from the repository
+    root where it lies there."""
+    from zoo.config import hyperparams_path
+
+    path = hyperparams_path(variant.algo, variant.conf_file).resolve()
+    return str(path.relative_to(sweep.REPO_ROOT)) if path.is_relative_to(sweep.REPO_ROOT) else str(path)
 
 
 def _tuning_check(name: str, env_id: str, title: str, sizes: tuple[int, ...], episodes: int, goal=None):
