@@ -410,6 +410,63 @@ def test_names_follow_the_env_kwargs(tmp_path):
     assert "Tuned with n_timesteps 300 and --hyperparams {learning_starts: 50, buffer_size: 1000}" in text
 
 
+ENTRY_FILE = """
+default:
+  learning_rate: 0.01
+simple_spread_v4_N3:
+  env_kwargs: {N: 3}
+  n_timesteps: 150000
+  learning_rate: 0.002
+  batch_size: 64
+  train_freq: 10
+  max_grad_norm: 10
+  policy_kwargs: {net_arch: [128, 128]}
+  k: 1
+"""
+
+
+def test_an_enqueued_entry_runs_first_once_per_study(tmp_path):
+    conf = tmp_path / "tuned.yml"
+    conf.write_text(ENTRY_FILE)
+    spec = f"{conf}:simple_spread_v4_N3"
+    logs = tmp_path / "logs"
+    assert train.main(argv(logs, "--n-trials", "2", "--enqueue-trial", spec)) == 0
+    study = load_study(logs)
+    first, second = study.trials
+    # The entry's sampled keys, as the sampler names them (net_arch by name, 10 as the choice 10.0); the keys
+    # it leaves out are sampled; its env_kwargs and n_timesteps are not the study's (300 steps at N=3's default).
+    assert {key: first.params[key] for key in ("learning_rate", "batch_size", "train_freq", "k")} == {
+        "learning_rate": 0.002, "batch_size": 64, "train_freq": 10, "k": 1,
+    }  # fmt: skip
+    assert first.params["net_arch"] == "medium" and first.params["max_grad_norm"] == 10.0
+    assert set(first.params) == set(optimize.search_space("maddpgk", 3))
+    assert first.user_attrs["enqueued_from"] == spec and first.user_attrs["timesteps"] == 300
+    assert first.state == TrialState.COMPLETE and "enqueued_from" not in second.user_attrs
+    # Running the same command again does not queue the entry a second time.
+    assert train.main(argv(logs, "--n-trials", "1", "--enqueue-trial", spec)) == 0
+    study = load_study(logs)
+    assert len(study.trials) == 3
+    assert [trial.user_attrs.get("enqueued_from") for trial in study.trials] == [spec, None, None]
+
+
+def test_an_entry_maps_to_the_sampled_parameters():
+    assert optimize.entry_trial_params("maddpg", {"policy_kwargs": {"net_arch": [64, 64, 64]}, "gamma": 0.9}) == {
+        "net_arch": "deep", "gamma": 0.9,
+    }  # fmt: skip
+    # MADDPG samples no k; the entry's k is not its to run.
+    assert "k" not in optimize.entry_trial_params("maddpg", {"k": 1, "tau": 0.05})
+    with pytest.raises(ValueError, match=r"learning_rate 0.5 is outside .* expected a number in \[0.0001, 0.05\]"):
+        optimize.entry_trial_params("maddpgk", {"learning_rate": 0.5})
+    with pytest.raises(ValueError, match=r"k 4 is outside .* expected one of \[1, 2\]"):
+        optimize.entry_trial_params("maddpgk", {"k": 4}, n_agents=3)
+    with pytest.raises(ValueError, match=r"batch_size True is outside"):
+        optimize.entry_trial_params("maddpgk", {"batch_size": True})
+    with pytest.raises(ValueError, match=r"the entry sets none of the hyperparameters --optimize samples"):
+        optimize.entry_trial_params("maddpgk", {"env_kwargs": {"N": 5}, "n_timesteps": 1000})
+    with pytest.raises(ValueError, match=r"net_arch \[32\] is none of the sampler's choices \(small: \[64, 64\]"):
+        optimize.entry_trial_params("maddpgk", {"policy_kwargs": {"net_arch": [32]}})
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [
@@ -432,6 +489,20 @@ def test_names_follow_the_env_kwargs(tmp_path):
         (["--storage", "nosuchdb://host/db"], "--storage 'nosuchdb://host/db': cannot open the database"),
         (["--study-name", "a/b"], "--study-name 'a/b' names the study's output folder"),
         (["--hyperparams", "gamma:0.9"], "--hyperparams sets ['gamma'], which --optimize samples"),
+        (["--enqueue-trial", "nofile.yml:x"], "--enqueue-trial 'nofile.yml:x': cannot read nofile.yml"),
+        (
+            ["--enqueue-trial", "zoo/hyperparams/tuned/maddpgk.yml"],
+            "holds 2 entries besides default (['simple_spread_v4', 'simple_spread_v4_N3']); name one as FILE:ENTRY",
+        ),
+        (
+            ["--enqueue-trial", "zoo/hyperparams/tuned/maddpgk.yml:simple_tag_v4"],
+            "zoo/hyperparams/tuned/maddpgk.yml has no entry 'simple_tag_v4'",
+        ),
+        (
+            ["--enqueue-trial", "zoo/hyperparams/maddpgk.yml:simple_tag_v4"],
+            # one k per group is not what --optimize samples (one k for every group)
+            "k {'adversary': 2, 'agent': 1} is outside what --optimize samples: expected one of [1, 2]",
+        ),
         (["--hyperparams", "policy_kwargs:{net_arch: [8]}"], "sets ['policy_kwargs.net_arch']"),
         (
             ["--hyperparams", "policy_kwargs:{share_parameters: {nobody: true}}"],
@@ -456,6 +527,12 @@ def test_tuning_flags_need_optimize(tmp_path, capsys):
         train.main(argv(tmp_path, "--trial-seeds", "0", "1", tune=False))
     assert error.value.code == 2
     assert "--trial-seeds [0, 1] is for hyperparameter tuning: add --optimize" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        train.main(argv(tmp_path, "--enqueue-trial", "zoo/hyperparams/maddpgk.yml:default", tune=False))
+    assert error.value.code == 2
+    assert "--enqueue-trial ['zoo/hyperparams/maddpgk.yml:default'] is for hyperparameter tuning" in (
+        capsys.readouterr().err
+    )
     assert not list(tmp_path.iterdir())
 
 

@@ -536,7 +536,7 @@ def read_hyperparams_file(path: str | Path) -> dict[str, dict[str, Any]]:
         entry = dict(entry or {})
         if not isinstance(name, str):
             raise ValueError(f"{path}: entry names must be strings, got {name!r}")
-        written, name = name, _entry_name(path, name)
+        written, name = name, entry_name(path, name)
         if name in entries:
             raise ValueError(f"{path}: entries {written!r} and another one both name {name!r}")
         if name != "default" and name not in MPE_ENVS:
@@ -566,7 +566,7 @@ def env_arg(value: str) -> str:
 _VERSIONED = re.compile(r"[-_]v\d+$")
 
 
-def _entry_name(path: Path, name: str) -> str:
+def entry_name(path: Path, name: str) -> str:
     """An entry's name with its environment id made canonical (``mpe/simple_spread-v4_N5`` ->
     ``simple_spread_v4_N5``); a retired or unknown id raises an error naming the file and the entry."""
     if name == "default":

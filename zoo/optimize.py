@@ -34,6 +34,13 @@ order when given) and refuses others.
 ``--n-trials`` trials run each time, and no more once the study holds ``--max-total-trials`` complete or
 pruned trials.
 
+``--enqueue-trial FILE[:ENTRY] ...`` queues, before the sampled trials, one trial per named entry of a
+hyperparameter file (Optuna's ``Study.enqueue_trial``): the keys of the entry that the sampler draws
+(:func:`entry_trial_params`) are fixed, the others it leaves out are sampled, and the study's own settings
+(``env_kwargs``, ``n_timesteps``, ...) stand. It is how a study starts from settings known elsewhere (the
+paper's ``default``, another size's tuned entry); the trial's user attribute ``enqueued_from`` names the
+entry, and running the same command again does not queue it twice.
+
 After the study, in ``<log folder>/<algo>/optuna/<study name>/`` (written atomically):
 
 - ``trials.csv``: one row per trial, the columns of Optuna's ``Study.trials_dataframe`` (``number``,
@@ -69,10 +76,12 @@ from zoo.algos import create_model, env_position_fn
 from zoo.callbacks import EvalCallback, TrialEvalCallback
 from zoo.config import (
     MERGED_KEYS,
+    entry_name,
     hyperparams_path,
     load_hyperparams,
     merge,
     parse_kv,
+    read_hyperparams_file,
     split_hyperparams,
     validate_hyperparams,
 )
@@ -175,6 +184,123 @@ class _FirstChoiceTrial:
 
     def suggest_categorical(self, name: str, choices):
         return choices[0]
+
+
+class _RecordingTrial(_FirstChoiceTrial):
+    """A :class:`_FirstChoiceTrial` that records what each suggestion could have been: the search space."""
+
+    def __init__(self) -> None:
+        self.space: dict[str, tuple[Any, ...]] = {}
+
+    def suggest_float(self, name: str, low: float, high: float, *, step=None, log: bool = False) -> float:
+        self.space[name] = ("float", low, high)
+        return low
+
+    def suggest_int(self, name: str, low: int, high: int, *, step: int = 1, log: bool = False) -> int:
+        self.space[name] = ("int", low, high)
+        return low
+
+    def suggest_categorical(self, name: str, choices):
+        self.space[name] = ("categorical", tuple(choices))
+        return choices[0]
+
+
+def search_space(algo: str, n_agents: int | None = None) -> dict[str, tuple[Any, ...]]:
+    """What the sampler of ``algo`` draws, by Optuna parameter name: ``("float" | "int", low, high)`` or
+    ``("categorical", choices)`` (``net_arch`` names one of :data:`NET_ARCHS`)."""
+    trial = _RecordingTrial()
+    SAMPLERS[algo](trial, n_agents)
+    return trial.space
+
+
+_MISSING = object()
+
+
+def _space_value(value: Any, spec: tuple[Any, ...]) -> Any:
+    """``value`` as the search space ``spec`` holds it (the choice it equals: ``10`` as ``10.0``), or
+    :data:`_MISSING` when it is outside."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if spec[0] == "categorical":
+        for choice in spec[1]:
+            if type(value) is type(choice) and value == choice:
+                return choice
+            if number and isinstance(choice, float) and float(value) == choice:
+                return choice
+        return _MISSING
+    if not number or (spec[0] == "int" and not isinstance(value, int)):
+        return _MISSING
+    return value if spec[1] <= value <= spec[2] else _MISSING
+
+
+def entry_trial_params(
+    algo: str, entry: Mapping[str, Any], n_agents: int | None = None, where: str = "the entry"
+) -> dict[str, Any]:
+    """The Optuna parameters of a hyperparameter-file entry, to enqueue as a trial of a study: every key of
+    the entry the sampler draws (``policy_kwargs.net_arch`` by its name in :data:`NET_ARCHS`); the keys the
+    entry leaves out are sampled as usual, and the others (``env_kwargs``, ``n_timesteps``, ...) are the
+    study's.
+
+    :raises ValueError: a value outside the sampler's choices or range, or an entry that sets none of them,
+        named with ``where``
+    """
+    space = search_space(algo, n_agents)
+    params: dict[str, Any] = {}
+    for name, spec in space.items():
+        if name == "net_arch":
+            policy_kwargs = entry.get("policy_kwargs")
+            value = policy_kwargs.get("net_arch") if isinstance(policy_kwargs, Mapping) else None
+            if value is None:
+                continue
+            names = [key for key, arch in NET_ARCHS.items() if isinstance(value, list) and list(arch) == value]
+            if not names:
+                choices = ", ".join(f"{key}: {list(arch)}" for key, arch in NET_ARCHS.items())
+                raise ValueError(
+                    f"{where}: policy_kwargs.net_arch {value!r} is none of the sampler's choices ({choices})"
+                )
+            params[name] = names[0]
+            continue
+        if name not in entry:
+            continue
+        value = _space_value(entry[name], spec)
+        if value is _MISSING:
+            value = entry[name]
+            expected = f"one of {list(spec[1])}" if spec[0] == "categorical" else f"a number in [{spec[1]}, {spec[2]}]"
+            raise ValueError(f"{where}: {name} {value!r} is outside what --optimize samples: expected {expected}")
+        params[name] = value
+    if not params:
+        raise ValueError(f"{where} sets none of the hyperparameters --optimize samples ({', '.join(space)})")
+    return params
+
+
+def read_enqueued_trial(spec: str, algo: str, n_agents: int | None = None) -> dict[str, Any]:
+    """The trial parameters named by ``--enqueue-trial FILE[:ENTRY]`` (see :func:`entry_trial_params`); without
+    ``ENTRY`` the file must hold one entry besides ``default``.
+
+    :raises ValueError: an unreadable file, a missing or ambiguous entry, or a value the sampler cannot draw
+    """
+    path, sep, name = spec.rpartition(":")
+    if not sep or Path(spec).is_file():
+        path, name = spec, ""
+    try:
+        entries = read_hyperparams_file(path)
+    except ValueError as error:
+        raise ValueError(f"--enqueue-trial {spec!r}: {error}") from error
+    names = [key for key in entries if key != "default"]
+    if not name:
+        if len(names) != 1:
+            raise ValueError(
+                f"--enqueue-trial {spec!r}: {path} holds {len(names)} entries besides default ({names}); "
+                "name one as FILE:ENTRY"
+            )
+        name = names[0]
+    else:
+        try:
+            name = entry_name(Path(path), name)
+        except ValueError as error:
+            raise ValueError(f"--enqueue-trial {spec!r}: {error}") from error
+        if name not in entries:
+            raise ValueError(f"--enqueue-trial {spec!r}: {path} has no entry {name!r}; its entries are {list(entries)}")
+    return entry_trial_params(algo, entries[name], n_agents, where=f"--enqueue-trial {spec!r}")
 
 
 def trial_hyperparams(
@@ -632,6 +758,7 @@ def prepare_study(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> S
         raise ValueError(f"{args.algo} on {args.env}: {error}") from error
     finally:
         env.close()
+    enqueued = [(spec, read_enqueued_trial(spec, args.algo, objective.n_agents)) for spec in args.enqueue_trial or ()]
 
     settings = study_settings(args, hyperparams, n_evaluations)
     storage = _open_storage(storage_url)
@@ -674,6 +801,9 @@ def prepare_study(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> S
                 f"the study {study_name!r} in {shown_url(storage_url)} was run with other settings: {changed} differ"
                 f"{seeds}; run it with its own, or pick another --study-name"
             )
+    for spec, params in enqueued:
+        # Once per study: running the same command again does not queue the trial a second time.
+        study.enqueue_trial(params, user_attrs={"enqueued_from": spec}, skip_if_exists=True)
     n_trials = args.n_trials
     if args.max_total_trials is not None:
         done = len(study.get_trials(deepcopy=False, states=COUNTED_STATES))

@@ -152,6 +152,15 @@ def make_parser() -> argparse.ArgumentParser:
         "(default: sqlite:///<log folder>/<algo>/optuna/<env id>[_<env kwargs>].db)",
     )
     tuning.add_argument("--study-name", default=None, help="study name (default: <algo>_<env id>[_<env kwargs>])")
+    tuning.add_argument(
+        "--enqueue-trial",
+        nargs="+",
+        default=None,
+        metavar="FILE[:ENTRY]",
+        help="run first a trial with the sampled hyperparameters of these hyperparameter-file entries (e.g. "
+        "zoo/hyperparams/tuned/maddpgk.yml:simple_spread_v4_N3), each once per study; the keys an entry leaves "
+        "out are sampled",
+    )
     return parser
 
 
@@ -214,6 +223,7 @@ def _check_args(args: argparse.Namespace) -> None:
         "trial_seeds": None,
         "storage": None,
         "study_name": None,
+        "enqueue_trial": None,
     }
     if not args.optimize:
         given = [name for name in tuning if getattr(args, name) is not None]
