@@ -247,6 +247,21 @@ def test_bad_command_line_exits_2_before_any_run(tmp_path, capsys):
         assert not tmp_path.exists() or not any(tmp_path.iterdir())
 
 
+def test_a_committed_table_names_runs_from_the_log_folder_also_through_a_linked_line(tmp_path):
+    logs, kept = tmp_path / "logs", tmp_path / "kept"
+    (kept / "k0" / "maddpgk" / "run_s0").mkdir(parents=True)
+    (logs / "maddpgk" / "run_s1").mkdir(parents=True)
+    (logs / "k0").symlink_to(kept / "k0")
+    cwd = tmp_path / "elsewhere"
+    shown = reproduce.shown_run_dir
+    assert shown(logs / "maddpgk" / "run_s1", logs, cwd) == "<log folder>/maddpgk/run_s1"
+    # A sweep resolves its log folder, so a linked line's runs come with the link's target.
+    assert shown(kept / "k0" / "maddpgk" / "run_s0", logs, cwd) == "<log folder>/k0/maddpgk/run_s0"
+    assert shown(logs / "maddpgk" / "run_s1", logs, tmp_path) == "logs/maddpgk/run_s1"
+    assert shown(tmp_path / "other" / "run", logs, cwd) == str(tmp_path / "other" / "run")
+    assert shown(tmp_path / "other" / "run", None, cwd) == str(tmp_path / "other" / "run")
+
+
 def test_reproduction_trains_plots_and_records_the_critic_input_width(tmp_path, capsys):
     """A tiny spread reproduction: MADDPG-K's critic input is the same at N=3 and N=5 with bounded
     observations, MADDPG's grows; every file of the figure is written; a second call skips the runs."""

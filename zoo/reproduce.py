@@ -580,16 +580,26 @@ def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
         row["train_seconds"] = seconds
         row["final_train_return"] = final
         row.update(_evaluation_summary(run.path))
-        # Relative to where the reproduction was started, else to its log folder (``<log folder>/...``), so that a
-        # committed table names no local path.
-        if run.path.is_relative_to(Path.cwd()):
-            row["run_dir"] = str(run.path.relative_to(Path.cwd()))
-        elif planned.folder is not None and run.path.is_relative_to(planned.folder):
-            row["run_dir"] = str(Path("<log folder>") / run.path.relative_to(planned.folder))
-        else:
-            row["run_dir"] = str(run.path)
+        row["run_dir"] = shown_run_dir(run.path, planned.folder)
         rows.append(row)
     return rows
+
+
+def shown_run_dir(path: Path, folder: Path | None, cwd: Path | None = None) -> str:
+    """A run's folder as a committed table names it, never by a local path: relative to ``cwd`` (where the
+    reproduction was started) when inside it, else as ``<log folder>/...``, also through a line's folder
+    that is a link in the log folder to runs kept elsewhere (a sweep resolves its log folder)."""
+    cwd = Path.cwd() if cwd is None else cwd
+    if path.is_relative_to(cwd):
+        return str(path.relative_to(cwd))
+    if folder is not None:
+        if path.is_relative_to(folder):
+            return str(Path("<log folder>") / path.relative_to(folder))
+        if folder.is_dir():
+            for child in sorted(folder.iterdir()):
+                if child.is_symlink() and path.is_relative_to(child.resolve()):
+                    return str(Path("<log folder>") / child.name / path.relative_to(child.resolve()))
+    return str(path)
 
 
 def critic_size_table(rows: Sequence[Mapping[str, Any]]) -> str:
