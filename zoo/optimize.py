@@ -174,20 +174,8 @@ SAMPLERS: dict[str, Callable[[optuna.Trial, int | None], dict[str, Any]]] = {
 
 
 class _FirstChoiceTrial:
-    """Answers every suggestion with its first choice or lower bound: the keys a sampler sets, without a study."""
-
-    def suggest_float(self, name: str, low: float, high: float, *, step=None, log: bool = False) -> float:
-        return low
-
-    def suggest_int(self, name: str, low: int, high: int, *, step: int = 1, log: bool = False) -> int:
-        return low
-
-    def suggest_categorical(self, name: str, choices):
-        return choices[0]
-
-
-class _RecordingTrial(_FirstChoiceTrial):
-    """A :class:`_FirstChoiceTrial` that records what each suggestion could have been: the search space."""
+    """Answers every suggestion with its first choice or lower bound, and records what it could have been
+    (``space``): the keys a sampler sets, and its search space, without a study."""
 
     def __init__(self) -> None:
         self.space: dict[str, tuple[Any, ...]] = {}
@@ -208,7 +196,7 @@ class _RecordingTrial(_FirstChoiceTrial):
 def search_space(algo: str, n_agents: int | None = None) -> dict[str, tuple[Any, ...]]:
     """What the sampler of ``algo`` draws, by Optuna parameter name: ``("float" | "int", low, high)`` or
     ``("categorical", choices)`` (``net_arch`` names one of :data:`NET_ARCHS`)."""
-    trial = _RecordingTrial()
+    trial = _FirstChoiceTrial()
     SAMPLERS[algo](trial, n_agents)
     return trial.space
 
