@@ -502,7 +502,7 @@ def test_a_stopped_reproduction_exits_130_with_what_is_left_and_no_traceback(tmp
         assert [row["status"] for row in csv.DictReader(f)] == ["finished", "stopped"]
 
 
-def test_the_committed_tuned_file_tunes_spread_n3_alone(tmp_path):
+def test_the_committed_tuned_file_tunes_spread_n3_and_n5(tmp_path):
     from zoo.config import load_hyperparams
 
     conf = reproduce.TUNED_DIR / "maddpgk.yml"
@@ -510,13 +510,17 @@ def test_the_committed_tuned_file_tunes_spread_n3_alone(tmp_path):
     paper = load_hyperparams("maddpgk", "simple_spread_v4", {"N": 3})
     assert (tuned["k"], tuned["train_freq"], tuned["n_timesteps"]) == (1, 10, 150000)
     assert (paper["k"], paper["train_freq"]) == (2, 100)
+    tuned = load_hyperparams("maddpgk", "simple_spread_v4", {"N": 5}, None, conf)
+    assert (tuned["k"], tuned["train_freq"], tuned["gradient_steps"], tuned["n_timesteps"]) == (2, 50, 4, 300000)
+    assert tuned["policy_kwargs"]["net_arch"] == [256, 256] and tuned["learning_starts"] == 1024
     # Elsewhere it holds the paper's settings.
-    assert load_hyperparams("maddpgk", "simple_spread_v4", {"N": 5}, None, conf) == load_hyperparams(
-        "maddpgk", "simple_spread_v4", {"N": 5}
+    assert load_hyperparams("maddpgk", "simple_spread_v4", {"N": 7}, None, conf) == load_hyperparams(
+        "maddpgk", "simple_spread_v4", {"N": 7}
     )
-    reproduce.check_plan(reproduce.plan("tuned-spread-n3", "long", tmp_path))
-    settings = [reproduce._settings_file(v) for v in reproduce.FIGURES["tuned-spread-n3"].variants]
-    assert settings == ["zoo/hyperparams/maddpgk.yml", "zoo/hyperparams/tuned/maddpgk.yml"]
-    for name in ("tuned-spread-n5", "tuned-tag", "tuned-adversary"):
+    for name in ("tuned-spread-n3", "tuned-spread-n5"):
+        reproduce.check_plan(reproduce.plan(name, "long", tmp_path))
+        settings = [reproduce._settings_file(v) for v in reproduce.FIGURES[name].variants]
+        assert settings == ["zoo/hyperparams/maddpgk.yml", "zoo/hyperparams/tuned/maddpgk.yml"]
+    for name in ("tuned-tag", "tuned-adversary"):
         with pytest.raises(ValueError, match="has no entry for"):
             reproduce.check_plan(reproduce.plan(name, "long", tmp_path))

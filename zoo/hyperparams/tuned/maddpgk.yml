@@ -43,3 +43,21 @@ simple_spread_v4_N3:
   policy_kwargs:
     net_arch: [256, 256]
   k: 1
+
+# The best trial (7) of a three-seed Optuna study at N=5 (docs/results/tuning-n5/best.yml: -144.69, the mean of
+# seeds 0-2 at 50k steps), with the 1024 warm-up steps it was tuned with.
+simple_spread_v4_N5:
+  env_kwargs: {N: 5}
+  n_timesteps: 300000
+  learning_starts: 1024
+  learning_rate: 0.0016032330283339855
+  batch_size: 256
+  tau: 0.05
+  gamma: 0.95
+  train_freq: 50
+  gradient_steps: 4
+  max_grad_norm: 0.3
+  actor_regularization: 0.06871756619481233
+  policy_kwargs:
+    net_arch: [256, 256]
+  k: 2
