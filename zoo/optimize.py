@@ -62,6 +62,7 @@ import sys
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -85,7 +86,8 @@ from zoo.config import (
     split_hyperparams,
     validate_hyperparams,
 )
-from zoo.experiment import make_eval_env, n_timesteps_of
+from zoo.crossplay import SCORE, check_cross_play_env, cross_play
+from zoo.experiment import EVAL_SEED_OFFSET, make_eval_env, n_timesteps_of
 from zoo.tables import write_csv
 from zoo.utils import (
     EXIT_INTERRUPTED,
@@ -121,6 +123,18 @@ CAUGHT = (AssertionError, ValueError, TypeError, RuntimeError, EOFError)
 
 COUNTED_STATES = (TrialState.COMPLETE, TrialState.PRUNED)
 """Trial states counted by ``--max-total-trials``."""
+
+OBJECTIVES = ("team", "cross-play")
+"""What a trial's value is (``--objective``): the mean team return, or the cross-play score (:mod:`zoo.crossplay`)."""
+VALUE_NAMES = {"team": "mean team return", "cross-play": "mean cross-play score"}
+
+
+def objective_of(args: argparse.Namespace) -> str:
+    """``--objective`` (``"team"`` when not given)."""
+    objective = getattr(args, "objective", None) or "team"
+    if objective not in OBJECTIVES:
+        raise ValueError(f"--objective {objective!r}: expected one of {list(OBJECTIVES)}")
+    return objective
 
 
 # ------------------------------------------------------------------------------------------------ samplers
@@ -362,6 +376,12 @@ class _SeedRun:
     model: Any
     evaluator: EvalCallback
     rng: tuple[Any, ...]
+    score: Callable[[Any], Mapping[str, float]] | None = None
+    """With ``--objective cross-play``: the model's cross-play results (:func:`zoo.crossplay.cross_play`)."""
+    value: float = float("nan")
+    """The last evaluation's value: the team return, or the cross-play score."""
+    groups: Mapping[str, float] | None = None
+    """The last cross-play evaluation's return of each group."""
 
     def step(self, end: int, first: bool) -> None:
         """Train to step ``end`` (to the end of the rollout that reaches it), then evaluate."""
@@ -369,12 +389,17 @@ class _SeedRun:
         if self.model.num_timesteps < end:  # else a rollout of the previous period went past this one's end
             self.model.learn(end - self.model.num_timesteps, callback=self.evaluator, reset_num_timesteps=first)
         self.evaluator.evaluate()
+        self.value = self.evaluator.last_mean_reward
+        if self.score is not None:
+            results = dict(self.score(self.model))
+            self.value = results.pop(SCORE)
+            self.groups = results
         self.rng = _global_rng_state()
 
 
 class Objective:
-    """Train and evaluate one trial's hyperparameters; the value is the last evaluation's mean team return
-    (with several ``--trial-seeds``, its mean over the seeds).
+    """Train and evaluate one trial's hyperparameters; the value is the last evaluation's mean team return, or
+    with ``--objective cross-play`` its cross-play score (with several ``--trial-seeds``, its mean over the seeds).
 
     :param args: the arguments of :func:`zoo.train.prepare` (``algo``, ``env``, ``seed``, ``trial_seeds``,
         ``vec``, ``device``, ``verbose``, ``eval_episodes``)
@@ -393,6 +418,8 @@ class Objective:
         self.eval_freq = self.n_timesteps // n_evaluations
         self.seeds: list[int] = sorted(args.trial_seeds) if args.trial_seeds is not None else [args.seed]
         """The seeds each trial trains a model with (``--trial-seeds``, else ``--seed``)."""
+        self.objective: str = objective_of(args)
+        """``"team"`` or ``"cross-play"`` (``--objective``)."""
         self.n_agents: int | None = None
         """Agents of the environment, once an env was made."""
 
@@ -417,9 +444,24 @@ class Objective:
         return create_model(args.algo, env, hyperparams, verbose=verbose, seed=seed, device=args.device)
 
     def __call__(self, trial: optuna.Trial) -> float:
-        if len(self.seeds) == 1:
+        if len(self.seeds) == 1 and self.objective == "team":
             return self._one_seed(trial, self.seeds[0])
         return self._several_seeds(trial)
+
+    def cross_play_fn(self, seed: int, envs: list) -> Callable[[Any], Mapping[str, float]] | None:
+        """With ``--objective cross-play``, the score of a model of ``seed``: :func:`zoo.crossplay.cross_play` on an
+        env of its own (appended to ``envs``), ``--eval-episodes`` episodes per group reset with the same seeds
+        (``seed + EVAL_SEED_OFFSET + i``) at every evaluation."""
+        if self.objective != "cross-play":
+            return None
+        args = self.args
+        venv = make_eval_env(
+            args.env, seed, self.env_kwargs, benchmark=False, position_fn=env_position_fn(self.hyperparams)
+        )
+        envs.append(venv)
+        return partial(
+            cross_play, venv=venv, env_id=args.env, episodes=args.eval_episodes, seed=seed + EVAL_SEED_OFFSET
+        )
 
     def _one_seed(self, trial: optuna.Trial, seed: int) -> float:
         """One model, evaluated by a :class:`TrialEvalCallback` as it trains."""
@@ -458,7 +500,8 @@ class Objective:
 
     def _several_seeds(self, trial: optuna.Trial) -> float:
         """One model per seed, trained in lockstep: each period, every model trains to the period's end and is
-        evaluated, and the mean over seeds is reported to the pruner."""
+        evaluated, and the mean over seeds is reported to the pruner (with ``--objective cross-play`` also with one
+        seed: the cross-play score is measured here, not by a callback)."""
         args = self.args
         envs = []  # every env made, closed at the end
         runs: list[_SeedRun] = []
@@ -482,7 +525,7 @@ class Objective:
                 evaluator = EvalCallback(
                     eval_env, n_eval_episodes=args.eval_episodes, eval_freq=0, benchmark=None, verbose=0
                 )
-                runs.append(_SeedRun(seed, model, evaluator, _global_rng_state()))
+                runs.append(_SeedRun(seed, model, evaluator, _global_rng_state(), self.cross_play_fn(seed, envs)))
                 current = None
             for index in range(1, self.n_evaluations + 1):
                 end = self.n_timesteps if index == self.n_evaluations else index * self.eval_freq
@@ -490,18 +533,25 @@ class Objective:
                     current = run.seed
                     run.step(end, first=index == 1)
                 current = None
-                returns = {run.seed: run.evaluator.last_mean_reward for run in runs}
-                mean = float(np.mean([returns[s] for s in self.seeds]))
+                values = {run.seed: run.value for run in runs}
+                mean = float(np.mean([values[s] for s in self.seeds]))
                 steps = int(runs[0].model.num_timesteps)
                 trial.report(mean, index)
                 if args.verbose >= 2:
-                    each = ", ".join(f"{s}: {value:.2f}" for s, value in returns.items())
-                    print(f"Trial {trial.number}: {steps} steps, team return {mean:.2f} (seeds {each})")
+                    each = ", ".join(f"{s}: {value:.2f}" for s, value in values.items())
+                    what = "team return" if self.objective == "team" else "cross-play score"
+                    print(f"Trial {trial.number}: {steps} steps, {what} {mean:.2f} (seeds {each})")
                 if trial.should_prune():
                     pruned = True
                     break
-            for s, value in returns.items():
-                trial.set_user_attr(f"seed_{s}_return", value)
+            for run in runs:
+                trial.set_user_attr(f"seed_{run.seed}_return", run.evaluator.last_mean_reward)
+                if run.score is not None:
+                    trial.set_user_attr(f"seed_{run.seed}_score", run.value)
+            if self.objective == "cross-play":
+                # Each group's cross-play return, the mean over seeds: which side the settings help.
+                for group in runs[0].groups or {}:
+                    trial.set_user_attr(f"cross_play_{group}", float(np.mean([run.groups[group] for run in runs])))
             trial.set_user_attr("timesteps", steps)
         except CAUGHT as error:
             where = "" if current is None else f" (seed {current})"
@@ -552,6 +602,9 @@ def study_settings(args: argparse.Namespace, hyperparams: Mapping[str, Any], n_e
     if args.trial_seeds is not None:
         # Not recorded without --trial-seeds, so that the studies run before it continue as they were.
         settings["trial_seeds"] = sorted(args.trial_seeds)
+    if objective_of(args) != "team":
+        # Nor the team return, the objective of the studies run before --objective.
+        settings["objective"] = objective_of(args)
     return settings
 
 
@@ -623,9 +676,9 @@ def best_yaml(args: argparse.Namespace, study: optuna.Study, storage: str, n_age
     overrides = {key: value for key, value in parse_kv(args.hyperparams).items() if key not in entry}
     seeds = study.user_attrs["settings"].get("trial_seeds")
     over = f" (mean over --trial-seeds {' '.join(map(str, seeds))})" if seeds else ""
+    what = VALUE_NAMES[study.user_attrs["settings"].get("objective", "team")]
     lines = [
-        f"# Best trial {trial.number} of the study {study.study_name} ({storage}): mean team return "
-        f"{trial.value:.6g}{over}.",
+        f"# Best trial {trial.number} of the study {study.study_name} ({storage}): {what} {trial.value:.6g}{over}.",
         f"# Tuned with n_timesteps {study.user_attrs['settings']['hyperparams'].get('n_timesteps')}"
         + (f" and --hyperparams {to_yaml(overrides, flow=True)}" if overrides else "")
         + f"; paste into zoo/hyperparams/{args.algo}.yml.",
@@ -699,7 +752,7 @@ def run_study(args: argparse.Namespace, setup: StudySetup) -> int:
     atomic_write_text(out / BEST_NAME, text)
     if args.verbose >= 1:
         best = study.best_trial
-        print(f"Best trial: {best.number}, mean team return {best.value:.4g}")
+        print(f"Best trial: {best.number}, {VALUE_NAMES[objective.objective]} {best.value:.4g}")
         print(text, end="")
         print(f"Wrote {out / TRIALS_NAME} and {out / BEST_NAME}")
     return status
@@ -739,6 +792,8 @@ def prepare_study(args: argparse.Namespace, hyperparams: Mapping[str, Any]) -> S
     env = objective.make_env()
     objective.n_agents = env.agent_groups.n_agents
     try:
+        if objective.objective == "cross-play":
+            check_cross_play_env(args.env, env)
         _, probe = trial_hyperparams(args.algo, args.env, hyperparams, _FirstChoiceTrial(), objective.n_agents)
         probe["buffer_size"] = 1
         objective.make_model(env, probe)

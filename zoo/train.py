@@ -146,6 +146,13 @@ def make_parser() -> argparse.ArgumentParser:
         "evaluation the mean over seeds (default: --seed alone)",
     )
     tuning.add_argument(
+        "--objective",
+        default=None,
+        choices=("team", "cross-play"),
+        help="what a trial maximises: the team return, or (competitive envs) the cross-play score, each group "
+        "against the hand-coded reference playing the others (zoo.crossplay; default: team)",
+    )
+    tuning.add_argument(
         "--storage",
         default=None,
         help="database URL of the study, e.g. postgresql://user@host/db for several machines "
@@ -221,6 +228,7 @@ def _check_args(args: argparse.Namespace) -> None:
         "n_startup_trials": 10,
         "n_evaluations": None,
         "trial_seeds": None,
+        "objective": "team",
         "storage": None,
         "study_name": None,
         "enqueue_trial": None,
