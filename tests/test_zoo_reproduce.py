@@ -319,6 +319,40 @@ def test_reproduction_trains_plots_and_records_the_critic_input_width(tmp_path, 
     assert "no run of the spread figure has episodes yet" in capsys.readouterr().err
 
 
+def test_a_competitive_figure_scores_each_run_against_the_reference(tmp_path, monkeypatch):
+    """Tag: every finished run's final model, and the reference policies, in cross-play on the same episodes;
+    the lines compared by their cross-play returns and score."""
+    from zoo import crossplay
+
+    monkeypatch.setattr(reproduce, "CROSS_PLAY_EPISODES", 2)
+    out = tmp_path / "figures"
+    argv = ["tag", "--seeds", "0", "1", "--episodes", "4", "-f", str(tmp_path / "logs"), "--out", str(out)]
+    assert reproduce.main([*argv, "--jobs", "2"]) == 0
+    with open(out / "tag_crossplay.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [row["line"] for row in rows[:3]] == ["no-op", "random", "reference"]
+    assert sorted((row["algo"], row["seed"]) for row in rows[3:]) == [
+        (algo, seed) for algo in ("iddpg", "maddpg", "maddpgk") for seed in ("0", "1")
+    ]
+    for row in rows:
+        assert float(row["score"]) == pytest.approx(float(row["adversary"]) + float(row["agent"]), abs=1e-9)
+        assert not row["run"].startswith("/")
+    # A run's row is what zoo.crossplay gives its model on the same episodes.
+    run = next(row for row in rows if row["algo"] == "maddpg" and row["seed"] == "1")
+    path = tmp_path / "logs" / run["run"].removeprefix("<log folder>/")
+    assert float(run["score"]) == pytest.approx(crossplay.run_row(path, 2, reproduce.CROSS_PLAY_SEED)["score"])
+    with open(out / "tag_crossplay_compare.csv") as f:
+        compared = list(csv.DictReader(f))
+    assert [(row["measure"], row["n_seeds_a"]) for row in compared[:3]] == [("adversary", "2"), ("agent", "2"),
+                                                                          ("score", "2")]
+    assert {row["a"] for row in compared} == {"iddpg"} and len(compared) == 6
+    for row in compared:
+        assert float(row["difference"]) == pytest.approx(float(row["mean_a"]) - float(row["mean_b"]))
+    text = (out / "tag.md").read_text()
+    assert "## Cross-play: each side against the hand-coded reference" in text
+    assert "| - | reference | - |" in text
+
+
 def test_runtime_times_each_algorithm_and_mpe2_and_writes_its_figure(tmp_path):
     # A small batch so the warm-up past it is short; the timed part still includes updates.
     rows = reproduce.runtime([3], episodes=4, repeats=1, verbose=False, overrides={"batch_size": 64})

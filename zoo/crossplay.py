@@ -49,6 +49,10 @@ from zoo.utils import load_run_config, to_yaml
 
 SCORE = "score"
 """The column of the cross-play score."""
+COMPETITIVE = ("simple_tag_v4", "simple_adversary_v3")
+"""The environments with several agent groups and a hand-coded reference: those cross-play scores."""
+ROW_KEYS = ("run", "algo", "env", "env_kwargs", "seed", "steps")
+"""The columns of a row of :func:`run_row` and :func:`policy_row` before the results."""
 
 
 def check_cross_play_env(env_id: str, venv: MultiAgentVecEnv) -> None:
@@ -248,7 +252,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     th.set_num_threads(args.threads)
     rows = [policy_row(name, env_id, env_kwargs, args.episodes, args.seed) for name in args.policies]
     rows += [run_row(run, args.episodes, args.seed, args.device) for run in args.runs]
-    columns = ["run", "algo", "env", "env_kwargs", "seed", "steps", *groups, SCORE]
+    columns = [*ROW_KEYS, *groups, SCORE]
     print(markdown_table(rows, columns))
     if args.out:
         write_csv(Path(args.out), rows, columns)

@@ -103,8 +103,9 @@ from typing import Any
 import numpy as np
 
 from sb3_maddpgk.common.checks import check_int
-from zoo import estimate, plot, sweep
-from zoo.references import load_references
+from zoo import crossplay, estimate, plot, sweep
+from zoo.enjoy import run_env_kwargs
+from zoo.references import POLICIES, load_references
 from zoo.tables import columns_of, markdown_table, write_csv
 from zoo.utils import (
     EXIT_INTERRUPTED,
@@ -719,6 +720,11 @@ def write_figure(
         measured = _write_measures(planned, with_monitor, groups_of, panels, ncols, by_panel, threshold_gap, out)
     if measured:
         files.update(measured["files"])
+    crossed = {}
+    if planned.figure.env_id in crossplay.COMPETITIVE:
+        labels_of = {curve.path: curve.label for curve in trained}
+        crossed = _write_cross_play(planned, labels_of, groups_of, out, CROSS_PLAY_EPISODES, CROSS_PLAY_SEED)
+        files.update(crossed.get("files", {}))
     rows = run_rows(planned)
     columns = columns_of(rows)
     write_csv(files["runs"], rows, columns)
@@ -802,6 +808,17 @@ def write_figure(
             text.write(f"### {measure}\n\n![{measure}]({name}_{measure}.png)\n\n{table_md}\n\n")
             if compare_md:
                 text.write(compare_md + "\n\n")
+    if crossed:
+        text.write(
+            "## Cross-play: each side against the hand-coded reference\n\n"
+            f"Each finished run's final model, one group at a time, against `zoo.references`' hand-coded policy "
+            f"playing the other groups ({CROSS_PLAY_EPISODES} episodes per group, episode i reset with seed "
+            f"{CROSS_PLAY_SEED} + i, as `python -m zoo.crossplay` scores it): each group's return per agent, and "
+            "the score, their sum. No-op, random and the reference itself are scored the same way. Mean over "
+            f"seeds; `{name}_crossplay.csv` has each run.\n\n" + crossed["markdown"] + "\n\n"
+        )
+        if crossed["compare_markdown"]:
+            text.write(crossed["compare_markdown"] + "\n\n")
     text.write("## Critic input width\n\n" + critic_size_table(rows) + "\n\n## Runs\n\n")
     text.write(
         "`train_seconds` is a run's wall time as its monitor recorded it, with other runs sharing the machine: "
@@ -875,6 +892,128 @@ def _write_measures(
     files["measures_compare"] = out / f"{name}_measures_compare.csv"
     write_csv(files["measures_compare"], compared, columns_of(compared))
     return {"files": files, "markdown": markdown}
+
+
+CROSS_PLAY_EPISODES = 50
+"""Episodes per group of the cross-play of each run (:func:`zoo.crossplay.cross_play`)."""
+CROSS_PLAY_SEED = 1000
+"""Cross-play episode ``i`` is reset with this seed + ``i``: the held-out seeds of ``zoo.references``."""
+
+
+def _write_cross_play(
+    planned: Plan,
+    labels_of: Mapping[Path, str],
+    groups_of: Mapping[Path, str],
+    out: Path,
+    episodes: int = CROSS_PLAY_EPISODES,
+    seed: int = CROSS_PLAY_SEED,
+) -> dict[str, Any]:
+    """The cross-play of every finished run of a competitive figure (:mod:`zoo.crossplay`) and of the reference
+    policies, per panel: ``<figure>_crossplay.csv`` (a row per run and policy) and ``<figure>_crossplay_compare.csv``
+    (the pairs of :func:`_pairs`: the difference of mean cross-play returns and scores, with a bootstrap CI)."""
+    name = planned.figure.name
+    runs = [run for run in planned.runs if run.finished and run.path in labels_of]
+    if not runs:
+        return {}
+    rows: list[dict[str, Any]] = []
+    panel_kwargs: dict[str, dict[str, Any]] = {}
+    for run in runs:
+        config = load_run_config(run.path)
+        panel_kwargs.setdefault(groups_of[run.path], run_env_kwargs(config))
+    for panel, env_kwargs in panel_kwargs.items():
+        for policy in POLICIES:
+            row = crossplay.policy_row(policy, planned.figure.env_id, env_kwargs, episodes, seed)
+            rows.append({"panel": panel, "line": policy, **row})
+    for run in runs:
+        row = crossplay.run_row(run.path, episodes, seed)
+        row["run"] = shown_run_dir(run.path, planned.folder)
+        rows.append({"panel": groups_of[run.path], "line": labels_of[run.path], **row})
+    measures = [column for column in rows[0] if column not in crossplay.ROW_KEYS and column not in ("panel", "line")]
+    columns = ["panel", "line", *crossplay.ROW_KEYS, *measures]
+    files = {"crossplay": out / f"{name}_crossplay.csv", "crossplay_compare": out / f"{name}_crossplay_compare.csv"}
+    write_csv(files["crossplay"], rows, columns)
+
+    means = []
+    for panel in panel_kwargs:
+        for line in dict.fromkeys(row["line"] for row in rows if row["panel"] == panel):
+            mine = [row for row in rows if row["panel"] == panel and row["line"] == line]
+            means.append(
+                {
+                    "panel": panel,
+                    "line": line,
+                    "seeds": len(mine) if mine[0]["algo"] not in POLICIES else "-",
+                    **{m: f"{np.mean([row[m] for row in mine]):.2f}" for m in measures},
+                }
+            )
+    compared = []
+    lines = [argparse.Namespace(label=labels_of[run.path], algo=run.algo) for run in runs]
+    for panel in panel_kwargs:
+        for a, b in _pairs(planned, lines):
+            side = {
+                label: [
+                    row for row in rows if (row["panel"], row["line"]) == (panel, label) and row["algo"] not in POLICIES
+                ]
+                for label in (a, b)
+            }
+            if not side[a] or not side[b]:
+                continue
+            for measure in measures:
+                values_a = np.array([row[measure] for row in side[a]], dtype=np.float64)
+                values_b = np.array([row[measure] for row in side[b]], dtype=np.float64)
+                low, high = plot._difference_interval(values_a, values_b, 0.95, 2000, 0)
+                difference = float(values_a.mean() - values_b.mean())
+                verdict = (
+                    "too few seeds"
+                    if math.isnan(low)
+                    else f"{a} higher"
+                    if low > 0
+                    else f"{b} higher"
+                    if high < 0
+                    else "not told apart"
+                )
+                compared.append(
+                    {
+                        "panel": panel,
+                        "measure": measure,
+                        "a": a,
+                        "b": b,
+                        "n_seeds_a": len(values_a),
+                        "n_seeds_b": len(values_b),
+                        "mean_a": float(values_a.mean()),
+                        "mean_b": float(values_b.mean()),
+                        "difference": difference,
+                        "difference_low": low,
+                        "difference_high": high,
+                        "verdict": verdict,
+                    }
+                )
+    write_csv(files["crossplay_compare"], compared, columns_of(compared) if compared else None)
+    compare_md = ""
+    if compared:
+        compare_md = markdown_table(
+            [
+                {
+                    "panel": row["panel"] or "-",
+                    "measure": row["measure"],
+                    "a − b": f"{row['a']} − {row['b']}",
+                    "seeds": f"{row['n_seeds_a']} / {row['n_seeds_b']}",
+                    "mean a / b": f"{row['mean_a']:.2f} / {row['mean_b']:.2f}",
+                    "difference (95% CI)": f"{row['difference']:+.2f} [{row['difference_low']:+.2f}, "
+                    f"{row['difference_high']:+.2f}]"
+                    if not math.isnan(row["difference_low"])
+                    else f"{row['difference']:+.2f} (no CI)",
+                    "verdict": row["verdict"],
+                }
+                for row in compared
+            ]
+        )
+    return {
+        "files": files,
+        "markdown": markdown_table(
+            [{**row, "panel": row["panel"] or "-"} for row in means], ["panel", "line", "seeds", *measures]
+        ),
+        "compare_markdown": compare_md,
+    }
 
 
 def _pairs(planned: Plan, curves: Sequence[plot.Curve]) -> list[tuple[str, str]]:
