@@ -622,7 +622,7 @@ def seed_steps_to_threshold(curve: Curve, threshold: float) -> np.ndarray:
     return np.where(reached.any(axis=1), curve.steps[first], np.inf)
 
 
-def _difference_interval(
+def difference_interval(
     a: np.ndarray, b: np.ndarray, confidence: float, n_resamples: int, seed: int
 ) -> tuple[float, float]:
     """Percentile bootstrap interval of ``mean(a) - mean(b)``, the seeds of each side resampled apart."""
@@ -639,6 +639,18 @@ def _difference_interval(
         **_bootstrap_rng(seed),
     )
     return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def difference_verdict(label_a: str, label_b: str, low: float, high: float) -> str:
+    """What the interval ``[low, high]`` of ``a - b`` says: ``"<a> higher"``, ``"<b> higher"``, ``"not told
+    apart"`` (it holds 0) or ``"too few seeds"`` (no interval)."""
+    if math.isnan(low):
+        return "too few seeds"
+    if low > 0:
+        return f"{label_a} higher"
+    if high < 0:
+        return f"{label_b} higher"
+    return "not told apart"
 
 
 def comparisons(
@@ -674,15 +686,8 @@ def comparisons(
             a, b = lines[label_a], lines[label_b]
             finals_a, finals_b = a.finals[~np.isnan(a.finals)], b.finals[~np.isnan(b.finals)]
             difference = float(finals_a.mean() - finals_b.mean()) if len(finals_a) and len(finals_b) else math.nan
-            low, high = _difference_interval(finals_a, finals_b, confidence, n_resamples, seed)
-            if math.isnan(low):
-                verdict = "too few seeds"
-            elif low > 0:
-                verdict = f"{label_a} higher"
-            elif high < 0:
-                verdict = f"{label_b} higher"
-            else:
-                verdict = "not told apart"
+            low, high = difference_interval(finals_a, finals_b, confidence, n_resamples, seed)
+            verdict = difference_verdict(label_a, label_b, low, high)
             row: dict[str, Any] = {
                 "env": env_id,
                 "group": group,

@@ -960,17 +960,9 @@ def _write_cross_play(
             for measure in measures:
                 values_a = np.array([row[measure] for row in side[a]], dtype=np.float64)
                 values_b = np.array([row[measure] for row in side[b]], dtype=np.float64)
-                low, high = plot._difference_interval(values_a, values_b, 0.95, 2000, 0)
+                low, high = plot.difference_interval(values_a, values_b, 0.95, 2000, 0)
                 difference = float(values_a.mean() - values_b.mean())
-                verdict = (
-                    "too few seeds"
-                    if math.isnan(low)
-                    else f"{a} higher"
-                    if low > 0
-                    else f"{b} higher"
-                    if high < 0
-                    else "not told apart"
-                )
+                verdict = plot.difference_verdict(a, b, low, high)
                 compared.append(
                     {
                         "panel": panel,
