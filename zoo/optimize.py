@@ -34,6 +34,15 @@ order when given) and refuses others.
 ``--n-trials`` trials run each time, and no more once the study holds ``--max-total-trials`` complete or
 pruned trials.
 
+With ``--objective cross-play`` (competitive environments: simple_tag_v4, simple_adversary_v3) each evaluation is
+instead the cross-play score of :mod:`zoo.crossplay`: every group of the model, in turn, against the hand-coded
+reference playing the other groups, ``--eval-episodes`` episodes per group reset with the same seeds at every
+evaluation, each group's return per agent summed. The team return sums both sides of such a game and so favours
+the side the sampled settings happen to help; the score rises only when each side does better against the same
+opponent. The models train in lockstep as above (also with one seed); ``seed_<s>_score`` holds each seed's last
+score, ``seed_<s>_return`` its team return and ``cross_play_<group>`` each group's mean over the seeds. A study
+keeps its objective and refuses another.
+
 ``--enqueue-trial FILE[:ENTRY] ...`` queues, before the sampled trials, one trial per named entry of a
 hyperparameter file (Optuna's ``Study.enqueue_trial``): the keys of the entry that the sampler draws
 (:func:`entry_trial_params`) are fixed, the others it leaves out are sampled, and the study's own settings
