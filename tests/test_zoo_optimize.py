@@ -492,12 +492,12 @@ def test_an_entry_maps_to_the_sampled_parameters():
         (["--enqueue-trial", "nofile.yml:x"], "--enqueue-trial 'nofile.yml:x': cannot read nofile.yml"),
         (
             ["--enqueue-trial", "zoo/hyperparams/tuned/maddpgk.yml"],
-            "holds 3 entries besides default (['simple_spread_v4', 'simple_spread_v4_N3', 'simple_spread_v4_N5']); "
-            "name one as FILE:ENTRY",
+            "holds 6 entries besides default (['simple_spread_v4', 'simple_spread_v4_N3', 'simple_spread_v4_N5', "
+            "'simple_tag_v4', 'simple_adversary_v3', 'simple_adversary_v3_N3']); name one as FILE:ENTRY",
         ),
         (
-            ["--enqueue-trial", "zoo/hyperparams/tuned/maddpgk.yml:simple_tag_v4"],
-            "zoo/hyperparams/tuned/maddpgk.yml has no entry 'simple_tag_v4'",
+            ["--enqueue-trial", "zoo/hyperparams/tuned/maddpgk.yml:simple_spread_v4_N9"],
+            "zoo/hyperparams/tuned/maddpgk.yml has no entry 'simple_spread_v4_N9'",
         ),
         (
             ["--enqueue-trial", "zoo/hyperparams/maddpgk.yml:simple_tag_v4"],

@@ -536,7 +536,7 @@ def test_a_stopped_reproduction_exits_130_with_what_is_left_and_no_traceback(tmp
         assert [row["status"] for row in csv.DictReader(f)] == ["finished", "stopped"]
 
 
-def test_the_committed_tuned_file_tunes_spread_n3_and_n5(tmp_path):
+def test_the_committed_tuned_file_holds_each_tuned_entry_and_the_papers_elsewhere(tmp_path):
     from zoo.config import load_hyperparams
 
     conf = reproduce.TUNED_DIR / "maddpgk.yml"
@@ -555,6 +555,13 @@ def test_the_committed_tuned_file_tunes_spread_n3_and_n5(tmp_path):
         reproduce.check_plan(reproduce.plan(name, "long", tmp_path))
         settings = [reproduce._settings_file(v) for v in reproduce.FIGURES[name].variants]
         assert settings == ["zoo/hyperparams/maddpgk.yml", "zoo/hyperparams/tuned/maddpgk.yml"]
+    # The competitive entries, from the cross-play studies.
+    tag = load_hyperparams("maddpgk", "simple_tag_v4", None, None, conf)
+    assert (tag["k"], tag["train_freq"], tag["gradient_steps"], tag["learning_starts"]) == (2, 10, 2, 1024)
+    adversary = load_hyperparams("maddpgk", "simple_adversary_v3", {"N": 3}, None, conf)
+    assert (adversary["gamma"], adversary["batch_size"], adversary["learning_starts"]) == (0.9, 512, 1024)
+    assert load_hyperparams("maddpgk", "simple_adversary_v3", {"N": 5}, None, conf) == load_hyperparams(
+        "maddpgk", "simple_adversary_v3", {"N": 5}
+    )
     for name in ("tuned-tag", "tuned-adversary"):
-        with pytest.raises(ValueError, match="has no entry for"):
-            reproduce.check_plan(reproduce.plan(name, "long", tmp_path))
+        reproduce.check_plan(reproduce.plan(name, "long", tmp_path))

@@ -61,3 +61,41 @@ simple_spread_v4_N5:
   policy_kwargs:
     net_arch: [256, 256]
   k: 2
+
+# The best trial (6) of a three-seed cross-play study of simple_tag (docs/results/tuning-tag/best.yml: -28.82, the
+# mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with.
+simple_tag_v4:
+  env_kwargs: {num_good: 1, num_adversaries: 3, num_obstacles: 2, max_cycles: 25}
+  learning_starts: 1024
+  learning_rate: 0.004047266256154352
+  batch_size: 512
+  tau: 0.02
+  gamma: 0.98
+  train_freq: 10
+  gradient_steps: 2
+  max_grad_norm: 5.0
+  actor_regularization: 0.00042543899043649794
+  policy_kwargs:
+    net_arch: [128, 128]
+  k: 2
+
+simple_adversary_v3:
+  env_kwargs: {N: 3, max_cycles: 25}
+  k: 2
+
+# The best trial (5) of a three-seed cross-play study of simple_adversary N=3 (docs/results/tuning-adversary/best.yml:
+# -16.36, the mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with.
+simple_adversary_v3_N3:
+  env_kwargs: {N: 3}
+  learning_starts: 1024
+  learning_rate: 0.0018435531591136716
+  batch_size: 512
+  tau: 0.01
+  gamma: 0.9
+  train_freq: 10
+  gradient_steps: 1
+  max_grad_norm: 5.0
+  actor_regularization: 0.005833242667368305
+  policy_kwargs:
+    net_arch: [64, 64]
+  k: 2
