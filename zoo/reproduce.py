@@ -27,7 +27,7 @@ line trains into ``<log folder>/<variant>/<algo>/<run name>`` with its own overr
 Tuning checks (``tuned-spread-n3``, ``tuned-spread-n5``, ``tuned-tag``, ``tuned-adversary``): MADDPG-K with the
 paper's settings against the tuned entries of ``zoo/hyperparams/tuned/maddpgk.yml`` (:data:`TUNED_DIR`), each as it
 is (no budget overrides), on the held-out seeds :data:`TUNING_SEEDS`, for 150k steps at N=3 and 300k at N=5 (the
-goals' horizons; 250k for tag and adversary). Their steps-to-threshold column reads the goal (-40 at N=3, -120 at
+goals' horizons; 100k for tag and adversary, four times their studies' 25k). Their steps-to-threshold column reads the goal (-40 at N=3, -120 at
 N=5). A check whose tuned file has no entry for its environment refuses to start.
 
 ``all`` names the paper's figures, ``ablations`` the ablations and ``tuning`` the tuning checks, for ``--dry-run``.
@@ -343,9 +343,10 @@ FIGURES: dict[str, FigureSpec] = {
         "tuned-spread-n5", "simple_spread_v4", "Tuned against paper settings, simple_spread N=5", (5,), 12_000,
         {5: -120.0},
     ),
-    "tuned-tag": _tuning_check("tuned-tag", "simple_tag_v4", "Tuned against paper settings, simple_tag", (), 10_000),
+    # Tag and adversary at 100k steps, four times the 25k their studies scored trials at (their entries' n_timesteps).
+    "tuned-tag": _tuning_check("tuned-tag", "simple_tag_v4", "Tuned against paper settings, simple_tag", (), 4000),
     "tuned-adversary": _tuning_check(
-        "tuned-adversary", "simple_adversary_v3", "Tuned against paper settings, simple_adversary N=3", (3,), 10_000
+        "tuned-adversary", "simple_adversary_v3", "Tuned against paper settings, simple_adversary N=3", (3,), 4000
     ),
 }
 """The learning figures, ablations and tuning checks; ``runtime`` is measured by :func:`runtime`."""

@@ -63,9 +63,10 @@ simple_spread_v4_N5:
   k: 2
 
 # The best trial (6) of a three-seed cross-play study of simple_tag (docs/results/tuning-tag/best.yml: -28.82, the
-# mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with.
+# mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with, for 100k steps.
 simple_tag_v4:
   env_kwargs: {num_good: 1, num_adversaries: 3, num_obstacles: 2, max_cycles: 25}
+  n_timesteps: 100000
   learning_starts: 1024
   learning_rate: 0.004047266256154352
   batch_size: 512
@@ -84,9 +85,11 @@ simple_adversary_v3:
   k: 2
 
 # The best trial (5) of a three-seed cross-play study of simple_adversary N=3 (docs/results/tuning-adversary/best.yml:
-# -16.36, the mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with.
+# -16.36, the mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with, for
+# 100k steps.
 simple_adversary_v3_N3:
   env_kwargs: {N: 3}
+  n_timesteps: 100000
   learning_starts: 1024
   learning_rate: 0.0018435531591136716
   batch_size: 512
