@@ -267,6 +267,7 @@ def flag_values():
         "--conf-file": text_or(["/nonexistent.yml", "/proc", "zoo/hyperparams/maddpgk.yml"]),
         "--n-trials": integers,
         "--max-total-trials": integers,
+        "--optimization-timeout": text_or(["0", "-1", "nan", "inf", "0.5", "60"]),
         "--n-jobs": integers,
         "--n-startup-trials": integers,
         "--n-evaluations": integers,

@@ -1,4 +1,5 @@
 import csv
+import time
 
 import numpy as np
 import optuna
@@ -467,11 +468,28 @@ def test_an_entry_maps_to_the_sampled_parameters():
         optimize.entry_trial_params("maddpgk", {"policy_kwargs": {"net_arch": [32]}})
 
 
+def test_no_trial_starts_after_the_optimization_timeout(tmp_path, monkeypatch):
+    # Each trial lasts at least 1 s; with a 0.5 s timeout the first runs and finishes, and no other starts.
+    call = optimize.Objective.__call__
+
+    def slow(self, trial):
+        value = call(self, trial)
+        time.sleep(1.0)
+        return value
+
+    monkeypatch.setattr(optimize.Objective, "__call__", slow)
+    assert train.main(argv(tmp_path, "--n-trials", "3", "--optimization-timeout", "0.5")) == 0
+    assert [trial.state for trial in load_study(tmp_path).trials] == [TrialState.COMPLETE]
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [
         (["--n-trials", "0"], "--n-trials must be >= 1, got 0"),
         (["--max-total-trials", "0"], "--max-total-trials must be >= 1, got 0"),
+        (["--optimization-timeout", "0"], "--optimization-timeout must be a positive number of seconds, got 0.0"),
+        (["--optimization-timeout", "nan"], "--optimization-timeout must be a positive number of seconds, got nan"),
+        (["--optimization-timeout", "1h"], "argument --optimization-timeout: invalid float value: '1h'"),
         (["--n-jobs", "0"], "--n-jobs must be >= 1, got 0"),
         (["--n-startup-trials", "-1"], "--n-startup-trials must be >= 0, got -1"),
         (["--n-evaluations", "0"], "--n-evaluations must be >= 1, got 0"),

@@ -32,7 +32,8 @@ Optuna takes (PostgreSQL, MySQL, ...) lets several machines share one. A study r
 its trials were run with (hyperparameters, ``--n-evaluations``, ``--eval-episodes``, ``--trial-seeds`` in any
 order when given) and refuses others.
 ``--n-trials`` trials run each time, and no more once the study holds ``--max-total-trials`` complete or
-pruned trials.
+pruned trials, or once ``--optimization-timeout`` seconds have passed (Optuna's ``timeout``: the trials then
+running finish, no other starts).
 
 With ``--objective cross-play`` (competitive environments: simple_tag_v4, simple_adversary_v3) each evaluation is
 instead the cross-play score of :mod:`zoo.crossplay`: every group of the model, in turn, against the hand-coded
@@ -744,6 +745,7 @@ def run_study(args: argparse.Namespace, setup: StudySetup) -> int:
                 study.optimize(
                     objective,
                     n_trials=n_trials,
+                    timeout=args.optimization_timeout,
                     n_jobs=args.n_jobs,
                     catch=CAUGHT,
                     callbacks=callbacks,

@@ -27,8 +27,8 @@ line trains into ``<log folder>/<variant>/<algo>/<run name>`` with its own overr
 Tuning checks (``tuned-spread-n3``, ``tuned-spread-n5``, ``tuned-tag``, ``tuned-adversary``): MADDPG-K with the
 paper's settings against the tuned entries of ``zoo/hyperparams/tuned/maddpgk.yml`` (:data:`TUNED_DIR`), each as it
 is (no budget overrides), on the held-out seeds :data:`TUNING_SEEDS`, for 150k steps at N=3 and 300k at N=5 (the
-goals' horizons; 100k for tag and adversary, four times their studies' 25k). Their steps-to-threshold column reads the goal (-40 at N=3, -120 at
-N=5). A check whose tuned file has no entry for its environment refuses to start.
+goals' horizons; 100k for tag and adversary, four times their studies' 25k). Their steps-to-threshold column reads
+the goal (-40 at N=3, -120 at N=5). A check whose tuned file has no entry for its environment refuses to start.
 
 ``all`` names the paper's figures, ``ablations`` the ablations and ``tuning`` the tuning checks, for ``--dry-run``.
 

@@ -43,6 +43,7 @@ continues.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shlex
 import sys
@@ -118,6 +119,12 @@ def make_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="stop once the study holds this many complete or pruned trials, earlier runs' included",
+    )
+    tuning.add_argument(
+        "--optimization-timeout",
+        type=float,
+        default=None,
+        help="start no trial after this many seconds (Optuna's timeout; running trials finish)",
     )
     tuning.add_argument("--n-jobs", type=int, default=None, help="trials run in parallel threads (default: 1)")
     tuning.add_argument("--sampler", default=None, choices=("random", "tpe"), help="Optuna sampler (default: tpe)")
@@ -222,6 +229,7 @@ def _check_args(args: argparse.Namespace) -> None:
     tuning = {
         "n_trials": 500,
         "max_total_trials": None,
+        "optimization_timeout": None,
         "n_jobs": 1,
         "sampler": "tpe",
         "pruner": "median",
@@ -252,6 +260,9 @@ def _check_args(args: argparse.Namespace) -> None:
             value = getattr(args, name)
             if value is not None and value < least:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= {least}, got {value}")
+        timeout = args.optimization_timeout
+        if timeout is not None and not (math.isfinite(timeout) and timeout > 0):
+            raise ValueError(f"--optimization-timeout must be a positive number of seconds, got {timeout}")
         if args.trial_seeds is not None:
             check_ints("--trial-seeds", args.trial_seeds)
             too_large = [seed for seed in args.trial_seeds if seed >= 2**32]
