@@ -268,6 +268,7 @@ def flag_values():
         "--n-trials": integers,
         "--max-total-trials": integers,
         "--optimization-timeout": text_or(["0", "-1", "nan", "inf", "0.5", "60"]),
+        "--max-updates-per-step": text_or(["0", "-0.1", "nan", "inf", "0.4", "1"]),
         "--n-jobs": integers,
         "--n-startup-trials": integers,
         "--n-evaluations": integers,

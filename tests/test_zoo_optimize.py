@@ -468,6 +468,37 @@ def test_an_entry_maps_to_the_sampled_parameters():
         optimize.entry_trial_params("maddpgk", {"policy_kwargs": {"net_arch": [32]}})
 
 
+def test_updates_per_step_counts_gradient_steps_per_transition():
+    assert optimize.updates_per_step({"train_freq": 10, "gradient_steps": 4}) == 0.4
+    assert optimize.updates_per_step({"train_freq": (25, "step"), "gradient_steps": 2, "n_envs": 4}) == 0.02
+    assert optimize.updates_per_step({"train_freq": 100, "gradient_steps": -1, "n_envs": 2}) == 1.0
+    with pytest.raises(ValueError, match=r"train_freq \(1, 'episode'\) counts episodes"):
+        optimize.updates_per_step({"train_freq": (1, "episode"), "gradient_steps": 1})
+
+
+@pytest.mark.parametrize("trial_seeds", [[], ["--trial-seeds", "0", "1"]])
+def test_a_sample_above_the_update_cap_is_pruned_before_it_trains(tmp_path, monkeypatch, trial_seeds):
+    # The paper's default makes 1 gradient step per 100 environment steps: above a cap of 0.005, within 0.02.
+    # A trial makes its evaluation envs after its sample passes the cap (the study's setup makes none).
+    built, real = [], optimize.make_eval_env
+
+    def recording(*args, **kwargs):
+        built.append(args[1])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(optimize, "make_eval_env", recording)
+    paper = ["--enqueue-trial", "zoo/hyperparams/maddpgk.yml:default", "--n-trials", "1", *trial_seeds]
+    assert train.main(argv(tmp_path, *paper, "--max-updates-per-step", "0.005")) == 1  # no trial completed
+    (trial,) = load_study(tmp_path).trials
+    assert trial.state == TrialState.PRUNED and trial.params["train_freq"] == 100 and built == []
+    assert trial.user_attrs["pruned"] == "0.01 gradient steps per environment step, above --max-updates-per-step 0.005"
+    rows = read_csv(tmp_path / "maddpgk" / "optuna" / STUDY / "trials.csv")
+    assert rows[0]["user_attrs_pruned"] == trial.user_attrs["pruned"]
+    # Under a cap no sample exceeds (at most 4 gradient steps per step), the next trial trains.
+    assert train.main(argv(tmp_path, "--n-trials", "1", "--max-updates-per-step", "4", *trial_seeds)) == 0
+    assert load_study(tmp_path).trials[1].state == TrialState.COMPLETE and built
+
+
 def test_no_trial_starts_after_the_optimization_timeout(tmp_path, monkeypatch):
     # Each trial lasts at least 1 s; with a 0.5 s timeout the first runs and finishes, and no other starts.
     call = optimize.Objective.__call__
@@ -490,6 +521,8 @@ def test_no_trial_starts_after_the_optimization_timeout(tmp_path, monkeypatch):
         (["--optimization-timeout", "0"], "--optimization-timeout must be a positive number of seconds, got 0.0"),
         (["--optimization-timeout", "nan"], "--optimization-timeout must be a positive number of seconds, got nan"),
         (["--optimization-timeout", "1h"], "argument --optimization-timeout: invalid float value: '1h'"),
+        (["--max-updates-per-step", "0"], "--max-updates-per-step must be a positive number, got 0.0"),
+        (["--max-updates-per-step", "inf"], "--max-updates-per-step must be a positive number, got inf"),
         (["--n-jobs", "0"], "--n-jobs must be >= 1, got 0"),
         (["--n-startup-trials", "-1"], "--n-startup-trials must be >= 0, got -1"),
         (["--n-evaluations", "0"], "--n-evaluations must be >= 1, got 0"),

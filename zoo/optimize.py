@@ -33,7 +33,10 @@ its trials were run with (hyperparameters, ``--n-evaluations``, ``--eval-episode
 order when given) and refuses others.
 ``--n-trials`` trials run each time, and no more once the study holds ``--max-total-trials`` complete or
 pruned trials, or once ``--optimization-timeout`` seconds have passed (Optuna's ``timeout``: the trials then
-running finish, no other starts).
+running finish, no other starts). ``--max-updates-per-step R`` prunes, before it trains, a sample that makes more
+than R gradient steps per environment step (``gradient_steps / (train_freq * n_envs)``, :func:`updates_per_step`):
+the sampler's space holds settings some twenty times as costly as others, and a cap keeps a study's random phase
+to the budget it was planned for. Such a trial's user attribute ``pruned`` says why.
 
 With ``--objective cross-play`` (competitive environments: simple_tag_v4, simple_adversary_v3) each evaluation is
 instead the cross-play score of :mod:`zoo.crossplay`: every group of the model, in turn, against the hand-coded
@@ -327,6 +330,32 @@ def trial_hyperparams(
     return sample, validate_hyperparams(algo, env_id, merge(hyperparams, sample))
 
 
+def updates_per_step(hyperparams: Mapping[str, Any]) -> float:
+    """Gradient steps per environment step (per transition, all env copies counted) of checked hyperparameters:
+    ``gradient_steps / (train_freq * n_envs)``, ``gradient_steps: -1`` being one per transition."""
+    train_freq = hyperparams["train_freq"]
+    steps = train_freq if isinstance(train_freq, int) else train_freq[0]
+    if not isinstance(train_freq, int) and train_freq[1] != "step":
+        raise ValueError(f"train_freq {train_freq!r} counts episodes; updates per step need it in steps")
+    gradient_steps = hyperparams.get("gradient_steps", 1)
+    n_envs = int(hyperparams.get("n_envs", 1))
+    if gradient_steps == -1:
+        return 1.0
+    return gradient_steps / (steps * n_envs)
+
+
+def check_cost(trial: optuna.Trial, hyperparams: Mapping[str, Any], most: float | None) -> None:
+    """Prune ``trial`` before it trains when its sample makes more than ``most`` gradient steps per environment
+    step (``--max-updates-per-step``), saying so in its user attribute ``pruned``."""
+    if most is None:
+        return
+    ratio = updates_per_step(hyperparams)
+    if ratio > most:
+        why = f"{ratio:g} gradient steps per environment step, above --max-updates-per-step {most:g}"
+        trial.set_user_attr("pruned", why)
+        raise optuna.TrialPruned(why)
+
+
 def make_sampler(name: str, n_startup_trials: int = 10, seed: int | None = None) -> optuna.samplers.BaseSampler:
     """``"tpe"``: multivariate TPE after ``n_startup_trials`` random trials; ``"random"``: uniform sampling
     (rl-baselines3-zoo's samplers).
@@ -481,6 +510,7 @@ class Objective:
             env = self.make_env(seed)
             self.n_agents = env.agent_groups.n_agents
             _, hyperparams = trial_hyperparams(args.algo, args.env, self.hyperparams, trial, self.n_agents)
+            check_cost(trial, hyperparams, getattr(args, "max_updates_per_step", None))
             eval_env = make_eval_env(
                 args.env, seed, self.env_kwargs, benchmark=False, position_fn=env_position_fn(self.hyperparams)
             )
@@ -525,6 +555,7 @@ class Objective:
                 if hyperparams is None:
                     self.n_agents = env.agent_groups.n_agents
                     _, hyperparams = trial_hyperparams(args.algo, args.env, self.hyperparams, trial, self.n_agents)
+                    check_cost(trial, hyperparams, getattr(args, "max_updates_per_step", None))
                 current = seed
                 eval_env = make_eval_env(
                     args.env, seed, self.env_kwargs, benchmark=False, position_fn=env_position_fn(self.hyperparams)

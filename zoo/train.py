@@ -126,6 +126,12 @@ def make_parser() -> argparse.ArgumentParser:
         default=None,
         help="start no trial after this many seconds (Optuna's timeout; running trials finish)",
     )
+    tuning.add_argument(
+        "--max-updates-per-step",
+        type=float,
+        default=None,
+        help="prune, before it trains, a sample making more gradient steps per environment step than this",
+    )
     tuning.add_argument("--n-jobs", type=int, default=None, help="trials run in parallel threads (default: 1)")
     tuning.add_argument("--sampler", default=None, choices=("random", "tpe"), help="Optuna sampler (default: tpe)")
     tuning.add_argument(
@@ -230,6 +236,7 @@ def _check_args(args: argparse.Namespace) -> None:
         "n_trials": 500,
         "max_total_trials": None,
         "optimization_timeout": None,
+        "max_updates_per_step": None,
         "n_jobs": 1,
         "sampler": "tpe",
         "pruner": "median",
@@ -263,6 +270,9 @@ def _check_args(args: argparse.Namespace) -> None:
         timeout = args.optimization_timeout
         if timeout is not None and not (math.isfinite(timeout) and timeout > 0):
             raise ValueError(f"--optimization-timeout must be a positive number of seconds, got {timeout}")
+        most = args.max_updates_per_step
+        if most is not None and not (math.isfinite(most) and most > 0):
+            raise ValueError(f"--max-updates-per-step must be a positive number, got {most}")
         if args.trial_seeds is not None:
             check_ints("--trial-seeds", args.trial_seeds)
             too_large = [seed for seed in args.trial_seeds if seed >= 2**32]
