@@ -64,6 +64,8 @@ simple_spread_v4_N5:
 
 # The best trial (6) of a three-seed cross-play study of simple_tag (docs/results/tuning-tag/best.yml: -28.82, the
 # mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with, for 100k steps.
+# On held-out seeds it leads the paper's settings at 25k steps, not at 100k: cross-play +2.71 [-5.80, +11.79] and
+# a self-play return that falls after 10k (python -m zoo.reproduce tuned-tag; docs/reproducing.md).
 simple_tag_v4:
   env_kwargs: {num_good: 1, num_adversaries: 3, num_obstacles: 2, max_cycles: 25}
   n_timesteps: 100000
@@ -86,7 +88,8 @@ simple_adversary_v3:
 
 # The best trial (5) of a three-seed cross-play study of simple_adversary N=3 (docs/results/tuning-adversary/best.yml:
 # -16.36, the mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with, for
-# 100k steps.
+# 100k steps. On held-out seeds at 100k it beats the paper's settings: cross-play +6.86 [+3.29, +11.17]
+# (python -m zoo.reproduce tuned-adversary; docs/reproducing.md).
 simple_adversary_v3_N3:
   env_kwargs: {N: 3}
   n_timesteps: 100000
