@@ -27,7 +27,8 @@ simple_spread_v4:
   k: 2
 
 # The best trial of a 25k-step Optuna study at N=3 (docs/results/tuning/best.yml, -51.6 on its seed), with the
-# 1024 warm-up steps it was tuned with.
+# 1024 warm-up steps it was tuned with; also the best of 23 in a three-seed study (docs/results/tuning-n3/best.yml,
+# -50.95, the mean of seeds 0-2 at 25k steps).
 simple_spread_v4_N3:
   env_kwargs: {N: 3}
   n_timesteps: 150000
