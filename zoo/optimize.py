@@ -35,8 +35,8 @@ order when given) and refuses others.
 pruned trials, or once ``--optimization-timeout`` seconds have passed (Optuna's ``timeout``: the trials then
 running finish, no other starts). ``--max-updates-per-step R`` prunes, before it trains, a sample that makes more
 than R gradient steps per environment step (``gradient_steps / (train_freq * n_envs)``, :func:`updates_per_step`):
-the sampler's space holds settings some twenty times as costly as others, and a cap keeps a study's random phase
-to the budget it was planned for. Such a trial's user attribute ``pruned`` says why.
+the sampler's space spans 0.01 to 4 of them (``train_freq`` 100 to 1), and a cap keeps a study's random phase to
+the budget it was planned for. Such a trial's user attribute ``pruned`` says why.
 
 With ``--objective cross-play`` (competitive environments: simple_tag_v4, simple_adversary_v3) each evaluation is
 instead the cross-play score of :mod:`zoo.crossplay`: every group of the model, in turn, against the hand-coded
