@@ -565,3 +565,11 @@ def test_the_committed_tuned_file_holds_each_tuned_entry_and_the_papers_elsewher
     )
     for name in ("tuned-tag", "tuned-adversary"):
         reproduce.check_plan(reproduce.plan(name, "long", tmp_path))
+    # Each check runs for its tuned entry's n_timesteps, so what it measures is what the entry trains.
+    sizes = {"tuned-spread-n3": {"N": 3}, "tuned-spread-n5": {"N": 5}, "tuned-tag": None, "tuned-adversary": {"N": 3}}
+    for name in reproduce.TUNING_CHECKS:
+        env_id = reproduce.FIGURES[name].env_id
+        entry = load_hyperparams("maddpgk", env_id, sizes[name], None, conf)
+        planned = reproduce.plan(name, "long", tmp_path)
+        assert planned.n_timesteps == entry["n_timesteps"], name
+        assert {_arg(run.command, "-n") for run in planned.runs} == {str(entry["n_timesteps"])}, name
