@@ -65,8 +65,8 @@ simple_spread_v4_N5:
 
 # The best trial (6) of a three-seed cross-play study of simple_tag (docs/results/tuning-tag/best.yml: -28.82, the
 # mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with, for 100k steps.
-# On held-out seeds it leads the paper's settings at 25k steps, not at 100k: cross-play +2.71 [-5.80, +11.79] and
-# a self-play return that falls after 10k (python -m zoo.reproduce tuned-tag; docs/reproducing.md).
+# On 5 held-out seeds it leads the paper's settings at 25k steps (cross-play +19.14 [+10.51, +28.08]), not at 100k
+# (+2.71 [-5.80, +11.79]; its self-play return falls after 10k): python -m zoo.reproduce tuned-tag, docs/reproducing.md.
 simple_tag_v4:
   env_kwargs: {num_good: 1, num_adversaries: 3, num_obstacles: 2, max_cycles: 25}
   n_timesteps: 100000
