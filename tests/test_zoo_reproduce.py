@@ -557,7 +557,8 @@ def test_the_committed_tuned_file_holds_each_tuned_entry_and_the_papers_elsewher
         assert settings == ["zoo/hyperparams/maddpgk.yml", "zoo/hyperparams/tuned/maddpgk.yml"]
     # The competitive entries, from the cross-play studies.
     tag = load_hyperparams("maddpgk", "simple_tag_v4", None, None, conf)
-    assert (tag["k"], tag["train_freq"], tag["gradient_steps"], tag["learning_starts"]) == (2, 10, 2, 1024)
+    assert (tag["k"], tag["train_freq"], tag["gradient_steps"], tag["learning_starts"]) == (2, 10, 1, 1024)
+    assert tag["learning_rate"] == 1e-3
     adversary = load_hyperparams("maddpgk", "simple_adversary_v3", {"N": 3}, None, conf)
     assert (adversary["gamma"], adversary["batch_size"], adversary["learning_starts"]) == (0.9, 512, 1024)
     assert load_hyperparams("maddpgk", "simple_adversary_v3", {"N": 5}, None, conf) == load_hyperparams(

@@ -63,20 +63,22 @@ simple_spread_v4_N5:
     net_arch: [256, 256]
   k: 2
 
-# The best trial (6) of a three-seed cross-play study of simple_tag (docs/results/tuning-tag/best.yml: -28.82, the
-# mean cross-play score of seeds 0-2 at 25k steps), with the 1024 warm-up steps it was tuned with, for 100k steps.
-# On 5 held-out seeds it leads the paper's settings at 25k steps (cross-play +19.14 [+10.51, +28.08]), not at 100k
-# (+2.71 [-5.80, +11.79]; its self-play return falls after 10k): python -m zoo.reproduce tuned-tag, docs/reproducing.md.
+# simple_tag: the best trial (6) of a three-seed cross-play study (docs/results/tuning-tag/best.yml: -28.82, the mean
+# cross-play score of seeds 0-2 at 25k steps), with a quarter of its learning rate (1e-3 for 4.0e-3) and half its
+# gradient steps (1 per 10 environment steps for 2), for 100k steps with 1024 warm-up steps. The trial's own settings
+# lost their lead by 100k steps (their self-play return fell after 10k); these calmer ones, checked on held-out seeds
+# at 100k, beat the paper's settings in cross-play, +34.50 [+24.24, +45.78], all of it the good agent's
+# (python -m zoo.reproduce tuned-tag; docs/reproducing.md).
 simple_tag_v4:
   env_kwargs: {num_good: 1, num_adversaries: 3, num_obstacles: 2, max_cycles: 25}
   n_timesteps: 100000
   learning_starts: 1024
-  learning_rate: 0.004047266256154352
+  learning_rate: 0.001
   batch_size: 512
   tau: 0.02
   gamma: 0.98
   train_freq: 10
-  gradient_steps: 2
+  gradient_steps: 1
   max_grad_norm: 5.0
   actor_regularization: 0.00042543899043649794
   policy_kwargs:
