@@ -162,9 +162,7 @@ class TanhHead(ActionHead):
         if not isinstance(action_space, spaces.Box):
             raise TypeError(f"Action mode 'tanh' needs a Box action space, got {action_space!r}")
         if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
-            raise ValueError(
-                f"Action mode 'tanh' needs finite bounds to rescale [-1, 1] to, got {action_space!r}"
-            )
+            raise ValueError(f"Action mode 'tanh' needs finite bounds to rescale [-1, 1] to, got {action_space!r}")
         super().__init__(action_space)
         self.low = np.asarray(action_space.low, dtype=np.float64).reshape(-1)
         self.high = np.asarray(action_space.high, dtype=np.float64).reshape(-1)

@@ -119,13 +119,10 @@ class BatchedMLP(nn.Module):
         if isinstance(net_arch, (str, bytes)) or not all(
             isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in net_arch
         ):
-            raise ValueError(
-                f"net_arch must be a list of positive ints (hidden layer widths), got {net_arch!r}"
-            )
+            raise ValueError(f"net_arch must be a list of positive ints (hidden layer widths), got {net_arch!r}")
         if agent_id and not share_parameters:
             raise ValueError(
-                "agent_id=True needs share_parameters=True: members with their own weights are distinct "
-                "already"
+                "agent_id=True needs share_parameters=True: members with their own weights are distinct already"
             )
         self.n_members = n_members
         self.in_dim = in_dim
@@ -186,9 +183,7 @@ class BatchedMLP(nn.Module):
             first = self.net[0]
             weight = first.weight.expand(m, -1, -1) if self.share_parameters else first.weight
             rows = weight.gather(1, delta_columns.unsqueeze(-1).expand(-1, -1, weight.shape[-1]))  # [m, c, out]
-            hidden = first(x.reshape(*folded, x.shape[-1])) + th.bmm(delta.to(x.dtype), rows).reshape(
-                *folded, -1
-            )
+            hidden = first(x.reshape(*folded, x.shape[-1])) + th.bmm(delta.to(x.dtype), rows).reshape(*folded, -1)
             out = self.net[1:](hidden)
         out = out.reshape(m, batch, self.out_dim)
         return out.squeeze(1) if unbatched else out
