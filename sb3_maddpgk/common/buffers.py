@@ -8,7 +8,6 @@ distance again.
 
 from __future__ import annotations
 
-import os
 from typing import NamedTuple
 
 import numpy as np
@@ -18,6 +17,7 @@ from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 
 from sb3_maddpgk.common.agent_groups import AgentGroups, stacked_spaces
 from sb3_maddpgk.common.checks import check_int
+from sb3_maddpgk.common.memory import format_bytes, require_memory
 from sb3_maddpgk.common.neighbors import index_dtype
 
 
@@ -36,35 +36,6 @@ class NeighborReplayBufferSamples(NamedTuple):
     rewards: th.Tensor
     neighbors: th.Tensor | None
     next_neighbors: th.Tensor | None
-
-
-def available_memory() -> int:
-    """Bytes of RAM available now: ``psutil`` if installed, else Linux's ``MemAvailable``, else free pages.
-
-    Free pages alone leave out the page cache the kernel would give back, so they are the last resort.
-    """
-    try:
-        import psutil
-    except ImportError:
-        pass
-    else:
-        return int(psutil.virtual_memory().available)
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-
-
-def _format_bytes(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if abs(n) < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    raise AssertionError("unreachable")
 
 
 class NeighborReplayBuffer(ReplayBuffer):
@@ -136,14 +107,10 @@ class NeighborReplayBuffer(ReplayBuffer):
         n = agent_groups.n_agents
         self.index_dtype = index_dtype(n)
 
-        needed = self.buffer_size * self.n_envs * self.bytes_per_transition(agent_groups, self.neighbor_width)
-        available = available_memory()
-        if needed > available:
-            raise MemoryError(
-                f"A NeighborReplayBuffer of buffer_size={buffer_size} ({self.buffer_size} rows x {self.n_envs} envs) "
-                f"needs {needed} bytes ({_format_bytes(needed)}), but only {available} bytes "
-                f"({_format_bytes(available)}) are available"
-            )
+        require_memory(
+            f"A NeighborReplayBuffer of buffer_size={buffer_size} ({self.buffer_size} rows x {self.n_envs} envs)",
+            self.buffer_size * self.n_envs * self.bytes_per_transition(agent_groups, self.neighbor_width),
+        )
         shape = (self.buffer_size, self.n_envs, n)
         obs_shape = shape + (agent_groups.obs_max,)
         # np.zeros maps pages lazily: memory is only taken as rows are written.
@@ -188,10 +155,10 @@ class NeighborReplayBuffer(ReplayBuffer):
             f"NeighborReplayBuffer: {self.buffer_size} rows x {self.n_envs} envs = "
             f"{self.buffer_size * self.n_envs} transitions, {self.agent_groups.n_agents} agents, "
             f"K={self.neighbor_width} ({self.index_dtype.name}); {per} B per transition, "
-            f"{_format_bytes(self.nbytes)} in all"
+            f"{format_bytes(self.nbytes)} in all"
         ]
         for name, array in self.storage.items():
-            lines.append(f"  {name}: {array.dtype.name} {list(array.shape)}, {_format_bytes(array.nbytes)}")
+            lines.append(f"  {name}: {array.dtype.name} {list(array.shape)}, {format_bytes(array.nbytes)}")
         return "\n".join(lines)
 
     def _check(self, name: str, array, shape: tuple[int, ...]) -> np.ndarray:

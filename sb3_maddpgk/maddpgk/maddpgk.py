@@ -28,7 +28,7 @@ from stable_baselines3.common.utils import check_for_correct_spaces, polyak_upda
 
 from sb3_maddpgk import __version__
 from sb3_maddpgk.common.agent_groups import AgentGroups, sample_actions
-from sb3_maddpgk.common.buffers import NeighborReplayBuffer, _format_bytes, available_memory
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from sb3_maddpgk.common.checks import check_int, non_finite_message
 from sb3_maddpgk.common.critic_inputs import (
     critic_input_dim,
@@ -36,6 +36,7 @@ from sb3_maddpgk.common.critic_inputs import (
     gather_critic_input,
     own_action_columns,
 )
+from sb3_maddpgk.common.memory import require_memory
 from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
 from sb3_maddpgk.common.save_util import atomic_sb3_save, atomic_write
 from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
@@ -52,16 +53,6 @@ def _check_fraction(name: str, value: Any, low_open: bool = False) -> None:
         raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
     if low_open and value == 0:
         raise ValueError(f"{name} must be in (0, 1], got {value!r}")
-
-
-def _check_batch_memory(batch_size: int, agent_groups: AgentGroups) -> None:
-    """Refuse a batch whose sampled transitions alone would not fit the available RAM."""
-    needed, available = batch_size * NeighborReplayBuffer.bytes_per_transition(agent_groups, None), available_memory()
-    if needed > available:
-        raise MemoryError(
-            f"batch_size={batch_size}: a sampled batch needs {needed} bytes ({_format_bytes(needed)}), but only "
-            f"{available} bytes ({_format_bytes(available)}) are available"
-        )
 
 
 def _check_train_freq(train_freq: Any) -> int | tuple[int, str]:
@@ -236,7 +227,10 @@ class MADDPGK(OffPolicyAlgorithm):
         check_int("buffer_size", buffer_size)
         check_int("batch_size", batch_size)
         if env is not None:
-            _check_batch_memory(batch_size, env.agent_groups)
+            require_memory(
+                f"batch_size={batch_size}: a sampled batch",
+                batch_size * NeighborReplayBuffer.bytes_per_transition(env.agent_groups, None),
+            )
         check_int("learning_starts", learning_starts, minimum=0)
         check_int("gradient_steps", gradient_steps, minimum=-1)
         train_freq = _check_train_freq(train_freq)

@@ -16,8 +16,8 @@ from torch import nn
 
 from sb3_maddpgk.common.action_heads import ActionHead, make_action_head
 from sb3_maddpgk.common.agent_groups import AgentGroup, AgentGroups
-from sb3_maddpgk.common.buffers import _format_bytes, available_memory
 from sb3_maddpgk.common.checks import check_int, non_finite_message
+from sb3_maddpgk.common.memory import require_memory
 from sb3_maddpgk.common.torch_layers import BatchedMLP
 
 DEFAULT_NET_ARCH = [64, 64]
@@ -114,8 +114,7 @@ def _split_net_arch(net_arch: list[int] | dict[str, list[int]] | None) -> tuple[
     if isinstance(net_arch, Mapping):
         if set(net_arch) != {"pi", "qf"}:
             raise ValueError(
-                "net_arch as a dict must have exactly the keys 'pi' (actor) and 'qf' (critic), "
-                f"got {dict(net_arch)}"
+                f"net_arch as a dict must have exactly the keys 'pi' (actor) and 'qf' (critic), got {dict(net_arch)}"
             )
         return list(net_arch["pi"]), list(net_arch["qf"])
     if isinstance(net_arch, (list, tuple)):
@@ -215,9 +214,7 @@ class MADDPGKPolicy(BasePolicy):
         names = agent_groups.names
         for name in names:
             if "." in name or name == "":
-                raise ValueError(
-                    f"Group name {name!r} cannot name a module: it must be non-empty and have no '.'"
-                )
+                raise ValueError(f"Group name {name!r} cannot name a module: it must be non-empty and have no '.'")
         expected_obs_shape = (agent_groups.n_agents, agent_groups.obs_max)
         if not isinstance(observation_space, spaces.Box) or observation_space.shape != expected_obs_shape:
             raise ValueError(
@@ -238,8 +235,7 @@ class MADDPGKPolicy(BasePolicy):
         self.actor_arch, self.critic_arch = _split_net_arch(net_arch)
         self.activation_fn = activation_fn
         self.share_parameters: dict[str, bool] = {
-            name: bool(v)
-            for name, v in _per_group(share_parameters, names, "share_parameters", False).items()
+            name: bool(v) for name, v in _per_group(share_parameters, names, "share_parameters", False).items()
         }
         if agent_id and not any(self.share_parameters.values()):
             raise ValueError("agent_id=True needs share_parameters for at least one group")
@@ -261,9 +257,7 @@ class MADDPGKPolicy(BasePolicy):
 
         # Non-persistent buffers follow the policy across devices without entering its state_dict.
         for group in agent_groups:
-            self.register_buffer(
-                f"_indices_{group.name}", th.tensor(group.indices, dtype=th.int64), persistent=False
-            )
+            self.register_buffer(f"_indices_{group.name}", th.tensor(group.indices, dtype=th.int64), persistent=False)
         order = np.concatenate([group.indices for group in agent_groups])
         self._grouped_order = not np.array_equal(order, np.arange(agent_groups.n_agents))
         self.register_buffer("_ungroup", th.as_tensor(np.argsort(order)), persistent=False)
@@ -277,13 +271,11 @@ class MADDPGKPolicy(BasePolicy):
         with th.device("meta"):  # shapes without memory
             networks = [make(group) for group in self.agent_groups for make in (self.make_actor, self.make_critic)]
         weights = sum(p.numel() for network in networks for p in network.parameters())
-        needed, available = 3 * 4 * weights, available_memory()
-        if needed > available:
-            raise MemoryError(
-                f"net_arch={self.net_arch!r} gives {weights} weights, which with their targets and gradients need "
-                f"{needed} bytes ({_format_bytes(needed)}), but only {available} bytes ({_format_bytes(available)}) "
-                "are available"
-            )
+        require_memory(
+            f"net_arch={self.net_arch!r} gives {weights} weights, which with their targets and gradients",
+            3 * 4 * weights,
+            verb="need",
+        )
 
     def _head_kwargs(self, group: AgentGroup, mode: str | None) -> dict[str, Any]:
         if mode == "gumbel" or (mode is None and group.discrete):
@@ -438,18 +430,14 @@ class MADDPGKPolicy(BasePolicy):
         obs = self._check_observations(observation)
         out = self._env_action_layout(obs.shape[0], obs.device)
         for group in self.agent_groups:
-            actions = self.actors[group.name].env_action(
-                self.group_observations(obs, group.name), deterministic
-            )
+            actions = self.actors[group.name].env_action(self.group_observations(obs, group.name), deterministic)
             self._place_env_actions(out, group, actions.transpose(0, 1))
         return out
 
     def forward(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         return self._predict(observation, deterministic=deterministic)
 
-    def critic_actions(
-        self, observations: th.Tensor, target: bool = False, explore: bool = True
-    ) -> th.Tensor:
+    def critic_actions(self, observations: th.Tensor, target: bool = False, explore: bool = True) -> th.Tensor:
         """Every agent's action as critics consume it, from the online or the target actors.
 
         :param observations: stacked observations ``[B, n, obs_max]``
@@ -481,8 +469,7 @@ class MADDPGKPolicy(BasePolicy):
         expected = (n,) if self.agent_groups.all_discrete else (n, width)
         if actions.dim() != len(expected) + 1 or tuple(actions.shape[1:]) != expected:
             raise ValueError(
-                f"Expected stacked env actions of shape [B, {', '.join(map(str, expected))}], "
-                f"got {list(actions.shape)}"
+                f"Expected stacked env actions of shape [B, {', '.join(map(str, expected))}], got {list(actions.shape)}"
             )
         parts = []
         for group in self.agent_groups:
@@ -502,8 +489,7 @@ class MADDPGKPolicy(BasePolicy):
         n, width = self.agent_groups.n_agents, self.agent_groups.action_max
         if critic_actions.dim() != 3 or tuple(critic_actions.shape[1:]) != (n, width):
             raise ValueError(
-                f"Expected stacked critic actions of shape [B, {n}, {width}], "
-                f"got {list(critic_actions.shape)}"
+                f"Expected stacked critic actions of shape [B, {n}, {width}], got {list(critic_actions.shape)}"
             )
         out = self._env_action_layout(critic_actions.shape[0], critic_actions.device)
         for group in self.agent_groups:
@@ -535,9 +521,7 @@ class MADDPGKPolicy(BasePolicy):
                 "predict() got a tuple (obs, info): pass the observation only (Gym's reset() returns both)"
             )
         as_dict = isinstance(observation, Mapping)
-        stacked = (
-            self.stack_observations(observation) if as_dict else np.asarray(observation, dtype=np.float32)
-        )
+        stacked = self.stack_observations(observation) if as_dict else np.asarray(observation, dtype=np.float32)
         expected = tuple(self.observation_space.shape)
         if stacked.shape == expected:
             vectorized = False
@@ -566,17 +550,14 @@ class MADDPGKPolicy(BasePolicy):
         zero-padding each observation to ``obs_max``."""
         agents = self.agent_groups.agents
         if set(observations) != set(agents):
-            raise ValueError(
-                f"Expected observations for exactly the agents {list(agents)}, got {list(observations)}"
-            )
+            raise ValueError(f"Expected observations for exactly the agents {list(agents)}, got {list(observations)}")
         rows = []
         for agent in agents:
             obs = np.asarray(observations[agent], dtype=np.float32)
             width = self.agent_groups.observation_space(agent).shape[0]
             if obs.ndim not in (1, 2) or obs.shape[-1] != width:
                 raise ValueError(
-                    f"Observation of agent {agent!r} has shape {obs.shape}: "
-                    f"expected ({width},) or (B, {width})"
+                    f"Observation of agent {agent!r} has shape {obs.shape}: expected ({width},) or (B, {width})"
                 )
             rows.append(np.pad(obs, [(0, 0)] * (obs.ndim - 1) + [(0, self.agent_groups.obs_max - width)]))
         shapes = {row.shape for row in rows}
@@ -592,9 +573,9 @@ class MADDPGKPolicy(BasePolicy):
             for agent, i in zip(group.agents, group.indices, strict=True):
                 action = actions[(slice(None),) * batch_axes + (int(i),)]
                 if not self.agent_groups.all_discrete:
-                    action = (
-                        action[..., 0].astype(np.int64) if group.discrete else action[..., : group.action_dim]
-                    )
+                    action = action[..., 0].astype(np.int64) if group.discrete else action[..., : group.action_dim]
                 result[agent] = action
         return result
+
+
 MlpPolicy = MADDPGKPolicy
