@@ -26,7 +26,6 @@ from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, Schedule, TrainFreq
 from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
 
-from sb3_maddpgk import __version__
 from sb3_maddpgk.common.agent_groups import AgentGroups, sample_actions
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from sb3_maddpgk.common.checks import check_int, non_finite_message
@@ -44,6 +43,7 @@ from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, TeamR
 from sb3_maddpgk.maddpgk.numpy_actors import NumpyActors
 from sb3_maddpgk.maddpgk.numpy_actors import supported as numpy_actors_supported
 from sb3_maddpgk.maddpgk.policies import MADDPGKPolicy
+from sb3_maddpgk.version import __version__
 
 SelfMADDPGK = TypeVar("SelfMADDPGK", bound="MADDPGK")
 
