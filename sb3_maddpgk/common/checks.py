@@ -44,3 +44,19 @@ def non_finite_message(what: str, values: np.ndarray, agents: Any = None) -> str
         )
     n_nan = int(np.isnan(values).sum())
     return f"{what} holds {n_nan} NaN and {len(bad) - n_nan} inf of {values.size} values, the first {place}"
+
+
+def check_fraction(name: str, value: Any, low_open: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 <= value <= 1):
+        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
+    if low_open and value == 0:
+        raise ValueError(f"{name} must be in (0, 1], got {value!r}")
+
+
+def check_train_freq(train_freq: Any) -> int | tuple[int, str]:
+    """SB3's forms: ``n`` (steps) or ``(n, "step" | "episode")`` (a list too, as YAML writes it)."""
+    if isinstance(train_freq, (tuple, list)):
+        if len(train_freq) != 2 or train_freq[1] not in ("step", "episode"):
+            raise ValueError(f'train_freq must be an int or (n, "step" | "episode"), got {train_freq!r}')
+        return check_int("train_freq[0]", train_freq[0]), train_freq[1]
+    return check_int("train_freq", train_freq)

@@ -5,7 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from stable_baselines3.common.callbacks import CallbackList, EvalCallback, EventCallback
 from stable_baselines3.common.evaluation import evaluate_policy as sb3_evaluate_policy
+from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, TeamReward
@@ -62,3 +64,40 @@ def evaluate_policy(
         return_episode_rewards=return_episode_rewards,
         warn=warn,
     )
+
+
+def iter_callbacks(callback: MaybeCallback):
+    """Every callback in ``callback``: lists, ``CallbackList`` members and ``EventCallback`` children."""
+    if callback is None:
+        return
+    if isinstance(callback, (list, tuple)):
+        for member in callback:
+            yield from iter_callbacks(member)
+        return
+    yield callback
+    if isinstance(callback, CallbackList):
+        yield from iter_callbacks(callback.callbacks)
+    if isinstance(callback, EventCallback):
+        yield from iter_callbacks(callback.callback)
+    if isinstance(callback, EvalCallback):
+        yield from iter_callbacks(callback.callback_on_new_best)
+
+
+def check_eval_envs(callback: MaybeCallback, training_env: MultiAgentVecEnv) -> bool:
+    """An ``EvalCallback`` on a multi-agent vec env would fail at its first evaluation on the per-agent rewards:
+    say what to do now instead.
+
+    :return: whether every ``EvalCallback`` evaluates on ``TeamReward`` over the training env's own type (then
+        SB3's warning that the two envs differ in type is a false alarm)
+    """
+    same_type = True
+    for member in iter_callbacks(callback):
+        if isinstance(member, EvalCallback):
+            if isinstance(member.eval_env, MultiAgentVecEnv):
+                raise ValueError(
+                    "EvalCallback's eval_env reports one reward per agent, and SB3's evaluation needs one per env: "
+                    "wrap it, EvalCallback(TeamReward(eval_env), ...) (from sb3_maddpgk import TeamReward)"
+                )
+            eval_env = member.eval_env
+            same_type &= isinstance(eval_env, TeamReward) and isinstance(training_env, type(eval_env.venv))
+    return same_type

@@ -844,3 +844,24 @@ class TeamReward(VecEnvWrapper):
         if wrapper_class is Monitor:
             return [True] * len(self.venv._get_indices(indices))
         return self.venv.env_is_wrapped(wrapper_class, indices)
+
+
+def as_multi_agent_vec_env(env: Any) -> MultiAgentVecEnv:
+    """The multi-agent vec env for ``env``: itself, or a PettingZoo ``ParallelEnv`` wrapped in-process.
+
+    :raises TypeError: for anything else (a Gymnasium env, an env id string, an SB3 ``VecEnv``)
+    """
+    if isinstance(env, MultiAgentVecEnv):
+        return env
+    if isinstance(env, TeamReward):
+        raise TypeError(
+            "TeamReward sums the agents' rewards for SB3's evaluation; train on the multi-agent vec env it wraps "
+            "(env.venv), which keeps one reward per agent"
+        )
+    if isinstance(env, str):
+        raise TypeError(f"env={env!r}: pass an environment, not its name; for MPE use wrappers.make_mpe_env({env!r})")
+    if hasattr(env, "possible_agents") and callable(getattr(env, "observation_space", None)):
+        if not callable(getattr(env, "step", None)) or hasattr(env, "agent_selection"):
+            raise TypeError(f"{type(env).__name__} looks like a PettingZoo AEC env: pass its parallel_env() instead")
+        return PettingZooVecEnv([lambda: env])
+    raise TypeError(f"env must be a sb3_maddpgk MultiAgentVecEnv or a PettingZoo ParallelEnv, got {type(env).__name__}")

@@ -2,15 +2,9 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import pickle
-import random
 import warnings
-import zipfile
-from collections.abc import Iterable, Mapping
-from operator import attrgetter
+from collections.abc import Mapping
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -18,28 +12,28 @@ import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback, EventCallback
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, Schedule, TrainFreq
 from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
 
 from sb3_maddpgk.common.agent_groups import AgentGroups, sample_actions
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
-from sb3_maddpgk.common.checks import check_int, non_finite_message
+from sb3_maddpgk.common.checks import check_fraction, check_int, check_train_freq, non_finite_message
 from sb3_maddpgk.common.critic_inputs import (
     critic_input_dim,
     critic_layout,
     gather_critic_input,
     own_action_columns,
 )
+from sb3_maddpgk.common.evaluation import check_eval_envs
 from sb3_maddpgk.common.memory import require_memory
 from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
-from sb3_maddpgk.common.save_util import atomic_sb3_save, atomic_write
+from sb3_maddpgk.common.persistence import PersistenceMixin
 from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
-from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, TeamReward
+from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, as_multi_agent_vec_env
 from sb3_maddpgk.maddpgk.numpy_actors import NumpyActors
 from sb3_maddpgk.maddpgk.numpy_actors import supported as numpy_actors_supported
 from sb3_maddpgk.maddpgk.policies import MADDPGKPolicy
@@ -48,81 +42,7 @@ from sb3_maddpgk.version import __version__
 SelfMADDPGK = TypeVar("SelfMADDPGK", bound="MADDPGK")
 
 
-def _check_fraction(name: str, value: Any, low_open: bool = False) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 <= value <= 1):
-        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
-    if low_open and value == 0:
-        raise ValueError(f"{name} must be in (0, 1], got {value!r}")
-
-
-def _check_train_freq(train_freq: Any) -> int | tuple[int, str]:
-    """SB3's forms: ``n`` (steps) or ``(n, "step" | "episode")`` (a list too, as YAML writes it)."""
-    if isinstance(train_freq, (tuple, list)):
-        if len(train_freq) != 2 or train_freq[1] not in ("step", "episode"):
-            raise ValueError(f'train_freq must be an int or (n, "step" | "episode"), got {train_freq!r}')
-        return check_int("train_freq[0]", train_freq[0]), train_freq[1]
-    return check_int("train_freq", train_freq)
-
-
-def as_multi_agent_vec_env(env: Any) -> MultiAgentVecEnv:
-    """The multi-agent vec env for ``env``: itself, or a PettingZoo ``ParallelEnv`` wrapped in-process.
-
-    :raises TypeError: for anything else (a Gymnasium env, an env id string, an SB3 ``VecEnv``)
-    """
-    if isinstance(env, MultiAgentVecEnv):
-        return env
-    if isinstance(env, TeamReward):
-        raise TypeError(
-            "TeamReward sums the agents' rewards for SB3's evaluation; train on the multi-agent vec env it wraps "
-            "(env.venv), which keeps one reward per agent"
-        )
-    if isinstance(env, str):
-        raise TypeError(f"env={env!r}: pass an environment, not its name; for MPE use wrappers.make_mpe_env({env!r})")
-    if hasattr(env, "possible_agents") and callable(getattr(env, "observation_space", None)):
-        if not callable(getattr(env, "step", None)) or hasattr(env, "agent_selection"):
-            raise TypeError(f"{type(env).__name__} looks like a PettingZoo AEC env: pass its parallel_env() instead")
-        return PettingZooVecEnv([lambda: env])
-    raise TypeError(f"env must be a sb3_maddpgk MultiAgentVecEnv or a PettingZoo ParallelEnv, got {type(env).__name__}")
-
-
-def _callbacks(callback: MaybeCallback):
-    """Every callback in ``callback``: lists, ``CallbackList`` members and ``EventCallback`` children."""
-    if callback is None:
-        return
-    if isinstance(callback, (list, tuple)):
-        for member in callback:
-            yield from _callbacks(member)
-        return
-    yield callback
-    if isinstance(callback, CallbackList):
-        yield from _callbacks(callback.callbacks)
-    if isinstance(callback, EventCallback):
-        yield from _callbacks(callback.callback)
-    if isinstance(callback, EvalCallback):
-        yield from _callbacks(callback.callback_on_new_best)
-
-
-def _check_eval_envs(callback: MaybeCallback, training_env: MultiAgentVecEnv) -> bool:
-    """An ``EvalCallback`` on a multi-agent vec env would fail at its first evaluation on the per-agent rewards:
-    say what to do now instead.
-
-    :return: whether every ``EvalCallback`` evaluates on ``TeamReward`` over the training env's own type (then
-        SB3's warning that the two envs differ in type is a false alarm)
-    """
-    same_type = True
-    for member in _callbacks(callback):
-        if isinstance(member, EvalCallback):
-            if isinstance(member.eval_env, MultiAgentVecEnv):
-                raise ValueError(
-                    "EvalCallback's eval_env reports one reward per agent, and SB3's evaluation needs one per env: "
-                    "wrap it, EvalCallback(TeamReward(eval_env), ...) (from sb3_maddpgk import TeamReward)"
-                )
-            eval_env = member.eval_env
-            same_type &= isinstance(eval_env, TeamReward) and isinstance(training_env, type(eval_env.venv))
-    return same_type
-
-
-class MADDPGK(OffPolicyAlgorithm):
+class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
     """MADDPG-K: each agent's centralised critic sees only the agent and its ``k`` nearest agents.
 
     Paper: "Scalable Neighborhood-Based Multi-Agent Actor-Critic" (Jensen & Goppelsroeder), built on
@@ -233,9 +153,9 @@ class MADDPGK(OffPolicyAlgorithm):
             )
         check_int("learning_starts", learning_starts, minimum=0)
         check_int("gradient_steps", gradient_steps, minimum=-1)
-        train_freq = _check_train_freq(train_freq)
-        _check_fraction("tau", tau, low_open=True)
-        _check_fraction("gamma", gamma)
+        train_freq = check_train_freq(train_freq)
+        check_fraction("tau", tau, low_open=True)
+        check_fraction("gamma", gamma)
         if max_grad_norm is not None and (not isinstance(max_grad_norm, (int, float)) or max_grad_norm <= 0):
             raise ValueError(f"max_grad_norm must be a positive number or None, got {max_grad_norm!r}")
         if not isinstance(actor_regularization, (int, float)) or actor_regularization < 0:
@@ -390,7 +310,7 @@ class MADDPGK(OffPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
-        team_reward_evals = _check_eval_envs(callback, self.env)
+        team_reward_evals = check_eval_envs(callback, self.env)
         reset = reset_num_timesteps or self._last_obs is None
         with warnings.catch_warnings():
             if team_reward_evals:
@@ -738,298 +658,3 @@ class MADDPGK(OffPolicyAlgorithm):
         if force_reset:
             self._last_obs = None
             self._last_neighbors = None
-
-    def save(self, path, exclude: Iterable[str] | None = None, include: Iterable[str] | None = None) -> None:
-        """SB3's ``save`` (its zip format, ``.zip`` added to a name without a suffix), written atomically.
-
-        The zip goes to a temporary file beside ``path`` that is synced to disk and then renamed over it
-        (:func:`~sb3_maddpgk.common.save_util.atomic_write`): a reader, or a run resumed after ``kill -9``, finds
-        the old file or the whole new one. A file object is written as it is.
-
-        :param path: the zip file, or a binary file object
-        :param exclude: attributes to leave out, besides SB3's
-        :param include: attributes to save that SB3 would leave out
-        """
-        save = super().save
-        atomic_sb3_save(path, lambda file: save(file, exclude, include), "zip")
-
-    def save_replay_buffer(self, path) -> None:
-        """SB3's ``save_replay_buffer`` (a pickle, ``.pkl`` added to a name without a suffix), written atomically
-        as :meth:`save` writes the model.
-
-        :param path: the pickle file, or a binary file object
-        :raises ValueError: if the model has no replay buffer
-        """
-        if self.replay_buffer is None:
-            raise ValueError(f"The model has no replay buffer to save to {path!r}")
-        atomic_sb3_save(path, super().save_replay_buffer, "pkl")
-
-    SAVE_FORMAT: ClassVar[int] = 1
-    """Version of what a saved zip holds; a zip of another format is refused (the package version may differ)."""
-
-    @staticmethod
-    def _saved_versions(path) -> tuple[Any, Any]:
-        """``sb3_maddpgk_version`` and ``sb3_maddpgk_save_format`` from a zip's ``data``, without loading it."""
-        file = open_path(path, "r", suffix="zip") if isinstance(path, (str, os.PathLike)) else path
-        position = file.tell() if not isinstance(path, (str, os.PathLike)) else None
-        try:
-            with zipfile.ZipFile(file) as archive:
-                data = json.loads(archive.read("data")) if "data" in archive.namelist() else {}
-        except (zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise ValueError(f"{path!r} is not a model zip: {error}") from error
-        finally:
-            if position is None:
-                file.close()
-            else:
-                file.seek(position)
-        return data.get("sb3_maddpgk_version"), data.get("sb3_maddpgk_save_format")
-
-    @classmethod
-    def load(
-        cls: type[SelfMADDPGK],
-        path,
-        env: Any = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        **kwargs,
-    ) -> SelfMADDPGK:
-        """Load a model saved with :meth:`save` (SB3's zip format), all or nothing.
-
-        The networks and optimisers are read with ``torch.load(weights_only=True)``: tensors only. The zip's
-        ``data`` (SB3's class parameters: the policy class, spaces, schedules) is partly cloudpickled, as in any
-        SB3 zip: load only files you trust.
-
-        :param path: the zip file
-        :param env: env to continue training on (same agents and spaces), or ``None`` to only predict
-        :raises ValueError: if the file is not a model saved by sb3-maddpgk, of this save format, with exactly
-            the tensors of its networks and optimisers (none missing, none extra, of the right shapes), or the
-            env does not match
-        """
-        version, save_format = cls._saved_versions(path)
-        if version is None:
-            raise ValueError(
-                f"{path!r} was not saved by sb3-maddpgk (its data has no sb3_maddpgk_version): "
-                "load an SB3 model with its own class (e.g. stable_baselines3.DDPG.load)"
-            )
-        if save_format is None:
-            save_format = 1  # the first format did not record itself
-        if save_format != cls.SAVE_FORMAT:
-            raise ValueError(
-                f"{path!r} was saved by sb3-maddpgk {version} in save format {save_format}; this is sb3-maddpgk "
-                f"{__version__}, which reads format {cls.SAVE_FORMAT}: load it with sb3-maddpgk {version} "
-                f"(pip install sb3-maddpgk=={version})"
-            )
-        if env is not None:
-            env = as_multi_agent_vec_env(env)
-        try:
-            model = super().load(
-                path,
-                env=env,
-                device=device,
-                custom_objects=custom_objects,
-                print_system_info=print_system_info,
-                force_reset=force_reset,
-                **kwargs,
-            )
-        except pickle.UnpicklingError as error:
-            lines = [line.strip() for line in str(error).splitlines() if "Unsupported global" in line]
-            raise ValueError(
-                f"Could not load an sb3-maddpgk model from {path!r}: a .pth file holds objects other than tensors, "
-                f"which torch.load(weights_only=True) does not run ({lines[0] if lines else type(error).__name__})"
-            ) from error
-        except (ValueError, KeyError, EOFError, RuntimeError) as error:
-            raise ValueError(f"Could not load an sb3-maddpgk model from {path!r}: {error}") from error
-        if env is not None and not model.agent_groups.same_layout(env.agent_groups):
-            raise ValueError(
-                f"The env's agents or spaces differ from those of the model saved in {path!r}: "
-                f"{list(env.agent_groups.agents)} vs {list(model.agent_groups.agents)}"
-            )
-        if version != __version__:
-            warnings.warn(f"{path!r} was saved by sb3-maddpgk {version}, this is {__version__}", stacklevel=2)
-        return model
-
-    def set_parameters(
-        self,
-        load_path_or_dict,
-        exact_match: bool = True,
-        device: th.device | str = "auto",
-    ) -> None:
-        """SB3's ``set_parameters``, all or nothing: every state dict is checked against the model's (its
-        objects, keys and shapes, and each optimiser's parameter groups and moments) before any is loaded.
-
-        :raises RuntimeError: naming what is missing, extra or of another shape (the model is left unchanged)
-        """
-        if isinstance(load_path_or_dict, dict):
-            params = load_path_or_dict
-        else:
-            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
-        objects = self._get_torch_save_params()[0]
-        unknown = sorted(set(params) - set(objects))
-        missing = sorted(set(objects) - set(params))
-        if unknown or (exact_match and missing):
-            raise RuntimeError(
-                f"The saved parameters hold the objects {sorted(params)}, this model has {sorted(objects)}: "
-                f"{'missing ' + str(missing) if missing else ''}{', ' if missing and unknown else ''}"
-                f"{'unknown ' + str(unknown) if unknown else ''}"
-            )
-        for name, state in params.items():
-            _check_state_dict(name, attrgetter(name)(self), state, exact_match)
-        super().set_parameters(params, exact_match=exact_match, device=device)
-
-    def load_replay_buffer(self, path, truncate_last_traj: bool = True) -> None:
-        """SB3's ``load_replay_buffer``, which also checks that the buffer holds this model's agents.
-
-        :raises ValueError: if it is not a :class:`NeighborReplayBuffer` of the model's agents (the model's
-            own buffer is kept)
-        """
-        previous = self.replay_buffer
-        try:
-            super().load_replay_buffer(path, truncate_last_traj)
-        except AssertionError as error:
-            self.replay_buffer = previous
-            raise ValueError(f"{path!r} holds no NeighborReplayBuffer: {error}") from error
-        buffer = self.replay_buffer
-        if not isinstance(buffer, NeighborReplayBuffer):
-            self.replay_buffer = previous
-            raise ValueError(f"{path!r} holds a {type(buffer).__name__}, not a NeighborReplayBuffer")
-        if not buffer.agent_groups.same_layout(self.agent_groups):
-            self.replay_buffer = previous
-            raise ValueError(f"The replay buffer in {path!r} was made for other agents or spaces")
-
-    # the state of a run between two calls of learn -----------------------------------------------------
-
-    TRAINING_STATE_FORMAT: ClassVar[int] = 1
-    _TRAINING_ATTRIBUTES: ClassVar[tuple[str, ...]] = (
-        "_last_obs",
-        "_last_original_obs",
-        "_last_episode_starts",
-        "_last_neighbors",
-        "_episode_num",
-        "_n_updates",
-        "ep_info_buffer",
-        "ep_success_buffer",
-        "action_noise",
-    )
-
-    def get_training_state(self) -> dict[str, Any]:
-        """What the model, its zip and its replay buffer do not hold, and an exact continuation of :meth:`learn`
-        needs: the random generators (python, numpy, torch, the action space's), the last observations and
-        neighbour sets, the episode counters and statistics, the action noise, and the env copies mid-episode
-        (:meth:`MultiAgentVecEnv.get_env_state`; ``None`` for an env that cannot give its state, whose resume
-        then starts new episodes).
-
-        Taken when :meth:`learn` has returned after :meth:`request_stop` (or finished), it continues exactly;
-        taken from inside a rollout (a callback), the rollout's own counters are lost.
-        """
-        env_state = None
-        if self.env is not None:
-            try:
-                env_state = self.env.get_env_state()
-            except (NotImplementedError, TypeError) as error:
-                warnings.warn(f"The env's state is not saved ({error}); a resume starts new episodes", stacklevel=2)
-        return {
-            "format": self.TRAINING_STATE_FORMAT,
-            "sb3_maddpgk_version": __version__,
-            "num_timesteps": self.num_timesteps,
-            "rng": {
-                "python": random.getstate(),
-                "numpy": np.random.get_state(),
-                "torch": th.get_rng_state(),
-                "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() and th.cuda.is_initialized() else None,
-                "action_space": self.action_space.np_random.bit_generator.state,
-                "observation_space": self.observation_space.np_random.bit_generator.state,
-            },
-            "attributes": {name: getattr(self, name, None) for name in self._TRAINING_ATTRIBUTES},
-            "env": env_state,
-        }
-
-    def set_training_state(self, state: Mapping[str, Any]) -> None:
-        """Put back a :meth:`get_training_state`, after loading the model and its replay buffer, so that
-        ``learn(..., reset_num_timesteps=False)`` goes on as the run would have.
-
-        :raises ValueError: if it is not a training state, or one of another step count, or of another env
-            (checked before anything is changed)
-        """
-        if not isinstance(state, Mapping) or state.get("format") != self.TRAINING_STATE_FORMAT:
-            found = state.get("format") if isinstance(state, Mapping) else type(state).__name__
-            raise ValueError(
-                f"Not a training state of format {self.TRAINING_STATE_FORMAT} (found {found!r}): "
-                "save it with MADDPGK.save_training_state"
-            )
-        if state["num_timesteps"] != self.num_timesteps:
-            raise ValueError(
-                f"The training state is of step {state['num_timesteps']}, the model is at step {self.num_timesteps}: "
-                "load the model saved together with it"
-            )
-        if state["env"] is not None:
-            if self.env is None:
-                raise ValueError("The training state holds an env's state: load the model with env=...")
-            self.env.set_env_state(state["env"])
-        rng = state["rng"]
-        random.setstate(rng["python"])
-        np.random.set_state(rng["numpy"])
-        th.set_rng_state(rng["torch"])
-        if rng["cuda"] is not None and th.cuda.is_available():
-            th.cuda.set_rng_state_all(rng["cuda"])
-        self.action_space.np_random.bit_generator.state = rng["action_space"]
-        self.observation_space.np_random.bit_generator.state = rng["observation_space"]
-        for name, value in state["attributes"].items():
-            if state["env"] is None and name in ("_last_obs", "_last_original_obs", "_last_neighbors"):
-                continue  # the env starts anew: learn resets it
-            setattr(self, name, value)
-        if state["env"] is None:
-            self._last_obs = None
-
-    def save_training_state(self, path) -> None:
-        """:meth:`get_training_state`, pickled to ``path`` atomically. A pickle, like the replay buffer: load
-        only files you trust."""
-        state = self.get_training_state()
-        atomic_write(path, lambda file: pickle.dump(state, file, protocol=pickle.HIGHEST_PROTOCOL))
-
-    def load_training_state(self, path) -> None:
-        """:meth:`set_training_state` from a file of :meth:`save_training_state`.
-
-        :raises ValueError: see :meth:`set_training_state`; also if the file holds no training state
-        """
-        try:
-            with open(path, "rb") as file:
-                state = pickle.load(file)
-        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError) as error:
-            raise ValueError(f"{path!r} holds no training state: {error}") from error
-        self.set_training_state(state)
-
-
-def _check_state_dict(name: str, target: Any, state: Any, exact_match: bool) -> None:
-    """:raises RuntimeError: if ``state`` cannot be loaded into ``target`` (a module or an optimiser) whole"""
-    if not isinstance(state, Mapping):
-        raise RuntimeError(f"The saved {name} is a {type(state).__name__}, not a state dict")
-    if isinstance(target, th.optim.Optimizer):
-        ours = [len(group["params"]) for group in target.param_groups]
-        theirs = [len(group.get("params", ())) for group in state.get("param_groups", ())]
-        if ours != theirs:
-            raise RuntimeError(f"The saved {name} optimises parameter groups of sizes {theirs}, this model's {ours}")
-        parameters = [p for group in target.param_groups for p in group["params"]]
-        for index, moments in (state.get("state") or {}).items():
-            if not isinstance(index, int) or not 0 <= index < len(parameters):
-                raise RuntimeError(f"The saved {name} holds the state of parameter {index!r}, it has {len(parameters)}")
-            for key, value in moments.items():
-                if th.is_tensor(value) and value.dim() > 0 and value.shape != parameters[index].shape:
-                    raise RuntimeError(
-                        f"The saved {name} holds {key} of shape {tuple(value.shape)} for a parameter of shape "
-                        f"{tuple(parameters[index].shape)}"
-                    )
-        return
-    own = target.state_dict()
-    missing = sorted(set(own) - set(state)) if exact_match else []
-    unknown = sorted(set(state) - set(own)) if exact_match else []
-    shapes = [
-        f"{key} {tuple(state[key].shape)} (the model's {tuple(value.shape)})"
-        for key, value in own.items()
-        if key in state and th.is_tensor(state[key]) and state[key].shape != value.shape
-    ]
-    if missing or unknown or shapes:
-        parts = [f"missing {missing}" if missing else "", f"unknown {unknown}" if unknown else ""]
-        parts.append(f"other shapes: {', '.join(shapes)}" if shapes else "")
-        raise RuntimeError(f"The saved {name} does not fit the model: {'; '.join(p for p in parts if p)}")

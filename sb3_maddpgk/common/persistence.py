@@ -1,0 +1,327 @@
+"""Saving and loading a multi-agent off-policy algorithm: SB3's zip and buffer formats, written atomically and
+read all or nothing, and the training state that lets a later process continue :meth:`learn` exactly."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import random
+import warnings
+import zipfile
+from collections.abc import Iterable, Mapping
+from operator import attrgetter
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.save_util import load_from_zip_file, open_path
+
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer
+from sb3_maddpgk.common.save_util import atomic_sb3_save, atomic_write
+from sb3_maddpgk.common.vec_env import as_multi_agent_vec_env
+from sb3_maddpgk.version import __version__
+
+SelfPersistence = TypeVar("SelfPersistence", bound="PersistenceMixin")
+
+
+class PersistenceMixin:
+    """Saving and loading for an SB3 ``OffPolicyAlgorithm`` of many agents (listed before it among the bases):
+    SB3's ``save``, ``load``, ``set_parameters`` and replay buffer methods, atomic and all or nothing, and the
+    training state. The algorithm has ``agent_groups`` and a :class:`NeighborReplayBuffer`.
+    """
+
+    def save(self, path, exclude: Iterable[str] | None = None, include: Iterable[str] | None = None) -> None:
+        """SB3's ``save`` (its zip format, ``.zip`` added to a name without a suffix), written atomically.
+
+        The zip goes to a temporary file beside ``path`` that is synced to disk and then renamed over it
+        (:func:`~sb3_maddpgk.common.save_util.atomic_write`): a reader, or a run resumed after ``kill -9``, finds
+        the old file or the whole new one. A file object is written as it is.
+
+        :param path: the zip file, or a binary file object
+        :param exclude: attributes to leave out, besides SB3's
+        :param include: attributes to save that SB3 would leave out
+        """
+        save = super().save
+        atomic_sb3_save(path, lambda file: save(file, exclude, include), "zip")
+
+    def save_replay_buffer(self, path) -> None:
+        """SB3's ``save_replay_buffer`` (a pickle, ``.pkl`` added to a name without a suffix), written atomically
+        as :meth:`save` writes the model.
+
+        :param path: the pickle file, or a binary file object
+        :raises ValueError: if the model has no replay buffer
+        """
+        if self.replay_buffer is None:
+            raise ValueError(f"The model has no replay buffer to save to {path!r}")
+        atomic_sb3_save(path, super().save_replay_buffer, "pkl")
+
+    SAVE_FORMAT: ClassVar[int] = 1
+    """Version of what a saved zip holds; a zip of another format is refused (the package version may differ)."""
+
+    @staticmethod
+    def _saved_versions(path) -> tuple[Any, Any]:
+        """``sb3_maddpgk_version`` and ``sb3_maddpgk_save_format`` from a zip's ``data``, without loading it."""
+        file = open_path(path, "r", suffix="zip") if isinstance(path, (str, os.PathLike)) else path
+        position = file.tell() if not isinstance(path, (str, os.PathLike)) else None
+        try:
+            with zipfile.ZipFile(file) as archive:
+                data = json.loads(archive.read("data")) if "data" in archive.namelist() else {}
+        except (zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ValueError(f"{path!r} is not a model zip: {error}") from error
+        finally:
+            if position is None:
+                file.close()
+            else:
+                file.seek(position)
+        return data.get("sb3_maddpgk_version"), data.get("sb3_maddpgk_save_format")
+
+    @classmethod
+    def load(
+        cls: type[SelfPersistence],
+        path,
+        env: Any = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs,
+    ) -> SelfPersistence:
+        """Load a model saved with :meth:`save` (SB3's zip format), all or nothing.
+
+        The networks and optimisers are read with ``torch.load(weights_only=True)``: tensors only. The zip's
+        ``data`` (SB3's class parameters: the policy class, spaces, schedules) is partly cloudpickled, as in any
+        SB3 zip: load only files you trust.
+
+        :param path: the zip file
+        :param env: env to continue training on (same agents and spaces), or ``None`` to only predict
+        :raises ValueError: if the file is not a model saved by sb3-maddpgk, of this save format, with exactly
+            the tensors of its networks and optimisers (none missing, none extra, of the right shapes), or the
+            env does not match
+        """
+        version, save_format = cls._saved_versions(path)
+        if version is None:
+            raise ValueError(
+                f"{path!r} was not saved by sb3-maddpgk (its data has no sb3_maddpgk_version): "
+                "load an SB3 model with its own class (e.g. stable_baselines3.DDPG.load)"
+            )
+        if save_format is None:
+            save_format = 1  # the first format did not record itself
+        if save_format != cls.SAVE_FORMAT:
+            raise ValueError(
+                f"{path!r} was saved by sb3-maddpgk {version} in save format {save_format}; this is sb3-maddpgk "
+                f"{__version__}, which reads format {cls.SAVE_FORMAT}: load it with sb3-maddpgk {version} "
+                f"(pip install sb3-maddpgk=={version})"
+            )
+        if env is not None:
+            env = as_multi_agent_vec_env(env)
+        try:
+            model = super().load(
+                path,
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        except pickle.UnpicklingError as error:
+            lines = [line.strip() for line in str(error).splitlines() if "Unsupported global" in line]
+            raise ValueError(
+                f"Could not load an sb3-maddpgk model from {path!r}: a .pth file holds objects other than tensors, "
+                f"which torch.load(weights_only=True) does not run ({lines[0] if lines else type(error).__name__})"
+            ) from error
+        except (ValueError, KeyError, EOFError, RuntimeError) as error:
+            raise ValueError(f"Could not load an sb3-maddpgk model from {path!r}: {error}") from error
+        if env is not None and not model.agent_groups.same_layout(env.agent_groups):
+            raise ValueError(
+                f"The env's agents or spaces differ from those of the model saved in {path!r}: "
+                f"{list(env.agent_groups.agents)} vs {list(model.agent_groups.agents)}"
+            )
+        if version != __version__:
+            warnings.warn(f"{path!r} was saved by sb3-maddpgk {version}, this is {__version__}", stacklevel=2)
+        return model
+
+    def set_parameters(
+        self,
+        load_path_or_dict,
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``, all or nothing: every state dict is checked against the model's (its
+        objects, keys and shapes, and each optimiser's parameter groups and moments) before any is loaded.
+
+        :raises RuntimeError: naming what is missing, extra or of another shape (the model is left unchanged)
+        """
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+        else:
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        objects = self._get_torch_save_params()[0]
+        unknown = sorted(set(params) - set(objects))
+        missing = sorted(set(objects) - set(params))
+        if unknown or (exact_match and missing):
+            raise RuntimeError(
+                f"The saved parameters hold the objects {sorted(params)}, this model has {sorted(objects)}: "
+                f"{'missing ' + str(missing) if missing else ''}{', ' if missing and unknown else ''}"
+                f"{'unknown ' + str(unknown) if unknown else ''}"
+            )
+        for name, state in params.items():
+            check_state_dict(name, attrgetter(name)(self), state, exact_match)
+        super().set_parameters(params, exact_match=exact_match, device=device)
+
+    def load_replay_buffer(self, path, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer``, which also checks that the buffer holds this model's agents.
+
+        :raises ValueError: if it is not a :class:`NeighborReplayBuffer` of the model's agents (the model's
+            own buffer is kept)
+        """
+        previous = self.replay_buffer
+        try:
+            super().load_replay_buffer(path, truncate_last_traj)
+        except AssertionError as error:
+            self.replay_buffer = previous
+            raise ValueError(f"{path!r} holds no NeighborReplayBuffer: {error}") from error
+        buffer = self.replay_buffer
+        if not isinstance(buffer, NeighborReplayBuffer):
+            self.replay_buffer = previous
+            raise ValueError(f"{path!r} holds a {type(buffer).__name__}, not a NeighborReplayBuffer")
+        if not buffer.agent_groups.same_layout(self.agent_groups):
+            self.replay_buffer = previous
+            raise ValueError(f"The replay buffer in {path!r} was made for other agents or spaces")
+
+    # the state of a run between two calls of learn -----------------------------------------------------
+
+    TRAINING_STATE_FORMAT: ClassVar[int] = 1
+    _TRAINING_ATTRIBUTES: ClassVar[tuple[str, ...]] = (
+        "_last_obs",
+        "_last_original_obs",
+        "_last_episode_starts",
+        "_last_neighbors",
+        "_episode_num",
+        "_n_updates",
+        "ep_info_buffer",
+        "ep_success_buffer",
+        "action_noise",
+    )
+
+    def get_training_state(self) -> dict[str, Any]:
+        """What the model, its zip and its replay buffer do not hold, and an exact continuation of :meth:`learn`
+        needs: the random generators (python, numpy, torch, the action space's), the last observations and
+        neighbour sets, the episode counters and statistics, the action noise, and the env copies mid-episode
+        (:meth:`MultiAgentVecEnv.get_env_state`; ``None`` for an env that cannot give its state, whose resume
+        then starts new episodes).
+
+        Taken when :meth:`learn` has returned after :meth:`request_stop` (or finished), it continues exactly;
+        taken from inside a rollout (a callback), the rollout's own counters are lost.
+        """
+        env_state = None
+        if self.env is not None:
+            try:
+                env_state = self.env.get_env_state()
+            except (NotImplementedError, TypeError) as error:
+                warnings.warn(f"The env's state is not saved ({error}); a resume starts new episodes", stacklevel=2)
+        return {
+            "format": self.TRAINING_STATE_FORMAT,
+            "sb3_maddpgk_version": __version__,
+            "num_timesteps": self.num_timesteps,
+            "rng": {
+                "python": random.getstate(),
+                "numpy": np.random.get_state(),
+                "torch": th.get_rng_state(),
+                "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() and th.cuda.is_initialized() else None,
+                "action_space": self.action_space.np_random.bit_generator.state,
+                "observation_space": self.observation_space.np_random.bit_generator.state,
+            },
+            "attributes": {name: getattr(self, name, None) for name in self._TRAINING_ATTRIBUTES},
+            "env": env_state,
+        }
+
+    def set_training_state(self, state: Mapping[str, Any]) -> None:
+        """Put back a :meth:`get_training_state`, after loading the model and its replay buffer, so that
+        ``learn(..., reset_num_timesteps=False)`` goes on as the run would have.
+
+        :raises ValueError: if it is not a training state, or one of another step count, or of another env
+            (checked before anything is changed)
+        """
+        if not isinstance(state, Mapping) or state.get("format") != self.TRAINING_STATE_FORMAT:
+            found = state.get("format") if isinstance(state, Mapping) else type(state).__name__
+            raise ValueError(
+                f"Not a training state of format {self.TRAINING_STATE_FORMAT} (found {found!r}): "
+                "save it with MADDPGK.save_training_state"
+            )
+        if state["num_timesteps"] != self.num_timesteps:
+            raise ValueError(
+                f"The training state is of step {state['num_timesteps']}, the model is at step {self.num_timesteps}: "
+                "load the model saved together with it"
+            )
+        if state["env"] is not None:
+            if self.env is None:
+                raise ValueError("The training state holds an env's state: load the model with env=...")
+            self.env.set_env_state(state["env"])
+        rng = state["rng"]
+        random.setstate(rng["python"])
+        np.random.set_state(rng["numpy"])
+        th.set_rng_state(rng["torch"])
+        if rng["cuda"] is not None and th.cuda.is_available():
+            th.cuda.set_rng_state_all(rng["cuda"])
+        self.action_space.np_random.bit_generator.state = rng["action_space"]
+        self.observation_space.np_random.bit_generator.state = rng["observation_space"]
+        for name, value in state["attributes"].items():
+            if state["env"] is None and name in ("_last_obs", "_last_original_obs", "_last_neighbors"):
+                continue  # the env starts anew: learn resets it
+            setattr(self, name, value)
+        if state["env"] is None:
+            self._last_obs = None
+
+    def save_training_state(self, path) -> None:
+        """:meth:`get_training_state`, pickled to ``path`` atomically. A pickle, like the replay buffer: load
+        only files you trust."""
+        state = self.get_training_state()
+        atomic_write(path, lambda file: pickle.dump(state, file, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def load_training_state(self, path) -> None:
+        """:meth:`set_training_state` from a file of :meth:`save_training_state`.
+
+        :raises ValueError: see :meth:`set_training_state`; also if the file holds no training state
+        """
+        try:
+            with open(path, "rb") as file:
+                state = pickle.load(file)
+        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError) as error:
+            raise ValueError(f"{path!r} holds no training state: {error}") from error
+        self.set_training_state(state)
+
+
+def check_state_dict(name: str, target: Any, state: Any, exact_match: bool) -> None:
+    """:raises RuntimeError: if ``state`` cannot be loaded into ``target`` (a module or an optimiser) whole"""
+    if not isinstance(state, Mapping):
+        raise RuntimeError(f"The saved {name} is a {type(state).__name__}, not a state dict")
+    if isinstance(target, th.optim.Optimizer):
+        ours = [len(group["params"]) for group in target.param_groups]
+        theirs = [len(group.get("params", ())) for group in state.get("param_groups", ())]
+        if ours != theirs:
+            raise RuntimeError(f"The saved {name} optimises parameter groups of sizes {theirs}, this model's {ours}")
+        parameters = [p for group in target.param_groups for p in group["params"]]
+        for index, moments in (state.get("state") or {}).items():
+            if not isinstance(index, int) or not 0 <= index < len(parameters):
+                raise RuntimeError(f"The saved {name} holds the state of parameter {index!r}, it has {len(parameters)}")
+            for key, value in moments.items():
+                if th.is_tensor(value) and value.dim() > 0 and value.shape != parameters[index].shape:
+                    raise RuntimeError(
+                        f"The saved {name} holds {key} of shape {tuple(value.shape)} for a parameter of shape "
+                        f"{tuple(parameters[index].shape)}"
+                    )
+        return
+    own = target.state_dict()
+    missing = sorted(set(own) - set(state)) if exact_match else []
+    unknown = sorted(set(state) - set(own)) if exact_match else []
+    shapes = [
+        f"{key} {tuple(state[key].shape)} (the model's {tuple(value.shape)})"
+        for key, value in own.items()
+        if key in state and th.is_tensor(state[key]) and state[key].shape != value.shape
+    ]
+    if missing or unknown or shapes:
+        parts = [f"missing {missing}" if missing else "", f"unknown {unknown}" if unknown else ""]
+        parts.append(f"other shapes: {', '.join(shapes)}" if shapes else "")
+        raise RuntimeError(f"The saved {name} does not fit the model: {'; '.join(p for p in parts if p)}")
