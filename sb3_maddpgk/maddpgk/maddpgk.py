@@ -19,8 +19,8 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, Schedule, TrainFreq
 from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
 
-from sb3_maddpgk.common.agent_groups import AgentGroups, sample_actions
-from sb3_maddpgk.common.buffers import NeighborReplayBuffer
+from sb3_maddpgk.common.agent_groups import AgentGroup, AgentGroups, sample_actions
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer, NeighborReplayBufferSamples
 from sb3_maddpgk.common.checks import check_fraction, check_int, check_train_freq, non_finite_message
 from sb3_maddpgk.common.critic_inputs import (
     critic_input_dim,
@@ -255,6 +255,10 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         else:
             self._static_neighbors = th.arange(groups.n_agents, device=self.device)[None, :, None]
         self._dynamic_neighbors = dynamic
+        # Large gather intermediates, written again at every update instead of allocated (not saved).
+        self._gather_workspace: dict[tuple[str, str], dict] = {
+            (when, group.name): {} for group in groups for when in ("now", "next")
+        }
         if self.replay_buffer is None:
             self.replay_buffer = self.replay_buffer_class(
                 self.buffer_size,
@@ -518,77 +522,97 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         policy = self.policy
         policy.set_training_mode(True)
         self._update_learning_rate(policy.optimizers)
-        # Large gather intermediates, written again at every update instead of allocated (not saved).
-        workspace = self.__dict__.setdefault("_gather_workspace", {})
-        actor_losses: dict[str, list[float]] = {name: [] for name in self.agent_groups.names}
         critic_losses: dict[str, list[float]] = {name: [] for name in self.agent_groups.names}
+        actor_losses: dict[str, list[float]] = {name: [] for name in self.agent_groups.names}
         for _ in range(gradient_steps):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size)
             with th.no_grad():
                 next_actions = policy.critic_actions(data.next_observations, target=True, explore=True)
             for group in self.agent_groups:
-                name, layout, rows = group.name, self.critic_layouts[group.name], policy.group_indices(group.name)
                 neighbors = self._group_neighbors(data.neighbors, group, batch_size)
-                next_neighbors = self._group_neighbors(data.next_neighbors, group, batch_size)
-
-                with th.no_grad():
-                    next_input = gather_critic_input(
-                        data.next_observations,
-                        next_actions,
-                        next_neighbors,
-                        group,
-                        self.agent_groups,
-                        layout,
-                        workspace=workspace.setdefault(("next", name), {}),
-                    )
-                    next_q = policy.critic_targets[name](next_input)  # [m, B]
-                    rewards = data.rewards.index_select(1, rows).T
-                    dones = data.dones.index_select(1, rows).T
-                    target_q = rewards + self.gamma * (1.0 - dones) * next_q
-
-                # Each agent's loss is its own mean; summing keeps per-agent gradients (and their clipping) separate.
-                critic_input = gather_critic_input(
-                    data.observations,
-                    data.actions,
-                    neighbors,
-                    group,
-                    self.agent_groups,
-                    layout,
-                    workspace=workspace.setdefault(("now", name), {}),
-                )
-                q = policy.critics[name](critic_input)
-                critic_loss = F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum()
-                critic_value = self._finite_loss(critic_loss, "critic", name, data.rewards)
-                self._clipped_step(policy.critics[name], critic_loss)
-
-                # Only the agent's own action is replaced by its actor's; the neighbours' come from the buffer.
-                own_obs = policy.group_observations(data.observations, name)
-                raw = policy.actors[name](own_obs)
-                own_actions = policy.actors[name].action_head.critic_action(raw, explore=True)
-                columns = own_action_columns(neighbors, group, self.agent_groups, layout)
-                if columns is None:
-                    q_pi = policy.critics[name](
-                        gather_critic_input(
-                            data.observations, data.actions, neighbors, group, self.agent_groups, layout, own_actions
-                        )
-                    )
-                else:
-                    # The same input, its own-action columns changed through the first layer alone: no second
-                    # gather, and the gradient reaches the actor through action_dim columns, not the whole input.
-                    stored = critic_input.gather(2, columns.unsqueeze(1).expand(-1, batch_size, -1))
-                    q_pi = policy.critics[name](critic_input, own_actions - stored, columns)
-                regularizer = policy.actors[name].action_head.regularizer(raw)
-                actor_loss = (-q_pi.mean(dim=1) + self.actor_regularization * regularizer).sum()
-                actor_value = self._finite_loss(actor_loss, "actor", name, data.rewards)
-                self._clipped_step(policy.actors[name], actor_loss)
-
-                critic_losses[name].append(critic_value / group.size)
-                actor_losses[name].append(actor_value / group.size)
+                critic_loss, critic_input = self._critic_update(group, data, next_actions, neighbors)
+                actor_loss = self._actor_update(group, data, critic_input, neighbors)
+                critic_losses[group.name].append(critic_loss / group.size)
+                actor_losses[group.name].append(actor_loss / group.size)
 
             polyak_update(policy.critics.parameters(), policy.critic_targets.parameters(), self.tau)
             polyak_update(policy.actors.parameters(), policy.actor_targets.parameters(), self.tau)
+        self._record_losses(critic_losses, actor_losses)
 
+    def _critic_update(
+        self, group: AgentGroup, data: NeighborReplayBufferSamples, next_actions: th.Tensor, neighbors: th.Tensor | None
+    ) -> tuple[float, th.Tensor]:
+        """One optimiser step of the group's critics towards ``r + gamma (1 - done) Q'(x', a')``, the target
+        critics' input gathered through the next neighbour sets.
+
+        :return: the loss (summed over the group's agents) and the critic input, which the actor update reuses
+        """
+        policy, name, layout = self.policy, group.name, self.critic_layouts[group.name]
+        rows = policy.group_indices(name)
+        next_neighbors = self._group_neighbors(data.next_neighbors, group, len(data.observations))
+        with th.no_grad():
+            next_input = gather_critic_input(
+                data.next_observations,
+                next_actions,
+                next_neighbors,
+                group,
+                self.agent_groups,
+                layout,
+                workspace=self._gather_workspace[("next", name)],
+            )
+            next_q = policy.critic_targets[name](next_input)  # [m, B]
+            rewards = data.rewards.index_select(1, rows).T
+            dones = data.dones.index_select(1, rows).T
+            target_q = rewards + self.gamma * (1.0 - dones) * next_q
+
+        critic_input = gather_critic_input(
+            data.observations,
+            data.actions,
+            neighbors,
+            group,
+            self.agent_groups,
+            layout,
+            workspace=self._gather_workspace[("now", name)],
+        )
+        q = policy.critics[name](critic_input)
+        # Each agent's loss is its own mean; summing keeps per-agent gradients (and their clipping) separate.
+        loss = F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum()
+        value = self._finite_loss(loss, "critic", name, data.rewards)
+        self._clipped_step(policy.critics[name], loss)
+        return value, critic_input
+
+    def _actor_update(
+        self, group: AgentGroup, data: NeighborReplayBufferSamples, critic_input: th.Tensor, neighbors: th.Tensor | None
+    ) -> float:
+        """One optimiser step of the group's actors up the gradient of their critics, where only each agent's own
+        action is replaced by its actor's; the neighbours' come from the buffer.
+
+        :return: the loss (summed over the group's agents)
+        """
+        policy, name, layout = self.policy, group.name, self.critic_layouts[group.name]
+        actor = policy.actors[name]
+        raw = actor(policy.group_observations(data.observations, name))
+        own_actions = actor.action_head.critic_action(raw, explore=True)
+        columns = own_action_columns(neighbors, group, self.agent_groups, layout)
+        if columns is None:
+            q_pi = policy.critics[name](
+                gather_critic_input(
+                    data.observations, data.actions, neighbors, group, self.agent_groups, layout, own_actions
+                )
+            )
+        else:
+            # The same input, its own-action columns changed through the first layer alone: no second
+            # gather, and the gradient reaches the actor through action_dim columns, not the whole input.
+            stored = critic_input.gather(2, columns.unsqueeze(1).expand(-1, len(data.observations), -1))
+            q_pi = policy.critics[name](critic_input, own_actions - stored, columns)
+        loss = (-q_pi.mean(dim=1) + self.actor_regularization * actor.action_head.regularizer(raw)).sum()
+        value = self._finite_loss(loss, "actor", name, data.rewards)
+        self._clipped_step(actor, loss)
+        return value
+
+    def _record_losses(self, critic_losses: Mapping[str, list[float]], actor_losses: Mapping[str, list[float]]) -> None:
+        """The per-agent mean losses of the update, over all agents and (with several groups) per group."""
         self.logger.record("train/n_updates", self._n_updates)
         sizes = {g.name: g.size for g in self.agent_groups}
         n = self.agent_groups.n_agents
