@@ -16,10 +16,12 @@ from sb3_maddpgk.common.save_util import (
     sb3_save_path,
     temporaries_of,
 )
+from tests.conftest import tiny
 from wrappers import make_mpe_env
 from zoo.callbacks import newest_checkpoint, save_checkpoint
 
-TINY = dict(learning_starts=10, batch_size=8, buffer_size=200, policy_kwargs=dict(net_arch=[8]))
+# Learning from step 10: a learn(20) makes an update, and the files saved after it hold a trained model.
+TINY = tiny(learning_starts=10)
 
 
 @pytest.fixture(scope="module")

@@ -20,19 +20,11 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_maddpgk import IDDPG, MADDPG, MADDPGK, TeamReward
 from sb3_maddpgk.common.evaluation import evaluate_policy
+from tests.conftest import spread, tiny
 from wrappers import make_mpe_env
 
-FAST = {
-    "learning_starts": 50,
-    "batch_size": 32,
-    "train_freq": 25,
-    "buffer_size": 2000,
-    "policy_kwargs": {"net_arch": [16]},
-}
-
-
-def spread(seed=0, **kwargs):
-    return make_mpe_env("simple_spread_v4", N=3, seed=seed, **kwargs)
+# Room for all of the up to 2,000 steps a run stopped by a callback may take.
+FAST = tiny(buffer_size=2000)
 
 
 @pytest.fixture

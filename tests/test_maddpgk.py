@@ -8,10 +8,12 @@ from sb3_maddpgk import IDDPG, MADDPG, MADDPGK, __version__
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from sb3_maddpgk.common.neighbors import Embedding, Lookahead
 from sb3_maddpgk.common.vec_env import PettingZooVecEnv
+from tests.conftest import tiny
 from tests.toy_envs import LineWorld
 from wrappers import make_mpe_env, mpe_positions_and_velocities
 
-TINY = dict(learning_starts=40, batch_size=32, train_freq=20, buffer_size=1000, policy_kwargs=dict(net_arch=[16]))
+# Learning from step 40, an update every 20 steps: a learn(60) makes updates.
+TINY = tiny(learning_starts=40, train_freq=20)
 
 ENVS = {
     "simple_spread_v4": ({"N": 3}, {"agent": 1}),

@@ -2,17 +2,10 @@ import numpy as np
 from stable_baselines3.common import callbacks as sb3_callbacks
 
 from sb3_maddpgk import MADDPGK
-from tests.zoo_fast import FAST_HYPERPARAMS
-from wrappers import make_mpe_env
+from tests.conftest import spread, tiny
 from zoo import callbacks
-from zoo.config import parse_kv
 
-# The zoo tests' budget, as constructor arguments.
-FAST = parse_kv(FAST_HYPERPARAMS[1:])
-
-
-def spread(seed=0, **kwargs):
-    return make_mpe_env("simple_spread_v4", N=3, seed=seed, **kwargs)
+FAST = tiny()
 
 
 class Count(sb3_callbacks.BaseCallback):
