@@ -1,5 +1,8 @@
+import numpy as np
 import pytest
 import torch as th
+
+from sb3_maddpgk.common.agent_groups import sample_actions
 
 
 def tiny(**overrides) -> dict:
@@ -15,6 +18,12 @@ def spread(seed=0, **kwargs):
     from wrappers import make_mpe_env  # imported here: most test files never make an MPE env
 
     return make_mpe_env("simple_spread_v4", N=3, seed=seed, **kwargs)
+
+
+def random_actions(venv) -> np.ndarray:
+    """Uniform random actions of every copy of ``venv``, drawn from ``venv.action_space`` (which
+    ``venv.action_space.seed(seed)`` makes the same each run)."""
+    return sample_actions(venv.action_space, venv.num_envs)
 
 
 @pytest.fixture(autouse=True, scope="session")

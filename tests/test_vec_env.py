@@ -2,22 +2,16 @@ import numpy as np
 import pytest
 
 from sb3_maddpgk.common.vec_env import EnvWorkerError, PettingZooVecEnv, SubprocPettingZooVecEnv
+from tests.conftest import random_actions
 from tests.toy_envs import LineWorld
 from wrappers import make_mpe_env
 
 
-def _random_actions(venv, rng):
-    space = venv.action_space
-    if hasattr(space, "nvec"):
-        return rng.integers(0, space.nvec, size=(venv.num_envs, len(space.nvec)))
-    return rng.uniform(space.low, space.high, size=(venv.num_envs, *space.shape)).astype(np.float32)
-
-
 def _rollout(venv, seed, steps):
-    rng = np.random.default_rng(123)
+    venv.action_space.seed(123)
     trajectory = [venv.reset(seed=seed)]
     for _ in range(steps):
-        obs, rewards, dones, infos = venv.step(_random_actions(venv, rng))
+        obs, rewards, dones, infos = venv.step(random_actions(venv))
         trajectory += [obs, rewards, dones.astype(np.float32), venv.positions()]
     return trajectory
 
@@ -42,7 +36,8 @@ def test_stacked_shapes(name, kwargs, n_agents, obs_dims, continuous):
     # padding columns of narrower groups are zero
     for i, width in enumerate(obs_dims):
         assert np.all(obs[:, i, width:] == 0)
-    actions = _random_actions(venv, np.random.default_rng(0))
+    venv.action_space.seed(0)
+    actions = random_actions(venv)
     assert actions.shape == ((2, n_agents) if not continuous else (2, n_agents, 5))
     obs, rewards, dones, infos = venv.step(actions)
     assert rewards.shape == (2, n_agents) and dones.shape == (2,)
@@ -55,8 +50,9 @@ def test_stacked_shapes(name, kwargs, n_agents, obs_dims, continuous):
 def test_positions_are_the_simulator_state(name, kwargs):
     venv = make_mpe_env(name, n_envs=2, **kwargs)
     venv.reset(seed=3)
+    venv.action_space.seed(1)
     for _ in range(3):
-        venv.step(_random_actions(venv, np.random.default_rng(1)))
+        venv.step(random_actions(venv))
         for e, env in enumerate(venv.envs):
             world = env.unwrapped.world
             expected = np.stack([agent.state.p_pos for agent in world.agents])
@@ -66,10 +62,10 @@ def test_positions_are_the_simulator_state(name, kwargs):
 def test_auto_reset_returns_terminal_observation_and_flags_truncation():
     venv = make_mpe_env("simple_spread_v4", n_envs=1, N=3, max_cycles=4)
     venv.reset(seed=0)
-    rng = np.random.default_rng(0)
+    venv.action_space.seed(0)
     total = np.zeros(3)
     for t in range(4):
-        actions = _random_actions(venv, rng)
+        actions = random_actions(venv)
         before = venv.positions()[0].copy()
         obs, rewards, dones, infos = venv.step(actions)
         total += rewards[0]
@@ -153,9 +149,9 @@ def test_subprocess_seed_argument_seeds_like_in_process():
             firsts[seed] = subproc.reset()
             np.testing.assert_array_equal(firsts[seed], dummy.reset())
             np.testing.assert_array_equal(subproc.positions(), dummy.positions())
-            rng = np.random.default_rng(0)
+            dummy.action_space.seed(0)
             for _ in range(5):
-                actions = _random_actions(dummy, rng)
+                actions = random_actions(dummy)
                 for x, y in zip(subproc.step(actions)[:3], dummy.step(actions)[:3]):
                     np.testing.assert_array_equal(x, y)
     finally:

@@ -7,17 +7,10 @@ import pytest
 import torch as th
 from gymnasium import spaces
 
+from tests.conftest import random_actions
 from wrappers import make_vmas_env
 
 N_ENVS = 8
-
-
-def _random_actions(env, rng: np.random.Generator) -> np.ndarray:
-    space = env.action_space
-    if isinstance(space, spaces.MultiDiscrete):
-        return rng.integers(0, space.nvec, size=(env.num_envs, *space.shape))
-    return rng.uniform(space.low, space.high, size=(env.num_envs, *space.shape)).astype(np.float32)
-
 
 vmas = pytest.importorskip("vmas")
 
@@ -35,7 +28,8 @@ def test_spaces_shapes_and_dtypes(continuous):
         assert list(env.action_space.nvec) == [9, 9, 9]
     obs = env.reset()
     assert obs.shape == (N_ENVS, 3, 14) and obs.dtype == np.float32
-    obs, rewards, dones, infos = env.step(_random_actions(env, np.random.default_rng(0)))
+    env.action_space.seed(0)
+    obs, rewards, dones, infos = env.step(random_actions(env))
     assert obs.shape == (N_ENVS, 3, 14) and obs.dtype == np.float32
     assert rewards.shape == (N_ENVS, 3) and rewards.dtype == np.float32
     assert dones.shape == (N_ENVS,) and dones.dtype == bool and not dones.any()
@@ -49,11 +43,11 @@ def test_positions_are_the_agents_state():
     # simple_spread's observation starts with the agent's own absolute position: an independent reading of it
     env = make_vmas_env("simple_spread", n_envs=N_ENVS, N=4, seed=1)
     obs = env.reset()
-    rng = np.random.default_rng(1)
+    env.action_space.seed(1)
     for _ in range(3):
         np.testing.assert_allclose(env.positions(), obs[:, :, :2], atol=1e-6)
         np.testing.assert_array_equal(env.positions()[:, 2], env.env.agents[2].state.pos.numpy())
-        obs, *_ = env.step(_random_actions(env, rng))
+        obs, *_ = env.step(random_actions(env))
 
 
 def test_scenario_infos_are_each_copys_own():
@@ -86,10 +80,10 @@ def test_time_limit_ends_every_copy_as_truncation_with_its_true_last_state(conti
     env = make_vmas_env("simple_spread", n_envs=N_ENVS, N=3, seed=3, max_cycles=length, continuous_actions=continuous)
     twin = make_vmas_env("simple_spread", n_envs=N_ENVS, N=3, seed=3, max_cycles=None, continuous_actions=continuous)
     env.reset(), twin.reset()
-    rng = np.random.default_rng(3)
+    env.action_space.seed(3)
     returns = np.zeros((N_ENVS, 3))
     for t in range(length):
-        actions = _random_actions(env, rng)
+        actions = random_actions(env)
         obs, rewards, dones, infos = env.step(actions)
         twin_obs, twin_rewards, twin_dones, _ = twin.step(actions)
         np.testing.assert_array_equal(rewards, twin_rewards)
@@ -109,7 +103,7 @@ def test_time_limit_ends_every_copy_as_truncation_with_its_true_last_state(conti
     # auto-reset: the copies start afresh, and positions are the new state's
     assert not np.allclose(obs, twin_obs)
     np.testing.assert_allclose(env.positions(), obs[:, :, :2], atol=1e-6)
-    _, _, dones, infos = env.step(_random_actions(env, rng))
+    _, _, dones, infos = env.step(random_actions(env))
     assert not dones.any() and "episode" not in infos[0]
 
 
@@ -170,12 +164,14 @@ def test_terminated_copies_reset_alone():
 
 def test_seeding_is_reproducible_and_streams_are_separate():
     def rollout(env, other=None, steps=30):
-        rng, other_rng = np.random.default_rng(5), np.random.default_rng(6)
+        env.action_space.seed(5)
+        if other is not None:
+            other.action_space.seed(6)
         out = [env.reset()]
         for _ in range(steps):
-            out.append(env.step(_random_actions(env, rng))[0])
+            out.append(env.step(random_actions(env))[0])
             if other is not None:  # another VMAS env drawing in between must not change this one's episodes
-                other.step(_random_actions(other, other_rng))
+                other.step(random_actions(other))
         return np.stack(out)
 
     first = rollout(make_vmas_env("simple_spread", n_envs=4, N=3, seed=7, max_cycles=10))
@@ -272,9 +268,9 @@ def test_cuda_keeps_tensors_on_the_device():
     env = make_vmas_env("simple_spread", n_envs=N_ENVS, N=3, seed=0, device="cuda", max_cycles=3)
     obs = env.reset()
     assert isinstance(obs, np.ndarray) and env.env.agents[0].state.pos.device.type == "cuda"
-    rng = np.random.default_rng(0)
+    env.action_space.seed(0)
     for _ in range(3):
-        obs, rewards, dones, infos = env.step(_random_actions(env, rng))
+        obs, rewards, dones, infos = env.step(random_actions(env))
     assert dones.all() and infos[0]["terminal_observation"].shape == (3, 14)
     np.testing.assert_allclose(env.positions(), obs[:, :, :2], atol=1e-6)
 
