@@ -272,8 +272,6 @@ def test_evaluate_policy_callback_sees_every_counted_step():
 
 # ------------------------------------------------------------------------------------------------ zoo.train
 
-FAST = FAST_HYPERPARAMS
-
 
 @pytest.fixture
 def made(monkeypatch):
@@ -292,7 +290,7 @@ def test_zoo_train_records_the_metrics_of_each_evaluation(tmp_path, made, capsys
     argv = [
         "--algo", "maddpgk", "--env", "simple_spread_v4", "--env-kwargs", "N:3", "--seed", "0",
         "-f", str(tmp_path), "--run-name", "spread", "-n", "100", "--eval-freq", "50", "--eval-episodes", "2",
-        "-tb", str(tmp_path / "tb"), "--verbose", "1", *FAST,
+        "-tb", str(tmp_path / "tb"), "--verbose", "1", *FAST_HYPERPARAMS,
     ]  # fmt: skip
     assert train.main(argv) == 0
     # Only the evaluation env reports benchmark data.
@@ -334,7 +332,7 @@ def test_zoo_train_records_the_metrics_of_each_evaluation(tmp_path, made, capsys
 def test_zoo_train_without_metrics_keeps_sb3_arrays_and_each_groups_returns(tmp_path, made):
     argv = [
         "--algo", "maddpgk", "--env", "simple_push_v3", "--seed", "0", "-f", str(tmp_path), "--run-name", "push",
-        "-n", "50", "--eval-freq", "50", "--eval-episodes", "1", "--verbose", "0", *FAST,
+        "-n", "50", "--eval-freq", "50", "--eval-episodes", "1", "--verbose", "0", *FAST_HYPERPARAMS,
     ]  # fmt: skip
     assert train.main(argv) == 0
     assert ["benchmark_data" in kwargs for kwargs in made] == [False, False]
