@@ -7,7 +7,8 @@ import pytest
 
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from wrappers.mpe import make_mpe_env
-from zoo import plot, references
+from zoo import references
+from zoo.plots import drawing, load, plot, statistics
 from zoo.references import (
     KEY_COLUMNS,
     NoOpPolicy,
@@ -186,14 +187,14 @@ def write_spread_references(path, noop=-100.0, reference=-20.0):
 
 def test_plot_draws_the_references_and_tables_the_gap_closed(tmp_path, capsys):
     path = write_spread_references(tmp_path / "references.csv")
-    runs = plot.find_runs(PLOT_FIXTURES, ["maddpgk", "maddpg"])
-    curves = plot.learning_curves(runs, bins=10, n_resamples=200)
-    figure = plot.curves_figure(curves, references=load_references(path))
+    runs = load.find_runs(PLOT_FIXTURES, ["maddpgk", "maddpg"])
+    curves = statistics.learning_curves(runs, bins=10, n_resamples=200)
+    figure = drawing.curves_figure(curves, references=load_references(path))
     lines = {line.get_label(): line.get_ydata()[0] for line in figure.axes[0].get_lines()}
     assert lines["no-op (eval)"] == -100.0 and lines["random (eval)"] == -110.0
     assert lines["reference (eval)"] == -20.0
 
-    rows = plot.final_table(curves, n_resamples=200, references=load_references(path))
+    rows = statistics.final_table(curves, n_resamples=200, references=load_references(path))
     for row in rows:
         assert row["gap_closed"] == pytest.approx((row["final_mean"] + 100.0) / 80.0)
     assert (

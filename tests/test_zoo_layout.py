@@ -29,14 +29,14 @@ def zoo_imports(path):
             found |= {alias.name for alias in node.names if alias.name in MODULES}
         elif isinstance(node, ast.ImportFrom) and node.module in MODULES:
             found.add(node.module)
-            # from zoo import plot, sweep
+            # from zoo.plots import drawing, load
             found |= {f"{node.module}.{alias.name}" for alias in node.names} & set(MODULES)
     return found - {"zoo"}
 
 
 def test_no_zoo_module_imports_one_that_imports_it_back():
     graph = {name: zoo_imports(path) for name, path in MODULES.items()}
-    assert {"zoo.experiment", "zoo.config"} <= graph["zoo.train"] and "zoo.plot" in graph["zoo.reproduce"]
+    assert {"zoo.experiment", "zoo.config"} <= graph["zoo.train"] and "zoo.plots.drawing" in graph["zoo.reproduce"]
 
     def cycle_from(name, stack):
         if name in stack:

@@ -362,7 +362,7 @@ def gap_closed(value: float, noop: float, reference: float) -> float:
 
 def load_references(path: str | Path) -> dict[tuple[str, str], dict[str, dict[str, Any]]]:
     """The CSV of ``python -m zoo.references`` by ``(env id, env kwargs label)`` (the label as
-    :func:`zoo.utils.kwargs_label` writes it, ``"N5"``, ``""`` for none: the ``group`` of :mod:`zoo.plot`),
+    :func:`zoo.utils.kwargs_label` writes it, ``"N5"``, ``""`` for none: the ``group`` of :mod:`zoo.plots`),
     then by policy: that row, numbers as floats (``episodes`` and ``seed`` as ints).
 
     :raises ValueError: a file without the columns :data:`KEY_COLUMNS`, or a row whose ``env_kwargs`` is not a

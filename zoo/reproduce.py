@@ -60,7 +60,8 @@ Then, in ``--out`` (default ``<log folder>/figures``):
   seeds, CI), the share of the no-op-to-reference gap it closes and the steps to a threshold
   ``--threshold-gap`` of the way along that gap;
 - ``<figure>_compare.csv``: the first algorithm minus each other one, per panel: the difference of last
-  evaluations with its bootstrap CI and each side's seeds' steps to the threshold (:func:`zoo.plot.comparisons`);
+  evaluations with its bootstrap CI and each side's seeds' steps to the threshold
+  (:func:`zoo.plots.statistics.comparisons`);
 - for ``tag`` and ``adversary``, whose team return adds up groups of opposite interests, the same for each
   group's return and the benchmark metrics (:attr:`FigureSpec.measures`): ``<figure>_<measure>.png``,
   ``<figure>_measures.csv`` and ``<figure>_measures_compare.csv``;
@@ -103,20 +104,16 @@ from typing import Any
 import numpy as np
 
 from sb3_maddpgk.common.checks import check_int
-from zoo import crossplay, estimate, plot, sweep
+from sb3_maddpgk.common.save_util import atomic_write_bytes, atomic_write_text
+from zoo import crossplay, estimate, sweep
+from zoo.checks import check_ints
 from zoo.enjoy import run_env_kwargs
+from zoo.plots import drawing, load, statistics
 from zoo.references import POLICIES, load_references
+from zoo.runs import MONITOR_NAME, kwargs_label, load_run_config
+from zoo.signals import EXIT_INTERRUPTED, sigterm_as_keyboard_interrupt
 from zoo.tables import columns_of, markdown_table, write_csv
-from zoo.utils import (
-    EXIT_INTERRUPTED,
-    atomic_write_bytes,
-    atomic_write_text,
-    check_ints,
-    kwargs_label,
-    load_run_config,
-    sigterm_as_keyboard_interrupt,
-    to_yaml,
-)
+from zoo.yaml_io import to_yaml
 
 MAX_CYCLES = 25
 """Steps of an MPE episode (the paper's, and mpe2's default)."""
@@ -169,7 +166,7 @@ class FigureSpec:
     n_seeds: int | None = None
     """An ablation's seeds: the first ``n_seeds`` of the budget's (None: all)."""
     measures: tuple[str, ...] = ()
-    """Evaluation measures drawn and tabled besides the team return (:func:`zoo.plot.load_evaluations`)."""
+    """Evaluation measures drawn and tabled besides the team return (:func:`zoo.plots.load.load_evaluations`)."""
     episodes: int | None = None
     """Episodes per run instead of the budget's (``--episodes`` still chooses)."""
     seeds: tuple[int, ...] | None = None
@@ -573,12 +570,12 @@ def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
             "finished": run.finished,
         }
         final = seconds = math.nan
-        if (run.path / plot.MONITOR_NAME).is_file():
-            curve = plot.load_run(run.path, run.algo)
+        if (run.path / MONITOR_NAME).is_file():
+            curve = load.load_run(run.path, run.algo)
             if len(curve.x):
                 inside = curve.x > curve.x[-1] * (1 - last)
                 final = float(curve.returns[inside].mean())
-                seconds = float(plot.load_run(run.path, run.algo, x="time").x[-1])
+                seconds = float(load.load_run(run.path, run.algo, x="time").x[-1])
         row["train_seconds"] = seconds
         row["final_train_return"] = final
         row.update(_evaluation_summary(run.path))
@@ -616,7 +613,7 @@ def critic_size_table(rows: Sequence[Mapping[str, Any]]) -> str:
     )
 
 
-def _panel_order(curve: plot.RunCurve) -> tuple[bool, int]:
+def _panel_order(curve: load.RunCurve) -> tuple[bool, int]:
     bounded = curve.group.endswith("bounded obs")
     n = curve.group.split(" ")[0]
     return bounded, int(n[1:]) if n.startswith("N") and n[1:].isdigit() else 0
@@ -629,7 +626,7 @@ THRESHOLD_GAP = 0.25
 """The steps-to-threshold comparison's threshold: this fraction of the way from no-op to the reference."""
 
 
-def panel_references(planned: Plan, references: plot.References) -> dict[tuple[str, str], Mapping[str, Any]]:
+def panel_references(planned: Plan, references: statistics.References) -> dict[tuple[str, str], Mapping[str, Any]]:
     """The references of each panel of the plan (``"N5"`` and ``"N5 bounded obs"``: the same world, so the same
     returns; a figure of one size: the YAML's)."""
     panels = {}
@@ -666,17 +663,17 @@ def write_figure(
     """
     out = Path(out)
     name = planned.figure.name
-    with_monitor = [run for run in planned.runs if (run.path / plot.MONITOR_NAME).is_file()]
+    with_monitor = [run for run in planned.runs if (run.path / MONITOR_NAME).is_file()]
     if not with_monitor:
         raise ValueError(f"no run of the {name} figure has episodes yet under {planned.runs[0].path.parents[1]}")
     groups_of = {run.path: _panel_group(run, planned) for run in planned.runs}
-    trained = [plot.load_run(run.path, run.algo) for run in with_monitor]
-    source = plot.default_source(trained)
-    evaluated = [plot.load_evaluations(run.path, run.algo) for run in with_monitor] if source == "evaluations" else []
+    trained = [load.load_run(run.path, run.algo) for run in with_monitor]
+    source = load.default_source(trained)
+    evaluated = [load.load_evaluations(run.path, run.algo) for run in with_monitor] if source == "evaluations" else []
     _name_lines(planned, groups_of, (*trained, *evaluated))
     known = load_references(references) if references is not None and Path(references).is_file() else {}
     by_panel = panel_references(planned, known)
-    thresholds = plot.gap_thresholds(by_panel, threshold_gap) if by_panel else None
+    thresholds = statistics.gap_thresholds(by_panel, threshold_gap) if by_panel else None
     if planned.figure.goal:
         goals = {run.env_kwargs.get("N"): run for run in planned.runs}
         thresholds = {
@@ -697,9 +694,9 @@ def write_figure(
     groups = list(dict.fromkeys(curve.group for curve in sorted(trained, key=_panel_order)))
     sizes = {group.split(" ")[0] for group in groups}
     panels = [(planned.figure.env_id, group) for group in groups]
-    training_curves = plot.learning_curves(trained)
-    curves = plot.evaluation_curves(evaluated) if evaluated else training_curves
-    plot.plot_curves(
+    training_curves = statistics.learning_curves(trained)
+    curves = statistics.evaluation_curves(evaluated) if evaluated else training_curves
+    drawing.plot_curves(
         curves,
         files["png"],
         title=title,
@@ -708,12 +705,12 @@ def write_figure(
         references=by_panel or None,
         below=training_curves if evaluated else None,
     )
-    write_csv(files["csv"], plot.curve_rows(curves), plot.CURVE_COLUMNS)
-    table = plot.final_table(curves, thresholds, references=by_panel or None)
+    write_csv(files["csv"], statistics.curve_rows(curves), statistics.CURVE_COLUMNS)
+    table = statistics.final_table(curves, thresholds, references=by_panel or None)
     write_csv(files["final"], table)
     pairs = _pairs(planned, curves)
     labels = [pair[0] for pair in pairs] or [curves[0].label]
-    compared = plot.comparisons(curves, pairs, thresholds)
+    compared = statistics.comparisons(curves, pairs, thresholds)
     write_csv(files["compare"], compared)
     measured = {}
     if evaluated:
@@ -790,14 +787,14 @@ def write_figure(
             f"; the threshold of each panel is {threshold_gap:g} of the way from no-op to the reference, and its "
             "steps are read on the mean curve"
         )
-    text.write(".\n\n" + plot.final_markdown(table, source=source) + "\n\n")
+    text.write(".\n\n" + statistics.final_markdown(table, source=source) + "\n\n")
     if compared:
         against = f"{labels[0]} against the others" if not planned.figure.pairs else "The pairs compared"
         text.write(
             f"## {against}\n\nThe difference of the {final.lower()}s with a 95% bootstrap CI "
             "(each side's seeds resampled apart): a CI that holds 0 cannot tell the two apart. Steps to the "
             "threshold: per seed, its first evaluation at or above it (median over seeds, not reached if half of "
-            "them never reach it).\n\n" + plot.comparisons_markdown(compared) + "\n\n"
+            "them never reach it).\n\n" + statistics.comparisons_markdown(compared) + "\n\n"
         )
     if measured:
         text.write(
@@ -838,7 +835,7 @@ def write_figure(
     return files
 
 
-def _name_lines(planned: Plan, groups_of: Mapping[Path, str], curves: Sequence[plot.RunCurve]) -> None:
+def _name_lines(planned: Plan, groups_of: Mapping[Path, str], curves: Sequence[load.RunCurve]) -> None:
     """Title each run's panel ``"N5"`` or ``"N5 bounded obs"`` rather than by every environment argument, and
     label its line by its variant where it has one."""
     for curve in curves:
@@ -852,7 +849,7 @@ def _write_measures(
     groups_of: Mapping[Path, str],
     panels: Sequence[tuple[str, str]],
     ncols: int,
-    references: plot.References,
+    references: statistics.References,
     threshold_gap: float,
     out: Path,
 ) -> dict[str, Any]:
@@ -865,26 +862,26 @@ def _write_measures(
     markdown: dict[str, tuple[str, str]] = {}
     for measure in planned.figure.measures:
         try:
-            loaded = [plot.load_evaluations(run.path, run.algo, measure) for run in runs]
+            loaded = [load.load_evaluations(run.path, run.algo, measure) for run in runs]
         except ValueError:
             continue  # runs evaluated without this measure (an env without benchmark data)
         _name_lines(planned, groups_of, loaded)
-        curves = plot.evaluation_curves(loaded)
-        mine = plot.references_for(references, measure)
-        thresholds = plot.gap_thresholds(mine, threshold_gap) if mine else None
+        curves = statistics.evaluation_curves(loaded)
+        mine = statistics.references_for(references, measure)
+        thresholds = statistics.gap_thresholds(mine, threshold_gap) if mine else None
         png = out / f"{name}_{measure}.png"
-        plot.plot_curves(
+        drawing.plot_curves(
             curves, png, title=f"{planned.figure.title}: {measure}", panels=panels, ncols=ncols, references=mine or None
         )
         files[f"measure {measure}"] = png
-        table = plot.final_table(curves, thresholds, references=mine or None)
+        table = statistics.final_table(curves, thresholds, references=mine or None)
         pairs = _pairs(planned, curves)
-        comparison = plot.comparisons(curves, pairs, thresholds)
+        comparison = statistics.comparisons(curves, pairs, thresholds)
         finals += [{"measure": measure, **row} for row in table]
         compared += [{"measure": measure, **row} for row in comparison]
         markdown[measure] = (
-            plot.final_markdown(table, source="evaluations"),
-            plot.comparisons_markdown(comparison) if comparison else "",
+            statistics.final_markdown(table, source="evaluations"),
+            statistics.comparisons_markdown(comparison) if comparison else "",
         )
     if not markdown:
         return {}
@@ -961,9 +958,9 @@ def _write_cross_play(
             for measure in measures:
                 values_a = np.array([row[measure] for row in side[a]], dtype=np.float64)
                 values_b = np.array([row[measure] for row in side[b]], dtype=np.float64)
-                low, high = plot.difference_interval(values_a, values_b, 0.95, 2000, 0)
+                low, high = statistics.difference_interval(values_a, values_b, 0.95, 2000, 0)
                 difference = float(values_a.mean() - values_b.mean())
-                verdict = plot.difference_verdict(a, b, low, high)
+                verdict = statistics.difference_verdict(a, b, low, high)
                 compared.append(
                     {
                         "panel": panel,
@@ -1009,7 +1006,7 @@ def _write_cross_play(
     }
 
 
-def _pairs(planned: Plan, curves: Sequence[plot.Curve]) -> list[tuple[str, str]]:
+def _pairs(planned: Plan, curves: Sequence[statistics.Curve]) -> list[tuple[str, str]]:
     """The lines a figure compares: its :attr:`FigureSpec.pairs`, else its first line against each other one."""
     variant_labels = [variant.label for variant in planned.figure.variants]
     in_order = sorted(
