@@ -1,23 +1,21 @@
-"""The state of a running environment, as bytes: what an exact resume puts back.
+"""The state of a running environment, as plain data: what an exact resume puts back.
 
 PettingZoo's environments pickle as their constructor arguments (``EzPickle``): unpickled, they are new,
-unreset environments, and ``copy.deepcopy`` does the same. :func:`capture` instead pickles the attributes
+unreset environments, and ``copy.deepcopy`` does the same. :func:`capture` instead records the attributes
 of every layer of a wrapper chain (the adapter, each wrapper, the raw environment: its world, step count,
-``np_random``, ...), each reference to a layer of the chain kept as a reference, and :func:`restore` writes them
-back into the same live objects. After ``restore(chain, capture(chain))`` on another copy of the same
-environment, that copy steps as the original would have from the captured moment on.
-
-The bytes are a pickle: restore only states this process or a trusted one captured.
+``np_random``, ...) as :mod:`~sb3_maddpgk.common.plain_data`, each reference to a layer of the chain kept as a
+reference, and :func:`restore` writes them back into the same live objects. After
+``restore(chain, capture(chain))`` on another copy of the same environment, that copy steps as the original would
+have from the captured moment on. Reading a state runs no code: it holds JSON-able values and arrays, and names
+classes only from the trusted modules of :mod:`~sb3_maddpgk.common.plain_data`.
 """
 
 from __future__ import annotations
 
-import io
-import pickle
 from collections.abc import Sequence
 from typing import Any
 
-import cloudpickle
+from sb3_maddpgk.common.plain_data import PlainDataError, decode_attributes, encode_attributes
 
 _NEXT_LAYER = ("env", "aec_env", "par_env", "_env")
 """Attributes through which a wrapper holds the environment it wraps (PettingZoo, SuperSuit, Gymnasium)."""
@@ -41,70 +39,43 @@ def wrapper_chain(top: Any) -> list[Any]:
     return chain
 
 
-class _Pickler(cloudpickle.CloudPickler):
-    def __init__(self, file, layers: Sequence[Any]):
-        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
-        self._layer_ids = {id(layer): i for i, layer in enumerate(layers)}
-
-    def persistent_id(self, obj: Any) -> int | None:
-        return self._layer_ids.get(id(obj))
-
-
-class _Unpickler(pickle.Unpickler):
-    def __init__(self, file, layers: Sequence[Any]):
-        super().__init__(file)
-        self._layers = list(layers)
-
-    def persistent_load(self, pid: Any) -> Any:
-        if not isinstance(pid, int) or not 0 <= pid < len(self._layers):
-            raise pickle.UnpicklingError(f"the state refers to layer {pid!r}, the chain has {len(self._layers)}")
-        return self._layers[pid]
-
-
 def _type_name(layer: Any) -> str:
     return f"{type(layer).__module__}.{type(layer).__qualname__}"
 
 
-def _picklable(value: Any, layers: Sequence[Any]) -> bool:
-    try:
-        _Pickler(io.BytesIO(), layers).dump(value)
-    except (pickle.PicklingError, TypeError, AttributeError):
-        return False
-    return True
+def capture(layers: Sequence[Any]) -> list[dict[str, Any]]:
+    """The attributes of each object of ``layers`` (e.g. :func:`wrapper_chain`), as plain data.
 
-
-def capture(layers: Sequence[Any]) -> bytes:
-    """The attributes of each object of ``layers`` (e.g. :func:`wrapper_chain`), pickled together.
-
-    An attribute that does not pickle (mpe2's pygame surface and font, a render window) is not part of the
-    state: :func:`write` leaves the restored layer's own value in its place.
+    An attribute that is not plain data (mpe2's pygame surface and font, a render window, a lambda) is not part of
+    the state: :func:`write` leaves the restored layer's own value in its place.
     """
-    state = []
-    for layer in layers:
-        attributes = dict(vars(layer))
-        kept = [name for name, value in attributes.items() if not _picklable(value, layers)]
-        for name in kept:
-            del attributes[name]
-        state.append((_type_name(layer), attributes, kept))
-    buffer = io.BytesIO()
-    _Pickler(buffer, layers).dump(state)
-    return buffer.getvalue()
+    refs = {id(layer): i for i, layer in enumerate(layers)}
+    state = [
+        {"type": _type_name(layer), "attributes": attributes, "kept": kept}
+        for layer, (attributes, kept) in zip(layers, encode_attributes(layers, refs))
+    ]
+    return state
 
 
-def load(layers: Sequence[Any], state: bytes, what: str = "the environment") -> list[tuple[dict[str, Any], list[str]]]:
+def load(
+    layers: Sequence[Any], state: Sequence[Any], what: str = "the environment"
+) -> list[tuple[dict[str, Any], list[str]]]:
     """The attributes a :func:`capture` holds for ``layers``, read without writing them (see :func:`write`).
 
-    :raises ValueError: if the state was captured from another chain of environments
+    :raises ValueError: if the state was captured from another chain of environments, or is not such a state
     """
     try:
-        saved = _Unpickler(io.BytesIO(state), layers).load()
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, TypeError) as error:
-        raise ValueError(f"The saved state of {what} cannot be read: {error}") from error
-    theirs = [name for name, _, _ in saved]
+        theirs = [layer["type"] for layer in state]
+    except (TypeError, KeyError) as error:
+        raise ValueError(f"The saved state of {what} cannot be read: it is not a captured state ({error!r})") from error
     ours = [_type_name(layer) for layer in layers]
     if theirs != ours:
         raise ValueError(f"The saved state of {what} is of the wrappers {theirs}, {what} has {ours}")
-    return [(attributes, kept) for _, attributes, kept in saved]
+    try:
+        attributes = decode_attributes([layer["attributes"] for layer in state], refs=layers)
+        return [(values, list(layer["kept"])) for values, layer in zip(attributes, state)]
+    except (PlainDataError, KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"The saved state of {what} cannot be read: {error}") from error
 
 
 def write(layers: Sequence[Any], loaded: Sequence[tuple[dict[str, Any], list[str]]]) -> None:
@@ -116,7 +87,7 @@ def write(layers: Sequence[Any], loaded: Sequence[tuple[dict[str, Any], list[str
         own.update(values)
 
 
-def restore(layers: Sequence[Any], state: bytes, what: str = "the environment") -> None:
+def restore(layers: Sequence[Any], state: Sequence[Any], what: str = "the environment") -> None:
     """Write a :func:`capture` of a chain of the same types back into ``layers``: :func:`load`, then :func:`write`.
 
     :raises ValueError: if the state was captured from another chain (before any attribute is written)

@@ -228,7 +228,7 @@ class MultiAgentVecEnv(VecEnv):
     def get_env_state(self) -> dict[str, Any]:
         """The state of every copy mid-episode (see :mod:`sb3_maddpgk.common.env_state`), for an exact resume.
 
-        :raises TypeError: if a copy's state cannot be pickled
+        :raises TypeError: if a copy cannot give its state
         """
         return {
             "agents": list(self.agent_groups.agents),
@@ -254,10 +254,10 @@ class MultiAgentVecEnv(VecEnv):
         for name, value in state["vec"].items():
             setattr(self, name, value)
 
-    def _capture_copies(self) -> list[bytes]:
+    def _capture_copies(self) -> list[list[dict[str, Any]]]:
         raise NotImplementedError(f"{type(self).__name__} cannot save the state of its environments")
 
-    def _restore_copies(self, copies: list[bytes]) -> None:
+    def _restore_copies(self, copies: list[list[dict[str, Any]]]) -> None:
         raise NotImplementedError(f"{type(self).__name__} cannot restore the state of its environments")
 
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
@@ -333,10 +333,10 @@ class PettingZooVecEnv(MultiAgentVecEnv):
         results = [adapter.step(a) for adapter, a in zip(self.adapters, self._actions)]
         return _stack_step(results)
 
-    def _capture_copies(self) -> list[bytes]:
+    def _capture_copies(self) -> list[list[dict[str, Any]]]:
         return [env_state.capture(env_state.wrapper_chain(adapter)) for adapter in self.adapters]
 
-    def _restore_copies(self, copies: list[bytes]) -> None:
+    def _restore_copies(self, copies: list[list[dict[str, Any]]]) -> None:
         chains = [env_state.wrapper_chain(adapter) for adapter in self.adapters]
         loaded = [env_state.load(chain, copy, f"env copy {i}") for i, (chain, copy) in enumerate(zip(chains, copies))]
         for chain, attributes in zip(chains, loaded):
@@ -778,10 +778,10 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
         self.waiting = False
         self._shut_down(grace=10.0)
 
-    def _capture_copies(self) -> list[bytes]:
+    def _capture_copies(self) -> list[list[dict[str, Any]]]:
         return self._call_all("get_state", None)
 
-    def _restore_copies(self, copies: list[bytes]) -> None:
+    def _restore_copies(self, copies: list[list[dict[str, Any]]]) -> None:
         self._check_usable()
         targets = self._get_indices(None)
         self._send(targets, "load_state", [(copy, f"env copy {i}") for i, copy in zip(targets, copies)])
