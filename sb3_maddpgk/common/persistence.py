@@ -6,19 +6,18 @@ from __future__ import annotations
 import json
 import os
 import pickle
-import random
 import warnings
 import zipfile
 from collections.abc import Iterable, Mapping
 from operator import attrgetter
 from typing import Any, ClassVar, TypeVar
 
-import numpy as np
 import torch as th
 from stable_baselines3.common.save_util import load_from_zip_file, open_path
 
+from sb3_maddpgk.common import training_state
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
-from sb3_maddpgk.common.save_util import atomic_sb3_save, atomic_write
+from sb3_maddpgk.common.save_util import atomic_sb3_save
 from sb3_maddpgk.common.vec_env import as_multi_agent_vec_env
 from sb3_maddpgk.version import __version__
 
@@ -192,105 +191,27 @@ class PersistenceMixin:
 
     # the state of a run between two calls of learn -----------------------------------------------------
 
-    TRAINING_STATE_FORMAT: ClassVar[int] = 1
-    _TRAINING_ATTRIBUTES: ClassVar[tuple[str, ...]] = (
-        "_last_obs",
-        "_last_original_obs",
-        "_last_episode_starts",
-        "_last_neighbors",
-        "_episode_num",
-        "_n_updates",
-        "ep_info_buffer",
-        "ep_success_buffer",
-        "action_noise",
-    )
+    TRAINING_STATE_FORMAT: ClassVar[int] = training_state.FORMAT
 
     def get_training_state(self) -> dict[str, Any]:
-        """What the model, its zip and its replay buffer do not hold, and an exact continuation of :meth:`learn`
-        needs: the random generators (python, numpy, torch, the action space's), the last observations and
-        neighbour sets, the episode counters and statistics, the action noise, and the env copies mid-episode
-        (:meth:`MultiAgentVecEnv.get_env_state`; ``None`` for an env that cannot give its state, whose resume
-        then starts new episodes).
-
-        Taken when :meth:`learn` has returned after :meth:`request_stop` (or finished), it continues exactly;
-        taken from inside a rollout (a callback), the rollout's own counters are lost.
-        """
-        env_state = None
-        if self.env is not None:
-            try:
-                env_state = self.env.get_env_state()
-            except (NotImplementedError, TypeError) as error:
-                warnings.warn(f"The env's state is not saved ({error}); a resume starts new episodes", stacklevel=2)
-        return {
-            "format": self.TRAINING_STATE_FORMAT,
-            "sb3_maddpgk_version": __version__,
-            "num_timesteps": self.num_timesteps,
-            "rng": {
-                "python": random.getstate(),
-                "numpy": np.random.get_state(),
-                "torch": th.get_rng_state(),
-                "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() and th.cuda.is_initialized() else None,
-                "action_space": self.action_space.np_random.bit_generator.state,
-                "observation_space": self.observation_space.np_random.bit_generator.state,
-            },
-            "attributes": {name: getattr(self, name, None) for name in self._TRAINING_ATTRIBUTES},
-            "env": env_state,
-        }
+        """See :func:`~sb3_maddpgk.common.training_state.capture`."""
+        return training_state.capture(self)
 
     def set_training_state(self, state: Mapping[str, Any]) -> None:
-        """Put back a :meth:`get_training_state`, after loading the model and its replay buffer, so that
-        ``learn(..., reset_num_timesteps=False)`` goes on as the run would have.
-
-        :raises ValueError: if it is not a training state, or one of another step count, or of another env
-            (checked before anything is changed)
-        """
-        if not isinstance(state, Mapping) or state.get("format") != self.TRAINING_STATE_FORMAT:
-            found = state.get("format") if isinstance(state, Mapping) else type(state).__name__
-            raise ValueError(
-                f"Not a training state of format {self.TRAINING_STATE_FORMAT} (found {found!r}): "
-                "save it with MADDPGK.save_training_state"
-            )
-        if state["num_timesteps"] != self.num_timesteps:
-            raise ValueError(
-                f"The training state is of step {state['num_timesteps']}, the model is at step {self.num_timesteps}: "
-                "load the model saved together with it"
-            )
-        if state["env"] is not None:
-            if self.env is None:
-                raise ValueError("The training state holds an env's state: load the model with env=...")
-            self.env.set_env_state(state["env"])
-        rng = state["rng"]
-        random.setstate(rng["python"])
-        np.random.set_state(rng["numpy"])
-        th.set_rng_state(rng["torch"])
-        if rng["cuda"] is not None and th.cuda.is_available():
-            th.cuda.set_rng_state_all(rng["cuda"])
-        self.action_space.np_random.bit_generator.state = rng["action_space"]
-        self.observation_space.np_random.bit_generator.state = rng["observation_space"]
-        for name, value in state["attributes"].items():
-            if state["env"] is None and name in ("_last_obs", "_last_original_obs", "_last_neighbors"):
-                continue  # the env starts anew: learn resets it
-            setattr(self, name, value)
-        if state["env"] is None:
-            self._last_obs = None
+        """See :func:`~sb3_maddpgk.common.training_state.restore`."""
+        training_state.restore(self, state)
 
     def save_training_state(self, path) -> None:
         """:meth:`get_training_state`, pickled to ``path`` atomically. A pickle, like the replay buffer: load
         only files you trust."""
-        state = self.get_training_state()
-        atomic_write(path, lambda file: pickle.dump(state, file, protocol=pickle.HIGHEST_PROTOCOL))
+        training_state.save(path, self.get_training_state())
 
     def load_training_state(self, path) -> None:
         """:meth:`set_training_state` from a file of :meth:`save_training_state`.
 
         :raises ValueError: see :meth:`set_training_state`; also if the file holds no training state
         """
-        try:
-            with open(path, "rb") as file:
-                state = pickle.load(file)
-        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError) as error:
-            raise ValueError(f"{path!r} holds no training state: {error}") from error
-        self.set_training_state(state)
+        self.set_training_state(training_state.load(path))
 
 
 def check_state_dict(name: str, target: Any, state: Any, exact_match: bool) -> None:
