@@ -13,7 +13,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_maddpgk import MADDPGK
 from wrappers.mpe import make_mpe_env
 from zoo import experiment, train
-from zoo.utils import load_monitor, run_dir
+from zoo.runs import load_monitor, run_dir
 
 # Learning from step 100, an update every 50 steps: the 1,000 steps after the stop hold 20 updates.
 HYPERPARAMS = [
@@ -196,8 +196,10 @@ def test_training_state_of_another_step_is_refused(tmp_path):
         model.load_training_state(tmp_path / "junk.pkl")
     with open(tmp_path / "other.pkl", "wb") as f:
         pickle.dump({"format": 99}, f)
-    with pytest.raises(ValueError, match="Not a training state of format 1"):
+    with pytest.raises(ValueError, match=r"holds no training state in plain data.*allow_pickle=True"):
         model.load_training_state(tmp_path / "other.pkl")
+    with pytest.warns(UserWarning, match="read as a pickle"), pytest.raises(ValueError, match="format 1"):
+        model.load_training_state(tmp_path / "other.pkl", allow_pickle=True)
 
 
 def test_subprocess_env_state_is_captured_and_restored_in_the_workers():

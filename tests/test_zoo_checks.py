@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from zoo.utils import check_int, check_ints
+from sb3_maddpgk.common.checks import check_int
+from zoo.checks import check_ints
 
 
 def test_check_int_takes_integers_and_refuses_bools_floats_and_small_values():

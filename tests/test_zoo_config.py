@@ -15,7 +15,8 @@ from zoo.config import (
     parse_kv,
     split_hyperparams,
 )
-from zoo.utils import load_run_config, load_yaml, save_run_config
+from zoo.runs import load_run_config, save_run_config
+from zoo.yaml_io import load_yaml
 
 TOY = """
 default:

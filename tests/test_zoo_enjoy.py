@@ -8,7 +8,7 @@ import pytest
 from sb3_maddpgk import MADDPGK
 from tests.zoo_fast import FAST_HYPERPARAMS
 from zoo import enjoy, train
-from zoo.utils import run_dir
+from zoo.runs import run_dir
 
 ENV = "simple_spread_v4"
 FRAME_SHAPE = (700, 700, 3)  # mpe2 draws 700 x 700 RGB frames

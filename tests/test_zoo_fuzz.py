@@ -21,7 +21,7 @@ from wrappers.registry import resolve_env
 from zoo import train
 from zoo.config import ACTIVATIONS, ALGO_KEYS, NOISE_TYPES, OPTIMIZERS, POLICY_KWARGS, ZOO_KEYS, format_kv
 from zoo.experiment import ExperimentManager
-from zoo.utils import to_yaml
+from zoo.yaml_io import to_yaml
 
 # Deterministic for CI: the same examples every run, none replayed from a local database.
 FUZZ = settings(deadline=None, derandomize=True, database=None)

@@ -8,7 +8,7 @@ from optuna.trial import TrialState
 
 from zoo import callbacks, optimize, train
 from zoo.config import ALGOS, check_hyperparams_file, load_hyperparams, read_hyperparams_file, validate_hyperparams
-from zoo.utils import load_yaml
+from zoo.yaml_io import load_yaml
 
 STUDY = "maddpgk_simple_spread_v4"
 

@@ -7,7 +7,7 @@ import pytest
 from zoo import estimate, reproduce, sweep
 from zoo.config import load_hyperparams
 from zoo.references import load_references
-from zoo.utils import load_run_config
+from zoo.runs import load_run_config
 
 
 def _arg(command, flag):

@@ -9,9 +9,11 @@ import time
 
 import pytest
 
+from sb3_maddpgk.common.save_util import atomic_write_text
 from tests.zoo_fast import FAST_HYPERPARAMS
 from zoo import sweep
-from zoo.utils import EXIT_INTERRUPTED, atomic_write_text, get_latest_run_id, model_name, run_dir
+from zoo.runs import get_latest_run_id, model_name, run_dir
+from zoo.signals import EXIT_INTERRUPTED
 
 # Stands in for zoo.train: prints, then writes the model, except for seed 1 (fails) and seed 9 (hangs).
 FAKE_TRAIN = """

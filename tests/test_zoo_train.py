@@ -12,7 +12,8 @@ from tests.zoo_fast import FAST_HYPERPARAMS
 from wrappers.mpe import make_mpe_env
 from zoo import algos, callbacks, enjoy, train
 from zoo.experiment import ExperimentManager
-from zoo.utils import load_monitor, load_run_config, load_yaml, run_dir
+from zoo.runs import load_monitor, load_run_config, run_dir
+from zoo.yaml_io import load_yaml
 
 FAST = [*FAST_HYPERPARAMS, "--verbose", "0"]
 

@@ -30,8 +30,8 @@ from stable_baselines3.common import callbacks
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_maddpgk import MADDPGK, TeamReward
+from sb3_maddpgk.common.save_util import atomic_write_bytes, atomic_write_text
 from wrappers.benchmark import BenchmarkRecorder, benchmark_metrics, reported_benchmark
-from zoo.utils import atomic_write_bytes, atomic_write_text
 
 CHECKPOINT_DIR = "checkpoints"
 """A run's checkpoints, in its folder."""

@@ -17,7 +17,7 @@ real YAML maps (no Python strings to evaluate):
       n_timesteps: 500000
 
 A **variant** applies when the run's environment arguments contain all of its ``env_kwargs``; its name
-must be the environment id, ``_`` and :func:`zoo.utils.kwargs_label` of its ``env_kwargs`` (sorted
+must be the environment id, ``_`` and :func:`zoo.runs.kwargs_label` of its ``env_kwargs`` (sorted
 keys, e.g. ``simple_tag_v4_num_adversaries4_num_good2``), the same label run names use. When several
 variants apply, the one with the most ``env_kwargs`` wins.
 
@@ -73,7 +73,8 @@ from sb3_maddpgk.common.checks import check_int, one_line
 from sb3_maddpgk.common.neighbors import STRATEGIES
 from wrappers.mpe import check_env_kwargs
 from wrappers.registry import MPE_ENVS, RetiredEnvError, UnknownEnvError, resolve_env
-from zoo.utils import kwargs_label, load_yaml, to_yaml, yaml_error_line
+from zoo.runs import kwargs_label
+from zoo.yaml_io import load_yaml, to_yaml, yaml_error_line
 
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 """Where ``<algo>.yml`` files live."""

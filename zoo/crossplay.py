@@ -44,8 +44,9 @@ from zoo.algos import ALGO_CLASSES, env_position_fn
 from zoo.config import env_arg, parse_kv
 from zoo.enjoy import model_in_run, run_env_kwargs
 from zoo.references import POLICIES, REFERENCES, make_policy
+from zoo.runs import load_run_config
 from zoo.tables import markdown_table, write_csv
-from zoo.utils import load_run_config, to_yaml
+from zoo.yaml_io import to_yaml
 
 SCORE = "score"
 """The column of the cross-play score."""

@@ -38,12 +38,13 @@ import numpy as np
 import torch as th
 
 from sb3_maddpgk.common.checks import check_int
+from sb3_maddpgk.common.save_util import atomic_write_bytes
 from wrappers.benchmark import EpisodeBenchmark, has_benchmark, make_benchmark
 from wrappers.mpe import check_env_kwargs, make_mpe_env, make_mpe_parallel_env
 from zoo.algos import ALGO_CLASSES, env_position_fn
 from zoo.callbacks import CHECKPOINT_DIR, INTERRUPTED, checkpoint_steps
 from zoo.config import ALGOS, env_arg, parse_kv
-from zoo.utils import atomic_write_bytes, check_run_name, get_latest_run_id, load_run_config, model_name
+from zoo.runs import check_run_name, get_latest_run_id, load_run_config, model_name
 
 VIDEO_DIR = "videos"
 """Folder of a run's GIFs."""

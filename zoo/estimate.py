@@ -29,7 +29,7 @@ from typing import Any
 from sb3_maddpgk.common.checks import check_int
 from zoo.sweep import REPO_ROOT
 from zoo.tables import write_csv
-from zoo.utils import to_yaml
+from zoo.yaml_io import to_yaml
 
 RATES_CSV = REPO_ROOT / "docs" / "results" / "step_rates.csv"
 """The committed step rates, written by ``python -m zoo.reproduce ... --calibrate``."""

@@ -20,6 +20,7 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from sb3_maddpgk import MADDPGK
+from sb3_maddpgk.common.save_util import atomic_write_text
 from sb3_maddpgk.common.vec_env import EnvWorkerError
 from wrappers.benchmark import has_benchmark
 from wrappers.mpe import make_mpe_env
@@ -38,20 +39,9 @@ from zoo.callbacks import (
     save_checkpoint,
 )
 from zoo.config import split_hyperparams
-from zoo.utils import (
-    EVALUATIONS_NAME,
-    MONITOR_NAME,
-    atomic_save_yaml,
-    atomic_write_text,
-    is_finished,
-    load_run_config,
-    load_yaml,
-    model_name,
-    run_dir,
-    save_run_config,
-    stop_on_signal,
-    to_yaml,
-)
+from zoo.runs import EVALUATIONS_NAME, MONITOR_NAME, is_finished, load_run_config, model_name, run_dir, save_run_config
+from zoo.signals import stop_on_signal
+from zoo.yaml_io import atomic_save_yaml, load_yaml, to_yaml
 
 ARGS_NAME = "args.yml"
 COMMAND_NAME = "command.txt"

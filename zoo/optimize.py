@@ -26,7 +26,7 @@ generators, so a seed's model does not depend on the other seeds. A trial costs 
 and holds as many models and replay buffers at once; ``--seed`` still seeds the sampler.
 
 The study lives in ``--storage`` (default: the SQLite file ``<log folder>/<algo>/optuna/<env id>[_<label>].db``,
-``<label>`` being :func:`zoo.utils.kwargs_label` of ``--env-kwargs``) under ``--study-name`` (default
+``<label>`` being :func:`zoo.runs.kwargs_label` of ``--env-kwargs``) under ``--study-name`` (default
 ``<algo>_<env id>[_<label>]``). Running the same command again continues the study; any database URL
 Optuna takes (PostgreSQL, MySQL, ...) lets several machines share one. A study remembers the settings
 its trials were run with (hyperparameters, ``--n-evaluations``, ``--eval-episodes``, ``--trial-seeds`` in any
@@ -84,7 +84,8 @@ import optuna
 import torch as th
 from optuna.trial import TrialState
 
-from sb3_maddpgk.common.checks import one_line
+from sb3_maddpgk.common.checks import check_int, one_line
+from sb3_maddpgk.common.save_util import atomic_write_text
 from wrappers.mpe import make_mpe_env
 from zoo.algos import create_model, env_position_fn
 from zoo.callbacks import EvalCallback, TrialEvalCallback
@@ -101,16 +102,10 @@ from zoo.config import (
 )
 from zoo.crossplay import SCORE, check_cross_play_env, cross_play
 from zoo.experiment import EVAL_SEED_OFFSET, make_eval_env, n_timesteps_of
+from zoo.runs import kwargs_label
+from zoo.signals import EXIT_INTERRUPTED, sigterm_as_keyboard_interrupt
 from zoo.tables import write_csv
-from zoo.utils import (
-    EXIT_INTERRUPTED,
-    atomic_write_text,
-    check_int,
-    kwargs_label,
-    load_yaml,
-    sigterm_as_keyboard_interrupt,
-    to_yaml,
-)
+from zoo.yaml_io import load_yaml, to_yaml
 
 OPTUNA_DIR = "optuna"
 """Folder of the studies in ``<log folder>/<algo>/``."""
@@ -756,7 +751,7 @@ def run_study(args: argparse.Namespace, setup: StudySetup) -> int:
 
     :param args: the arguments of :func:`zoo.train.prepare`, with ``--optimize``
     :param setup: what :func:`prepare_study` checked and opened
-    :return: 0, 1 when no trial completed, :data:`zoo.utils.EXIT_INTERRUPTED` when stopped
+    :return: 0, 1 when no trial completed, :data:`zoo.signals.EXIT_INTERRUPTED` when stopped
     """
     study, objective, n_trials = setup.study, setup.objective, setup.n_trials
     storage = shown_url(setup.storage_url)

@@ -54,9 +54,10 @@ from sb3_maddpgk.common.vec_env import MultiAgentVecEnv
 from wrappers.benchmark import BenchmarkRecorder, has_benchmark
 from wrappers.mpe import make_mpe_env
 from zoo.config import env_arg
+from zoo.runs import kwargs_label
 from zoo.sweep import parse_grid
 from zoo.tables import markdown_table, write_csv
-from zoo.utils import kwargs_label, load_yaml, to_yaml
+from zoo.yaml_io import load_yaml, to_yaml
 
 DEAD_ZONE = 0.05
 """Remaining error (after coasting) under which a controller takes no action: about a quarter of the distance
@@ -362,7 +363,7 @@ def gap_closed(value: float, noop: float, reference: float) -> float:
 
 def load_references(path: str | Path) -> dict[tuple[str, str], dict[str, dict[str, Any]]]:
     """The CSV of ``python -m zoo.references`` by ``(env id, env kwargs label)`` (the label as
-    :func:`zoo.utils.kwargs_label` writes it, ``"N5"``, ``""`` for none: the ``group`` of :mod:`zoo.plots`),
+    :func:`zoo.runs.kwargs_label` writes it, ``"N5"``, ``""`` for none: the ``group`` of :mod:`zoo.plots`),
     then by policy: that row, numbers as floats (``episodes`` and ``seed`` as ints).
 
     :raises ValueError: a file without the columns :data:`KEY_COLUMNS`, or a row whose ``env_kwargs`` is not a

@@ -46,20 +46,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sb3_maddpgk.common.checks import check_int
 from zoo import tables
-from zoo.utils import (
-    EXIT_INTERRUPTED,
-    check_int,
-    check_ints,
-    check_run_name,
-    is_finished,
-    kwargs_label,
-    load_yaml,
-    model_name,
-    run_dir,
-    sigterm_as_keyboard_interrupt,
-    to_yaml,
-)
+from zoo.checks import check_ints
+from zoo.runs import check_run_name, is_finished, kwargs_label, model_name, run_dir
+from zoo.signals import EXIT_INTERRUPTED, sigterm_as_keyboard_interrupt
+from zoo.yaml_io import load_yaml, to_yaml
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 """The checkout the runs start in, so that ``-m zoo.train`` finds the zoo wherever the sweep was started."""
@@ -651,7 +643,7 @@ def _plan_runs(args: argparse.Namespace) -> list[Run]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line; returns the exit status: 0 when every run is finished, 1 when a run failed,
-    :data:`~zoo.utils.EXIT_INTERRUPTED` (130) when Ctrl-C or SIGTERM stopped the sweep. Bad arguments
+    :data:`~zoo.signals.EXIT_INTERRUPTED` (130) when Ctrl-C or SIGTERM stopped the sweep. Bad arguments
     exit with status 2 (``SystemExit``, as argparse's), before any run starts."""
     parser = make_parser()
     args = parser.parse_args(argv)

@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from zoo.utils import atomic_write_text
+from sb3_maddpgk.common.save_util import atomic_write_text
 
 
 def columns_of(rows: Sequence[Mapping[str, Any]]) -> list[str]:

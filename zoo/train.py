@@ -57,9 +57,11 @@ from stable_baselines3.common.utils import get_device
 
 from sb3_maddpgk.common.checks import one_line
 from wrappers.mpe import VEC_ENV_CLASSES
+from zoo.checks import check_ints
 from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv
 from zoo.experiment import ExperimentManager
-from zoo.utils import EXIT_FAILED, EXIT_INTERRUPTED, check_ints, check_run_name
+from zoo.runs import check_run_name
+from zoo.signals import EXIT_FAILED, EXIT_INTERRUPTED
 
 # ------------------------------------------------------------------------------------------------ arguments
 

@@ -200,3 +200,14 @@ def atomic_sb3_save(
             f"path must be a str, an os.PathLike or a binary file (io.BufferedIOBase), got {type(path).__name__}"
         )
     return atomic_write(sb3_save_path(path, extension), save)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically, flushed to disk first (:func:`sb3_maddpgk.common.save_util.atomic_write`:
+    readers see the old file or the whole new one; missing folders are created)."""
+    return atomic_write(path, lambda file: file.write(data))
+
+
+def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8") -> Path:
+    """:func:`atomic_write_bytes` for text."""
+    return atomic_write_bytes(path, text.encode(encoding))

@@ -99,7 +99,7 @@ def save_figure(figure, path: str, machine: str) -> str:
     """Write ``figure`` as a PNG to ``path`` atomically, with the machine line along its foot."""
     import io
 
-    from zoo.utils import atomic_write_bytes
+    from sb3_maddpgk.common.save_util import atomic_write_bytes
 
     figure.text(0.5, 0.0, machine, ha="center", va="bottom", fontsize=6, color="0.4", wrap=True)
     figure.get_layout_engine().set(rect=(0, 0.04, 1, 0.96))

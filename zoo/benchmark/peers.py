@@ -38,8 +38,8 @@ from zoo.benchmark.common import (
     summary,
 )
 from zoo.benchmark.throughput import learn_steps_per_second, timed_steps, warmed_up_model
+from zoo.checks import check_ints
 from zoo.tables import markdown_table, write_csv
-from zoo.utils import check_ints
 
 GOAL = 2.0
 """Our ``learn()`` should run at least this many times as many env steps per second as AgileRL's loop."""
