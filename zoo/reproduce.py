@@ -97,7 +97,6 @@ import shlex
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -108,15 +107,13 @@ from sb3_maddpgk.common.save_util import atomic_write_bytes, atomic_write_text
 from zoo import crossplay, estimate, sweep
 from zoo.checks import check_ints
 from zoo.enjoy import run_env_kwargs
+from zoo.figure_plan import MAX_CYCLES, Budget, FigureSpec, Plan, Variant, check_sizes, line_pairs, shown_run_dir
 from zoo.plots import drawing, load, statistics
 from zoo.references import POLICIES, load_references
 from zoo.runs import MONITOR_NAME, kwargs_label, load_run_config
 from zoo.signals import EXIT_INTERRUPTED, sigterm_as_keyboard_interrupt
 from zoo.tables import columns_of, markdown_table, write_csv
 from zoo.yaml_io import to_yaml
-
-MAX_CYCLES = 25
-"""Steps of an MPE episode (the paper's, and mpe2's default)."""
 
 BOUNDED: dict[str, dict[str, int]] = {
     # Each agent observes its 2 nearest other agents (what a k=2 critic sees of the others) and the
@@ -128,90 +125,6 @@ BOUNDED: dict[str, dict[str, int]] = {
 """The bounded-observation arguments of each environment's figure."""
 
 OBSERVATIONS = ("full", "bounded")
-
-
-@dataclass(frozen=True)
-class Variant:
-    """One line of an ablation: an algorithm with hyperparameters of its own on top of the budget's."""
-
-    name: str
-    """Its folder under the log folder (``<log folder>/<name>/<algo>/<run name>``)."""
-    label: str
-    """Its line's label in the figure and tables."""
-    algo: str
-    hyperparams: tuple[str, ...] = ()
-    """``KEY:VALUE`` overrides (``zoo.train --hyperparams``)."""
-    conf_file: Path | None = None
-    """A hyperparameter file instead of ``zoo/hyperparams/<algo>.yml`` (``zoo.train --conf-file``); it must have an
-    entry for the environment (or its variant), not only ``default``."""
-
-
-@dataclass(frozen=True)
-class FigureSpec:
-    """One learning figure of the paper: an environment, the algorithms, and the sizes it scales; or an
-    ablation: the lines of ``variants`` at the sizes of ``sizes`` (not the budget's) with ``n_seeds`` seeds."""
-
-    name: str
-    env_id: str
-    algos: tuple[str, ...]
-    title: str
-    sizes: tuple[int, ...] = ()
-    """Values of ``N`` (none: one size, the YAML's)."""
-    bounded: Mapping[str, int] | None = None
-    """Environment arguments of the bounded-observation runs (None: none)."""
-    variants: tuple[Variant, ...] = ()
-    """An ablation's lines (none: one line per algorithm of ``algos``)."""
-    pairs: tuple[tuple[str, str], ...] = ()
-    """The lines to compare, by label (none: the first line against each other one)."""
-    n_seeds: int | None = None
-    """An ablation's seeds: the first ``n_seeds`` of the budget's (None: all)."""
-    measures: tuple[str, ...] = ()
-    """Evaluation measures drawn and tabled besides the team return (:func:`zoo.plots.load.load_evaluations`)."""
-    episodes: int | None = None
-    """Episodes per run instead of the budget's (``--episodes`` still chooses)."""
-    seeds: tuple[int, ...] | None = None
-    """Seeds instead of the budget's (``--seeds`` still chooses): a tuning check's held-out seeds."""
-    own_settings: bool = False
-    """Whether the lines train with their own settings alone, without the budget's overrides."""
-    goal: Mapping[int | None, float] | None = None
-    """A return to reach by the end, by N (None: the YAML's size): the threshold of its steps-to-threshold column."""
-
-    def points(self, sizes: Sequence[int] | None, observations: Sequence[str]) -> list[dict[str, Any]]:
-        """The environment arguments of each panel: ``sizes x observations`` (sizes None: the YAML's N)."""
-        points = []
-        for n in sizes or [None]:
-            for kind in observations:
-                if kind == "bounded" and self.bounded is None:
-                    continue
-                point: dict[str, Any] = {} if n is None else {"N": n}
-                if kind == "bounded":
-                    point.update(self.bounded)
-                points.append(point)
-        return points
-
-
-@dataclass(frozen=True)
-class Budget:
-    """How long, how many seeds, which sizes."""
-
-    name: str
-    episodes: int
-    seeds: tuple[int, ...]
-    sizes: tuple[int, ...] | None
-    """Values of ``N`` (None: every size of the figure)."""
-    hyperparams: tuple[str, ...] = ()
-    """``KEY:VALUE`` overrides of every run."""
-    eval_episodes: int = 50
-    """Deterministic episodes of each evaluation, on the separately seeded evaluation env."""
-    eval_freq: int = 10_000
-    """Steps between evaluations (a run shorter than this is evaluated at its end)."""
-    runtime_sizes: tuple[int, ...] = ()
-    runtime_episodes: int = 8
-    runtime_repeats: int = 3
-
-    @property
-    def n_timesteps(self) -> int:
-        return self.episodes * MAX_CYCLES
 
 
 TUNED_DIR = Path(__file__).resolve().parent / "hyperparams" / "tuned"
@@ -390,33 +303,8 @@ BUDGETS: dict[str, Budget] = {
 RUNTIME_ALGOS = ("maddpgk", "maddpg")
 
 
-@dataclass
-class Plan:
-    """The runs of one learning figure."""
-
-    figure: FigureSpec
-    budget: Budget
-    n_timesteps: int = 0
-    runs: list[sweep.Run] = field(default_factory=list)
-    observations: dict[Path, str] = field(default_factory=dict)
-    """Run folder -> ``full`` or ``bounded``."""
-    hyperparams: dict[Path, tuple[str, ...]] = field(default_factory=dict)
-    """Run folder -> its ``KEY:VALUE`` overrides (the budget's, then its variant's)."""
-    labels: dict[Path, str] = field(default_factory=dict)
-    """Run folder -> its line's label (an ablation's variant; none: the algorithm's)."""
-    conf_files: dict[Path, Path] = field(default_factory=dict)
-    """Run folder -> its hyperparameter file, where it is not ``zoo/hyperparams/<algo>.yml``."""
-    folder: Path | None = None
-    """The log folder the runs are under."""
-
-
-def _check_sizes(sizes: Sequence[int] | None) -> None:
-    if sizes is not None and min(check_ints("sizes", sizes)) < 2:
-        raise ValueError(f"sizes must be >= 2 agents, got {list(sizes)}")
-
-
 def _check_runtime(sizes: Sequence[int], episodes: int, repeats: int) -> None:
-    _check_sizes(sizes)
+    check_sizes(sizes)
     check_int("episodes", episodes)
     check_int("repeats", repeats)
 
@@ -445,7 +333,7 @@ def plan(
     if budget not in BUDGETS:
         raise ValueError(f"unknown budget {budget!r}; expected one of {list(BUDGETS)}")
     spec, chosen = FIGURES[figure], BUDGETS[budget]
-    _check_sizes(sizes)
+    check_sizes(sizes)
     if seeds is not None:
         check_ints("seeds", seeds)
     if sizes is not None and not spec.sizes:
@@ -584,23 +472,6 @@ def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
     return rows
 
 
-def shown_run_dir(path: Path, folder: Path | None, cwd: Path | None = None) -> str:
-    """A run's folder as a committed table names it, never by a local path: relative to ``cwd`` (where the
-    reproduction was started) when inside it, else as ``<log folder>/...``, also through a line's folder
-    that is a link in the log folder to runs kept elsewhere (a sweep resolves its log folder)."""
-    cwd = Path.cwd() if cwd is None else cwd
-    if path.is_relative_to(cwd):
-        return str(path.relative_to(cwd))
-    if folder is not None:
-        if path.is_relative_to(folder):
-            return str(Path("<log folder>") / path.relative_to(folder))
-        if folder.is_dir():
-            for child in sorted(folder.iterdir()):
-                if child.is_symlink() and path.is_relative_to(child.resolve()):
-                    return str(Path("<log folder>") / child.name / path.relative_to(child.resolve()))
-    return str(path)
-
-
 def critic_size_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """Critic input width per algorithm, N and observation kind (one line each, from the runs' configs)."""
     seen: dict[tuple, dict[str, Any]] = {}
@@ -708,7 +579,7 @@ def write_figure(
     write_csv(files["csv"], statistics.curve_rows(curves), statistics.CURVE_COLUMNS)
     table = statistics.final_table(curves, thresholds, references=by_panel or None)
     write_csv(files["final"], table)
-    pairs = _pairs(planned, curves)
+    pairs = line_pairs(planned, curves)
     labels = [pair[0] for pair in pairs] or [curves[0].label]
     compared = statistics.comparisons(curves, pairs, thresholds)
     write_csv(files["compare"], compared)
@@ -875,7 +746,7 @@ def _write_measures(
         )
         files[f"measure {measure}"] = png
         table = statistics.final_table(curves, thresholds, references=mine or None)
-        pairs = _pairs(planned, curves)
+        pairs = line_pairs(planned, curves)
         comparison = statistics.comparisons(curves, pairs, thresholds)
         finals += [{"measure": measure, **row} for row in table]
         compared += [{"measure": measure, **row} for row in comparison]
@@ -908,7 +779,7 @@ def _write_cross_play(
 ) -> dict[str, Any]:
     """The cross-play of every finished run of a competitive figure (:mod:`zoo.crossplay`) and of the reference
     policies, per panel: ``<figure>_crossplay.csv`` (a row per run and policy) and ``<figure>_crossplay_compare.csv``
-    (the pairs of :func:`_pairs`: the difference of mean cross-play returns and scores, with a bootstrap CI)."""
+    (the pairs of :func:`line_pairs`: the difference of mean cross-play returns and scores, with a bootstrap CI)."""
     name = planned.figure.name
     runs = [run for run in planned.runs if run.finished and run.path in labels_of]
     if not runs:
@@ -946,7 +817,7 @@ def _write_cross_play(
     compared = []
     lines = [argparse.Namespace(label=labels_of[run.path], algo=run.algo) for run in runs]
     for panel in panel_kwargs:
-        for a, b in _pairs(planned, lines):
+        for a, b in line_pairs(planned, lines):
             side = {
                 label: [
                     row for row in rows if (row["panel"], row["line"]) == (panel, label) and row["algo"] not in POLICIES
@@ -1004,19 +875,6 @@ def _write_cross_play(
         ),
         "compare_markdown": compare_md,
     }
-
-
-def _pairs(planned: Plan, curves: Sequence[statistics.Curve]) -> list[tuple[str, str]]:
-    """The lines a figure compares: its :attr:`FigureSpec.pairs`, else its first line against each other one."""
-    variant_labels = [variant.label for variant in planned.figure.variants]
-    in_order = sorted(
-        curves,
-        key=lambda curve: variant_labels.index(curve.label)
-        if curve.label in variant_labels
-        else planned.figure.algos.index(curve.algo),
-    )
-    labels = list(dict.fromkeys(curve.label for curve in in_order))
-    return list(planned.figure.pairs) or [(labels[0], other) for other in labels[1:]]
 
 
 # ------------------------------------------------------------------------------------------------ runtime
