@@ -202,16 +202,19 @@ class PersistenceMixin:
         training_state.restore(self, state)
 
     def save_training_state(self, path) -> None:
-        """:meth:`get_training_state`, pickled to ``path`` atomically. A pickle, like the replay buffer: load
-        only files you trust."""
+        """:meth:`get_training_state`, written to ``path`` atomically as plain data (an ``.npz`` archive with a
+        JSON member; see :func:`~sb3_maddpgk.common.training_state.save`)."""
         training_state.save(path, self.get_training_state())
 
-    def load_training_state(self, path) -> None:
-        """:meth:`set_training_state` from a file of :meth:`save_training_state`.
+    def load_training_state(self, path, allow_pickle: bool = False) -> None:
+        """:meth:`set_training_state` from a file of :meth:`save_training_state`, read without unpickling.
 
-        :raises ValueError: see :meth:`set_training_state`; also if the file holds no training state
+        :param allow_pickle: also read a training state pickled by an older version (with a warning: only for
+            files you trust)
+        :raises ValueError: see :meth:`set_training_state`; also if the file holds no training state, or is a
+            pickle and ``allow_pickle`` is False
         """
-        self.set_training_state(training_state.load(path))
+        self.set_training_state(training_state.load(path, allow_pickle=allow_pickle))
 
 
 def check_state_dict(name: str, target: Any, state: Any, exact_match: bool) -> None:

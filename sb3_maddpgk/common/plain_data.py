@@ -17,6 +17,7 @@ import base64
 import enum
 import importlib
 import json
+import warnings
 import zipfile
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -441,3 +442,24 @@ def load_npz(file: Any) -> tuple[Any, dict[str, np.ndarray]]:
     except json.JSONDecodeError as error:
         raise ValueError(f"its {METADATA_KEY!r} member is not JSON: {error}") from error
     return tree, arrays
+
+
+def check_pickle_allowed(path: Any, what: str, allow_pickle: bool, method: str) -> None:
+    """Let a file that is not plain data be read as a pickle (the older format) only where the caller allows it.
+
+    :param what: what the file holds (``"training state"``), for the messages
+    :param method: the call that takes ``allow_pickle=True``, for the error
+    :raises ValueError: if ``allow_pickle`` is False; otherwise warns that unpickling can run code
+    """
+    if not allow_pickle:
+        raise ValueError(
+            f"{path!r} holds no {what} in plain data (an .npz archive); it may be a pickle of an older save. "
+            f"Unpickling can run code, so it is not read: if you trust the file, {method}(path, allow_pickle=True) "
+            "reads it, and saving it again writes plain data"
+        )
+    warnings.warn(
+        f"{path!r} is read as a pickle, the older format of a {what}: unpickling can run code. Save it again to "
+        "write plain data.",
+        UserWarning,
+        stacklevel=3,
+    )

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_maddpgk.common import plain_data
 from sb3_maddpgk.common.save_util import atomic_write
 from sb3_maddpgk.version import __version__
 
@@ -19,7 +20,6 @@ FORMAT = 1
 """Version of a training state's layout; another is refused."""
 ATTRIBUTES = (
     "_last_obs",
-    "_last_original_obs",
     "_last_episode_starts",
     "_last_neighbors",
     "_episode_num",
@@ -94,7 +94,7 @@ def restore(model: Any, state: Mapping[str, Any]) -> None:
     model.action_space.np_random.bit_generator.state = rng["action_space"]
     model.observation_space.np_random.bit_generator.state = rng["observation_space"]
     for name, value in state["attributes"].items():
-        if state["env"] is None and name in ("_last_obs", "_last_original_obs", "_last_neighbors"):
+        if state["env"] is None and name in ("_last_obs", "_last_neighbors"):
             continue  # the env starts anew: learn resets it
         setattr(model, name, value)
     if state["env"] is None:
@@ -102,15 +102,33 @@ def restore(model: Any, state: Mapping[str, Any]) -> None:
 
 
 def save(path: Any, state: Mapping[str, Any]) -> None:
-    """A :func:`capture`, pickled to ``path`` atomically."""
-    atomic_write(path, lambda file: pickle.dump(state, file, protocol=pickle.HIGHEST_PROTOCOL))
+    """A :func:`capture` written to ``path`` atomically, as plain data: a NumPy ``.npz`` archive of its arrays and
+    a JSON member for the rest (:mod:`~sb3_maddpgk.common.plain_data`), whatever the file's name.
 
-
-def load(path: Any) -> dict[str, Any]:
-    """The training state a file of :func:`save` holds.
-
-    :raises ValueError: if the file holds no training state
+    :raises TypeError: naming what of the state is not plain data (an action noise of a class outside the
+        trusted modules, say)
     """
+    arrays: dict[str, np.ndarray] = {}
+    try:
+        tree = plain_data.encode(dict(state), arrays)
+    except plain_data.PlainDataError as error:
+        raise TypeError(f"The training state cannot be saved to {path!r} as plain data: {error}") from error
+    atomic_write(path, lambda file: plain_data.save_npz(file, tree, arrays))
+
+
+def load(path: Any, allow_pickle: bool = False) -> dict[str, Any]:
+    """The training state a file of :func:`save` holds, read without unpickling anything.
+
+    :param allow_pickle: also read a file of the older pickled format, with a warning: unpickling can run code,
+        so only for files you trust
+    :raises ValueError: if the file holds no training state, or is a pickle and ``allow_pickle`` is False
+    """
+    if plain_data.is_npz(path):
+        try:
+            return plain_data.decode(*plain_data.load_npz(path))
+        except (ValueError, plain_data.PlainDataError) as error:
+            raise ValueError(f"{path!r} holds no training state: {error}") from error
+    plain_data.check_pickle_allowed(path, "training state", allow_pickle, "load_training_state")
     try:
         with open(path, "rb") as file:
             return pickle.load(file)
