@@ -112,7 +112,7 @@ from zoo.plots import drawing, load, statistics
 from zoo.references import POLICIES, load_references
 from zoo.runs import MONITOR_NAME, kwargs_label, load_run_config
 from zoo.signals import EXIT_INTERRUPTED, sigterm_as_keyboard_interrupt
-from zoo.tables import columns_of, markdown_table, write_csv
+from zoo.tables import columns_of, dims_label, markdown_table, write_csv
 from zoo.yaml_io import to_yaml
 
 BOUNDED: dict[str, dict[str, int]] = {
@@ -432,12 +432,6 @@ def _evaluation_summary(path: Path) -> dict[str, float]:
     return summary
 
 
-def _dims_label(dims: Any) -> str:
-    if isinstance(dims, Mapping):
-        return " ".join(f"{group}:{width}" for group, width in dims.items())
-    return "" if dims is None else str(dims)
-
-
 def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
     """One row per run of the plan: what it was, its critic input width, its training time (``t`` of its
     monitor's last episode), its final training return (mean of the last ``last`` of its steps) and its
@@ -454,7 +448,7 @@ def run_rows(planned: Plan, last: float = 0.1) -> list[dict[str, Any]]:
             "env_kwargs": to_yaml(run.env_kwargs, flow=True),
             "seed": run.seed,
             "n_agents": config.get("n_agents", ""),
-            "critic_input_dims": _dims_label(config.get("critic_input_dims")),
+            "critic_input_dims": dims_label(config.get("critic_input_dims")),
             "finished": run.finished,
         }
         final = seconds = math.nan
@@ -939,7 +933,7 @@ def runtime(
                     "max": high,
                     "repeats": repeats,
                     "episodes_timed": episodes,
-                    "critic_input_dims": _dims_label(dims),
+                    "critic_input_dims": dims_label(dims),
                 }
             )
             if verbose:

@@ -42,6 +42,13 @@ def format_cell(value: Any) -> str:
     return str(value)
 
 
+def dims_label(dims: Any) -> str:
+    """A run's ``critic_input_dims`` (each group's critic input width) as a table cell: ``"adversary:40 agent:69"``."""
+    if isinstance(dims, Mapping):
+        return " ".join(f"{group}:{width}" for group, width in dims.items())
+    return "" if dims is None else str(dims)
+
+
 def markdown_table(
     rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None, headers: Sequence[str] | None = None
 ) -> str:
