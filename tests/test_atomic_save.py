@@ -1,7 +1,6 @@
 import fcntl
 import io
 import os
-import pickle
 import time
 
 import numpy as np
@@ -99,15 +98,15 @@ def test_buffer_save_raising_midway_keeps_the_old_buffer(tmp_path, monkeypatch, 
     saved_size = model.replay_buffer.size()
     model.learn(10, reset_num_timesteps=False)
     assert model.replay_buffer.size() > saved_size
-    dump = pickle.dump
+    savez = np.savez
 
-    def half_dump(obj, file, protocol=None):
-        dump(obj, file, protocol=protocol)
+    def half_savez(file, **arrays):
+        savez(file, **arrays)
         file.seek(file.tell() // 2)
         file.truncate()
         raise MemoryError("out of memory halfway")
 
-    monkeypatch.setattr(pickle, "dump", half_dump)
+    monkeypatch.setattr(np, "savez", half_savez)
     with pytest.raises(MemoryError, match="halfway"):
         model.save_replay_buffer(tmp_path / "buffer.pkl")
     monkeypatch.undo()
@@ -125,7 +124,8 @@ def test_save_names_files_as_sb3_does(tmp_path, as_str, env, observations):
     model.save(name(tmp_path / "model.v2"))  # a suffix of its own: kept, as SB3 keeps it
     model.save_replay_buffer(name(tmp_path / "buffer"))
     model.save_replay_buffer(name(tmp_path / "other.pkl"))
-    assert sorted(os.listdir(tmp_path)) == ["buffer.pkl", "model.v2", "model.zip", "other.pkl", "other.zip"]
+    # a buffer is plain data (.npz) whatever its name; a name without a suffix gets .npz
+    assert sorted(os.listdir(tmp_path)) == ["buffer.npz", "model.v2", "model.zip", "other.pkl", "other.zip"]
     for file in ("model", "model.zip", "other.zip", "model.v2"):
         np.testing.assert_array_equal(actions(MADDPG.load(tmp_path / file), observations), actions(model, observations))
     model.load_replay_buffer(tmp_path / "buffer")

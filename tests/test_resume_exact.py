@@ -11,6 +11,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_maddpgk import MADDPGK
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from wrappers.mpe import make_mpe_env
 from zoo import experiment, train
 from zoo.runs import load_monitor, run_dir
@@ -50,8 +51,7 @@ class SigtermAt(BaseCallback):
 
 def final_checkpoint(path):
     model = MADDPGK.load(path / "checkpoints" / f"rl_model_{STEPS}_steps.zip")
-    with open(path / "checkpoints" / f"rl_model_replay_buffer_{STEPS}_steps.pkl", "rb") as f:
-        buffer = pickle.load(f)
+    buffer = NeighborReplayBuffer.load(path / "checkpoints" / f"rl_model_replay_buffer_{STEPS}_steps.pkl")
     return model, buffer
 
 

@@ -15,6 +15,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 
+from sb3_maddpgk.common import plain_data
 from sb3_maddpgk.common.agent_groups import AgentGroups, stacked_spaces
 from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.memory import format_bytes, require_memory
@@ -50,7 +51,8 @@ class NeighborReplayBuffer(ReplayBuffer):
     ``rewards``, ``dones`` ``[.., n]`` float32, and, when ``neighbor_width`` is set,
     ``neighbors``, ``next_neighbors`` ``[.., n, K]`` in :func:`~sb3_maddpgk.common.neighbors.index_dtype`.
     Sampling draws rows and envs with ``np.random`` so SB3's ``set_random_seed`` makes it reproducible.
-    It pickles, so SB3's ``save_to_pkl``/``load_from_pkl`` save and load it.
+    :meth:`save` and :meth:`load` write and read it as plain data (an ``.npz`` archive of its arrays and a JSON
+    member, nothing unpickled); it also pickles, as SB3's buffers do.
 
     :param buffer_size: maximum number of transitions kept
     :param observation_space: the multi-agent vec env's stacked observation space (``None``: derived from
@@ -160,6 +162,65 @@ class NeighborReplayBuffer(ReplayBuffer):
         for name, array in self.storage.items():
             lines.append(f"  {name}: {array.dtype.name} {list(array.shape)}, {format_bytes(array.nbytes)}")
         return "\n".join(lines)
+
+    SAVE_FORMAT = 1
+    """Version of the layout :meth:`save` writes."""
+
+    def save(self, file) -> None:
+        """Write the buffer to ``file`` (a path or a binary file) as plain data: each storage array as a member of
+        an ``.npz`` archive, the bookkeeping and the agents as JSON (:mod:`~sb3_maddpgk.common.plain_data`).
+
+        A subclass's own attributes beyond the storage and SB3's bookkeeping are not written."""
+        arrays = {f"storage_{name}": array for name, array in self.storage.items()}
+        tree = {
+            "format": self.SAVE_FORMAT,
+            "class": plain_data.encode(type(self)),
+            "rows": self.buffer_size,
+            "n_envs": self.n_envs,
+            "pos": self.pos,
+            "full": self.full,
+            "handle_timeout_termination": self.handle_timeout_termination,
+            "neighbor_width": self.neighbor_width,
+            "agent_groups": plain_data.encode(self.agent_groups),
+        }
+        plain_data.save_npz(file, tree, arrays)
+
+    @classmethod
+    def load(cls, file, device: th.device | str = "auto") -> NeighborReplayBuffer:
+        """A buffer :meth:`save` wrote, read with ``allow_pickle=False``: its class (``NeighborReplayBuffer`` or a
+        subclass, named from a trusted module) is made anew with the saved arguments, then given the saved arrays.
+
+        :raises ValueError: if the file is not such a buffer, or its arrays do not fit the agents it names
+        """
+        try:
+            tree, arrays = plain_data.load_npz(file)
+            if not isinstance(tree, dict) or tree.get("format") != cls.SAVE_FORMAT:
+                found = tree.get("format") if isinstance(tree, dict) else type(tree).__name__
+                raise ValueError(f"not a replay buffer of format {cls.SAVE_FORMAT} (found {found!r})")
+            buffer_class = plain_data.decode(tree["class"])
+            if not (isinstance(buffer_class, type) and issubclass(buffer_class, NeighborReplayBuffer)):
+                raise ValueError(f"it holds a {buffer_class!r}, not a NeighborReplayBuffer")
+            buffer = buffer_class(
+                tree["rows"] * tree["n_envs"],
+                device=device,
+                n_envs=tree["n_envs"],
+                handle_timeout_termination=tree["handle_timeout_termination"],
+                agent_groups=plain_data.decode(tree["agent_groups"]),
+                neighbor_width=tree["neighbor_width"],
+            )
+        except (KeyError, TypeError, plain_data.PlainDataError) as error:
+            raise ValueError(f"not a saved NeighborReplayBuffer: {error!r}") from error
+        for name, array in buffer.storage.items():
+            saved = arrays.get(f"storage_{name}")
+            if saved is None or saved.shape != array.shape or saved.dtype != array.dtype:
+                found = None if saved is None else f"{saved.dtype} {list(saved.shape)}"
+                raise ValueError(f"its {name} is {found}, the agents it names need {array.dtype} {list(array.shape)}")
+            buffer.storage[name] = saved
+        pos = tree.get("pos")
+        if isinstance(pos, bool) or not isinstance(pos, int) or not 0 <= pos < buffer.buffer_size:
+            raise ValueError(f"its position {pos!r} is not a row of its {buffer.buffer_size}")
+        buffer.pos, buffer.full = pos, bool(tree.get("full"))
+        return buffer
 
     def _check(self, name: str, array, shape: tuple[int, ...]) -> np.ndarray:
         array = np.asarray(array)

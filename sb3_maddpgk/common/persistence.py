@@ -15,7 +15,7 @@ from typing import Any, ClassVar, TypeVar
 import torch as th
 from stable_baselines3.common.save_util import load_from_zip_file, open_path
 
-from sb3_maddpgk.common import training_state
+from sb3_maddpgk.common import plain_data, training_state
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from sb3_maddpgk.common.save_util import atomic_sb3_save
 from sb3_maddpgk.common.vec_env import as_multi_agent_vec_env
@@ -45,15 +45,16 @@ class PersistenceMixin:
         atomic_sb3_save(path, lambda file: save(file, exclude, include), "zip")
 
     def save_replay_buffer(self, path) -> None:
-        """SB3's ``save_replay_buffer`` (a pickle, ``.pkl`` added to a name without a suffix), written atomically
-        as :meth:`save` writes the model.
+        """Save the replay buffer as plain data (:meth:`NeighborReplayBuffer.save`: an ``.npz`` archive, whatever
+        the file's name; ``.npz`` added to a name without a suffix), written atomically as :meth:`save` writes the
+        model.
 
-        :param path: the pickle file, or a binary file object
+        :param path: the file, or a binary file object
         :raises ValueError: if the model has no replay buffer
         """
         if self.replay_buffer is None:
             raise ValueError(f"The model has no replay buffer to save to {path!r}")
-        atomic_sb3_save(path, super().save_replay_buffer, "pkl")
+        atomic_sb3_save(path, self.replay_buffer.save, "npz")
 
     SAVE_FORMAT: ClassVar[int] = 1
     """Version of what a saved zip holds; a zip of another format is refused (the package version may differ)."""
@@ -169,13 +170,29 @@ class PersistenceMixin:
             check_state_dict(name, attrgetter(name)(self), state, exact_match)
         super().set_parameters(params, exact_match=exact_match, device=device)
 
-    def load_replay_buffer(self, path, truncate_last_traj: bool = True) -> None:
-        """SB3's ``load_replay_buffer``, which also checks that the buffer holds this model's agents.
+    def load_replay_buffer(self, path, truncate_last_traj: bool = True, allow_pickle: bool = False) -> None:
+        """SB3's ``load_replay_buffer`` for a file of :meth:`save_replay_buffer` (plain data, read without
+        unpickling), which also checks that the buffer holds this model's agents.
 
-        :raises ValueError: if it is not a :class:`NeighborReplayBuffer` of the model's agents (the model's
-            own buffer is kept)
+        :param path: the file (``.npz``, then ``.pkl``, tried after a name without a suffix), or a binary file
+        :param truncate_last_traj: SB3's (for ``HerReplayBuffer``; unused here)
+        :param allow_pickle: also read a buffer pickled by an older version or by SB3's own saver (with a
+            warning: unpickling can run code, so only for files you trust)
+        :raises ValueError: if it is not a :class:`NeighborReplayBuffer` of the model's agents, or is a pickle and
+            ``allow_pickle`` is False (the model's own buffer is kept)
         """
+        path = replay_buffer_file(path)
         previous = self.replay_buffer
+        if plain_data.is_npz(path):
+            try:
+                buffer = NeighborReplayBuffer.load(path, device=self.device)
+            except ValueError as error:
+                raise ValueError(f"{path!r} holds no replay buffer: {error}") from error
+            if not buffer.agent_groups.same_layout(self.agent_groups):
+                raise ValueError(f"The replay buffer in {path!r} was made for other agents or spaces")
+            self.replay_buffer = buffer
+            return
+        plain_data.check_pickle_allowed(path, "replay buffer", allow_pickle, "load_replay_buffer")
         try:
             super().load_replay_buffer(path, truncate_last_traj)
         except AssertionError as error:
@@ -215,6 +232,17 @@ class PersistenceMixin:
             pickle and ``allow_pickle`` is False
         """
         self.set_training_state(training_state.load(path, allow_pickle=allow_pickle))
+
+
+def replay_buffer_file(path: Any) -> Any:
+    """The file a replay buffer is read from: ``path`` itself if it exists (or is a file object), else ``path``
+    with ``.npz`` (what :meth:`PersistenceMixin.save_replay_buffer` writes) or ``.pkl`` (the older pickles)."""
+    if not isinstance(path, (str, os.PathLike)) or os.path.exists(path):
+        return path
+    for suffix in (".npz", ".pkl"):
+        if os.path.exists(f"{os.fspath(path)}{suffix}"):
+            return type(path)(f"{os.fspath(path)}{suffix}") if isinstance(path, os.PathLike) else f"{path}{suffix}"
+    return path
 
 
 def check_state_dict(name: str, target: Any, state: Any, exact_match: bool) -> None:
