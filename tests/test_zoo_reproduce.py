@@ -354,20 +354,22 @@ def test_a_competitive_figure_scores_each_run_against_the_reference(tmp_path, mo
 
 
 def test_runtime_times_each_algorithm_and_mpe2_and_writes_its_figure(tmp_path):
+    from zoo.benchmark.runtime import runtime, write_runtime
+
     # A small batch so the warm-up past it is short; the timed part still includes updates.
-    rows = reproduce.runtime([3], episodes=4, repeats=1, verbose=False, overrides={"batch_size": 64})
+    rows = runtime([3], episodes=4, repeats=1, verbose=False, overrides={"batch_size": 64})
     assert [row["algo"] for row in rows] == ["maddpgk", "maddpg", "mpe2"]
     for row in rows:
         assert row["n_agents"] == 3
         assert 0 < row["min"] <= row["seconds_per_100_episodes"] <= row["max"]
     assert rows[0]["critic_input_dims"] == "agent:69"
-    files = reproduce.write_runtime(rows, tmp_path, "quick")
+    files = write_runtime(rows, tmp_path, "quick")
     assert files["png"].stat().st_size > 0
     with open(files["csv"]) as f:
         assert len(list(csv.DictReader(f))) == 3
     assert "| 3 | maddpgk |" in files["md"].read_text()
     with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
-        reproduce.runtime([3], episodes=0, repeats=1)
+        runtime([3], episodes=0, repeats=1)
 
 
 def test_ablation_plans_are_their_variants_at_n5_with_five_seeds(tmp_path):

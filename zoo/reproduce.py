@@ -95,7 +95,6 @@ import math
 import os
 import shlex
 import sys
-import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -103,7 +102,7 @@ from typing import Any
 import numpy as np
 
 from sb3_maddpgk.common.checks import check_int
-from sb3_maddpgk.common.save_util import atomic_write_bytes, atomic_write_text
+from sb3_maddpgk.common.save_util import atomic_write_text
 from zoo import crossplay, estimate, sweep
 from zoo.checks import check_ints
 from zoo.enjoy import run_env_kwargs
@@ -259,7 +258,8 @@ FIGURES: dict[str, FigureSpec] = {
         "tuned-adversary", "simple_adversary_v3", "Tuned against paper settings, simple_adversary N=3", (3,), 4000
     ),
 }
-"""The learning figures, ablations and tuning checks; ``runtime`` is measured by :func:`runtime`."""
+"""The learning figures, ablations and tuning checks; ``runtime`` is measured by
+:func:`zoo.benchmark.runtime.runtime`."""
 
 FIGURE_NAMES = (*FIGURES, "runtime")
 
@@ -299,14 +299,6 @@ BUDGETS: dict[str, Budget] = {
         runtime_repeats=3,
     ),
 }
-
-RUNTIME_ALGOS = ("maddpgk", "maddpg")
-
-
-def _check_runtime(sizes: Sequence[int], episodes: int, repeats: int) -> None:
-    check_sizes(sizes)
-    check_int("episodes", episodes)
-    check_int("repeats", repeats)
 
 
 def plan(
@@ -871,129 +863,6 @@ def _write_cross_play(
     }
 
 
-# ------------------------------------------------------------------------------------------------ runtime
-
-
-def _runtime_model(algo: str, n: int, seed: int = 0, overrides: Mapping[str, Any] | None = None):
-    from wrappers.mpe import make_mpe_env
-    from zoo.algos import create_model, env_position_fn
-    from zoo.config import load_hyperparams
-
-    hyperparams = load_hyperparams(algo, "simple_spread_v4", {"N": n}, overrides)
-    position_fn = env_position_fn(hyperparams)
-    env = make_mpe_env("simple_spread_v4", seed=seed, position_fn=position_fn, **hyperparams.get("env_kwargs", {}))
-    # Warm up past one batch rather than the paper's 25 600 random steps: only the timed part counts.
-    hyperparams.update(learning_starts=hyperparams["batch_size"], action_noise=None)
-    return create_model(algo, env, hyperparams, seed=seed)
-
-
-def runtime(
-    sizes: Sequence[int],
-    episodes: int,
-    repeats: int,
-    algos: Sequence[str] = RUNTIME_ALGOS,
-    verbose: bool = True,
-    overrides: Mapping[str, Any] | None = None,
-) -> list[dict[str, Any]]:
-    """Seconds per 100 training episodes of simple_spread at each n, for each algorithm and for mpe2 alone.
-
-    Per n, each model is warmed up past ``learning_starts``, then ``learn()`` over ``episodes`` episodes
-    and mpe2 stepping with random actions over as many steps are timed ``repeats`` times, interleaved.
-
-    :param overrides: hyperparameters instead of ``zoo/hyperparams``' (the same for every algorithm)
-    """
-    from zoo.benchmark.adapter import bare_steps_per_second
-    from zoo.benchmark.common import interleaved, summary
-
-    _check_runtime(sizes, episodes, repeats)
-    steps = episodes * MAX_CYCLES
-    rows = []
-    for n in sizes:
-        models = {algo: _runtime_model(algo, n, overrides=overrides) for algo in algos}
-        for model in models.values():
-            model.learn(model.learning_starts + MAX_CYCLES * 4)
-
-        def timed(model) -> float:
-            start = time.perf_counter()
-            model.learn(steps, reset_num_timesteps=False)
-            return time.perf_counter() - start
-
-        candidates = {algo: (lambda model=model: timed(model)) for algo, model in models.items()}
-        candidates["mpe2"] = lambda n=n: steps / bare_steps_per_second(n, steps)
-        times = interleaved(candidates, repeats)
-        for name, values in times.items():
-            median, low, high = summary([value * 100 / episodes for value in values])
-            dims = models[name].policy.critic_input_dims if name in models else {}
-            rows.append(
-                {
-                    "n_agents": n,
-                    "algo": name,
-                    "seconds_per_100_episodes": median,
-                    "min": low,
-                    "max": high,
-                    "repeats": repeats,
-                    "episodes_timed": episodes,
-                    "critic_input_dims": dims_label(dims),
-                }
-            )
-            if verbose:
-                print(f"n={n:3d} {name:8s} {median:8.2f} s / 100 episodes (min {low:.2f}, max {high:.2f})", flush=True)
-        for model in models.values():
-            model.env.close()
-    return rows
-
-
-def write_runtime(
-    rows: Sequence[Mapping[str, Any]], out: str | Path, budget: str, command: str = "", machine: str = ""
-) -> dict[str, Path]:
-    """``runtime.png`` (time per 100 episodes against n), ``runtime.csv`` and ``runtime.md``."""
-    from matplotlib.figure import Figure
-
-    out = Path(out)
-    files = {"png": out / "runtime.png", "csv": out / "runtime.csv", "md": out / "runtime.md"}
-    write_csv(files["csv"], rows)
-    figure = Figure(figsize=(6, 4.2), layout="constrained")
-    ax = figure.subplots()
-    labels = {"maddpgk": "MADDPG-K (k=2)", "maddpg": "MADDPG", "iddpg": "DDPG", "mpe2": "mpe2 alone (random actions)"}
-    for i, algo in enumerate(dict.fromkeys(row["algo"] for row in rows)):
-        mine = [row for row in rows if row["algo"] == algo]
-        n = [row["n_agents"] for row in mine]
-        ax.plot(
-            n,
-            [row["seconds_per_100_episodes"] for row in mine],
-            marker="o",
-            color=f"C{i}",
-            label=labels.get(algo, algo),
-        )
-        ax.fill_between(
-            n, [row["min"] for row in mine], [row["max"] for row in mine], color=f"C{i}", alpha=0.2, linewidth=0
-        )
-    ax.set_xlabel("number of agents")
-    ax.set_ylabel("seconds per 100 training episodes")
-    ax.set_title(f"Runtime scaling, simple_spread ({budget} budget)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=120)
-    atomic_write_bytes(files["png"], buffer.getvalue())
-    text = io.StringIO()
-    text.write(f"# Runtime scaling: {budget} budget\n\n")
-    if command:
-        text.write(f"Command: `{command}`\n\n")
-    if machine:
-        text.write(f"{machine}\n\n")
-    text.write(
-        "Seconds per 100 training episodes of simple_spread (updates every 100 steps, batch 1024, 64x64 networks "
-        "for both algorithms), median (min-max) of interleaved repeats, scaled from the episodes timed.\n\n"
-        f"![runtime]({files['png'].name})\n\n"
-    )
-    text.write(
-        markdown_table(rows, ("n_agents", "algo", "seconds_per_100_episodes", "min", "max", "critic_input_dims")) + "\n"
-    )
-    atomic_write_text(files["md"], text.getvalue())
-    return files
-
-
 # ------------------------------------------------------------------------------------------------ estimate
 
 
@@ -1266,6 +1135,8 @@ def make_parser() -> argparse.ArgumentParser:
 
 def _dry_run_main(parser: argparse.ArgumentParser, args: argparse.Namespace, log_folder: Path, out: Path | None) -> int:
     """``--dry-run``: the plans of the figure (or of every one), checked, and their estimate."""
+    from zoo.benchmark.runtime import RUNTIME_ALGOS, check_runtime
+
     budget = BUDGETS[args.budget]
     groups = {"all": list(PAPER_FIGURES), "ablations": list(ABLATIONS), "tuning": list(TUNING_CHECKS)}
     figures = groups.get(args.figure, [args.figure])
@@ -1281,7 +1152,7 @@ def _dry_run_main(parser: argparse.ArgumentParser, args: argparse.Namespace, log
         if "runtime" in figures:
             sizes = args.sizes or budget.runtime_sizes
             episodes, repeats = args.episodes or budget.runtime_episodes, args.repeats or budget.runtime_repeats
-            _check_runtime(sizes, episodes, repeats)
+            check_runtime(sizes, episodes, repeats)
         cpus = args.cpus or os.cpu_count() or 1
         slots = args.jobs or max(1, cpus // args.threads)
         dry_run(plans, args.rates, args.calibrate, cpus, slots, args.backend, out)
@@ -1299,6 +1170,7 @@ def _dry_run_main(parser: argparse.ArgumentParser, args: argparse.Namespace, log
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line; 0 when every run finished, 1 when some failed (the figure is drawn from the rest)."""
     from zoo.benchmark.common import machine_line, set_single_thread
+    from zoo.benchmark.runtime import check_runtime, runtime, write_runtime
 
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = make_parser()
@@ -1327,7 +1199,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         episodes = args.episodes or budget.runtime_episodes
         repeats = args.repeats or budget.runtime_repeats
         try:
-            _check_runtime(sizes, episodes, repeats)
+            check_runtime(sizes, episodes, repeats)
         except ValueError as error:
             parser.error(str(error))
         machine = machine_line()
