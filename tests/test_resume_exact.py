@@ -70,7 +70,7 @@ def test_sigterm_then_resume_continues_exactly(tmp_path, monkeypatch, capsys):
     stopped = MADDPGK.load(path / "checkpoints" / "interrupted.zip")
     # The stop waits for the rollout under way (50 steps) and its update.
     assert stopped.num_timesteps == 750
-    assert (path / "checkpoints" / "interrupted_training_state.pkl").is_file()
+    assert (path / "checkpoints" / "interrupted_training_state.npz").is_file()
     assert "SIGTERM: stopping after the current rollout's updates" in capsys.readouterr().err
 
     # Other random draws in between must not matter: the state holds the generators.

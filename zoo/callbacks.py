@@ -17,7 +17,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import pickle
 import time
 import warnings
 import zipfile
@@ -30,6 +29,7 @@ from stable_baselines3.common import callbacks
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_maddpgk import MADDPGK, TeamReward
+from sb3_maddpgk.common import training_state as training_state_file
 from sb3_maddpgk.common.save_util import atomic_write_bytes, atomic_write_text
 from wrappers.benchmark import BenchmarkRecorder, benchmark_metrics, reported_benchmark
 
@@ -52,9 +52,9 @@ def replay_buffer_path(checkpoint: Path) -> Path:
 
 
 def training_state_path(checkpoint: Path) -> Path:
-    """``interrupted.zip`` -> ``interrupted_training_state.pkl``: what an exact resume needs beyond the model and
+    """``interrupted.zip`` -> ``interrupted_training_state.npz``: what an exact resume needs beyond the model and
     its buffer (``MADDPGK.get_training_state``, the evaluation env's state)."""
-    return checkpoint.with_name(f"{checkpoint.stem}_training_state.pkl")
+    return checkpoint.with_name(f"{checkpoint.stem}_training_state.npz")
 
 
 def save_checkpoint(model: MADDPGK, path: Path, training_state: Mapping[str, Any] | None = None) -> Path:
@@ -69,7 +69,7 @@ def save_checkpoint(model: MADDPGK, path: Path, training_state: Mapping[str, Any
     state_path.unlink(missing_ok=True)
     model.save_replay_buffer(replay_buffer_path(path))
     if training_state is not None:
-        atomic_write_bytes(state_path, pickle.dumps(dict(training_state), protocol=pickle.HIGHEST_PROTOCOL))
+        training_state_file.save(state_path, training_state)
     model.save(path)
     return path
 
@@ -79,8 +79,7 @@ def load_training_state(checkpoint: Path) -> dict[str, Any] | None:
     path = training_state_path(checkpoint)
     if not path.is_file():
         return None
-    with open(path, "rb") as f:
-        return pickle.load(f)
+    return training_state_file.load(path)
 
 
 def check_finite_parameters(model: MADDPGK) -> None:
