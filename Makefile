@@ -12,9 +12,10 @@ lint:
 format:
 	ruff format sb3_maddpgk wrappers zoo tests
 
+# Through python -m zoo.benchmark, which sets the BLAS thread count before numpy loads.
 benchmark:
-	python -m zoo.benchmark.adapter
-	python -m zoo.benchmark.neighbors
+	python -m zoo.benchmark adapter
+	python -m zoo.benchmark neighbors
 
 # Re-resolve the newest versions setup.cfg allows (all extras) and pin them in constraints.txt.
 constraints:

@@ -1,4 +1,5 @@
 import csv
+import json
 import os
 import shlex
 import signal
@@ -390,6 +391,38 @@ def test_ctrl_c_of_a_real_sweep_lets_the_run_save_its_checkpoint(tmp_path):
     # Only the sweep got the SIGINT; the run got one SIGTERM, on which it saved where it was.
     assert (log.parent / "checkpoints" / "interrupted.zip").is_file()
     assert "Interrupted at 100 steps" in log.read_text()
+
+
+# Stands in for zoo.train: writes the BLAS thread counts it was started with, then its model.
+THREADS_TRAIN = """
+import json, os, pathlib, sys
+args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
+path = pathlib.Path(args["--log-folder"]) / args["--algo"] / args["--run-name"]
+names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+(path / "threads.json").write_text(json.dumps({name: os.environ.get(name) for name in names}))
+(path / (args["--env"] + ".zip")).write_bytes(b"model")
+"""
+
+# A sweep in a process that imported the benchmarks' shared module first, as zoo.reproduce does.
+SWEEP_AFTER_BENCHMARK_IMPORT = """
+import sys
+import zoo.benchmark.common
+from zoo import sweep
+runs = sweep.expand(["maddpgk"], ["simple_spread_v4"], [0], sys.argv[1], threads=4, prefix=sys.argv[2:])
+print(sweep.run_one(runs[0]).status)
+"""
+
+
+@pytest.mark.parametrize("given", [None, "1"])
+def test_a_run_gets_its_threads_for_blas_whatever_the_sweep_imported_or_was_given(tmp_path, given):
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    env = {name: value for name, value in os.environ.items() if name not in names}
+    env.update({name: given for name in names} if given is not None else {})
+    command = [sys.executable, "-c", SWEEP_AFTER_BENCHMARK_IMPORT, str(tmp_path), sys.executable, "-c", THREADS_TRAIN]
+    result = subprocess.run(command, capture_output=True, text=True, cwd=sweep.REPO_ROOT, env=env, timeout=120)
+    assert result.stdout.strip() == "finished", result.stderr
+    written = tmp_path / "maddpgk" / "simple_spread_v4_s0" / "threads.json"
+    assert json.loads(written.read_text()) == {name: "4" for name in names}
 
 
 def test_run_dir_takes_the_next_free_id(tmp_path):

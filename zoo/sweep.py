@@ -51,6 +51,7 @@ from zoo import tables
 from zoo.checks import check_ints
 from zoo.runs import check_run_name, is_finished, kwargs_label, model_name, run_dir
 from zoo.signals import EXIT_INTERRUPTED, sigterm_as_keyboard_interrupt
+from zoo.threads import blas_thread_env
 from zoo.yaml_io import load_yaml, to_yaml
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -268,10 +269,9 @@ def _child_env(command: Sequence[str]) -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     if "--threads" in command:
-        # BLAS pools start before torch reads --threads; keep them to the run's share too.
-        threads = command[command.index("--threads") + 1]
-        env.setdefault("OMP_NUM_THREADS", threads)
-        env.setdefault("MKL_NUM_THREADS", threads)
+        # BLAS pools start before torch reads --threads: keep them to the run's share too, whatever count this
+        # process was given (the run's own flag says how many CPUs it may use).
+        env.update(blas_thread_env(command[command.index("--threads") + 1]))
     return env
 
 

@@ -9,7 +9,10 @@ grows), else 0.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+from zoo.threads import blas_thread_env
 
 BENCHMARKS = {
     "throughput": "learn() steps/s against bare mpe2 stepping (N = 3, 9, 24, 48)",
@@ -46,4 +49,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    # Before any benchmark imports numpy, whose BLAS reads its thread count once (see zoo.benchmark).
+    for name, value in blas_thread_env(1).items():
+        os.environ.setdefault(name, value)
     sys.exit(main())

@@ -10,7 +10,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 
 def set_single_thread(threads: int = 1) -> None:
-    """Pin torch to ``threads`` threads, as the protocol asks (BLAS is pinned by ``zoo.benchmark``'s package,
+    """Pin torch to ``threads`` threads, as the protocol asks (BLAS is pinned by ``python -m zoo.benchmark``,
     which must act before numpy loads: by the time a script calls this, it has)."""
     import torch as th
 
