@@ -1,7 +1,7 @@
 """The callbacks of a zoo run: Stable-Baselines3's, with what the zoo adds, and the checkpoint files they write.
 
 - :class:`EvalCallback`: SB3's ``EvalCallback`` on ``TeamReward(eval_env)``, its ``evaluations.npz`` also holding
-  the MADDPG paper's benchmark metrics (:mod:`wrappers.benchmark`) and each group's returns;
+  the MADDPG paper's benchmark metrics (:mod:`wrappers.task_metrics`) and each group's returns;
 - :class:`CheckpointCallback`: SB3's ``CheckpointCallback(save_replay_buffer=True)``, written atomically;
 - :class:`TrialEvalCallback`: rl-baselines3-zoo's, reporting to an Optuna trial for :mod:`zoo.optimize`;
 - :class:`MonitorCallback`: ``monitor.csv``, one row per training episode.
@@ -31,7 +31,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from sb3_maddpgk import MADDPGK, TeamReward
 from sb3_maddpgk.common import training_state as training_state_file
 from sb3_maddpgk.common.save_util import atomic_write_bytes, atomic_write_text
-from wrappers.benchmark import BenchmarkRecorder, benchmark_metrics, reported_benchmark
+from wrappers.task_metrics import BenchmarkRecorder, benchmark_metrics, reported_benchmark
 
 CHECKPOINT_DIR = "checkpoints"
 """A run's checkpoints, in its folder."""

@@ -39,8 +39,8 @@ import torch as th
 
 from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.save_util import atomic_write_bytes
-from wrappers.benchmark import EpisodeBenchmark, has_benchmark, make_benchmark
 from wrappers.mpe import check_env_kwargs, make_mpe_env, make_mpe_parallel_env
+from wrappers.task_metrics import EpisodeBenchmark, has_benchmark, make_benchmark
 from zoo.algos import ALGO_CLASSES, env_position_fn
 from zoo.callbacks import CHECKPOINT_DIR, INTERRUPTED, checkpoint_steps
 from zoo.config import ALGOS, env_arg, parse_kv
@@ -74,7 +74,7 @@ class Episodes:
     group_returns: dict[str, list[float]] = field(default_factory=dict)
     lengths: list[int] = field(default_factory=list)
     metrics: dict[str, list[float]] = field(default_factory=dict)
-    """The MADDPG paper's benchmark metrics of each episode (:mod:`wrappers.benchmark`), when measured."""
+    """The MADDPG paper's benchmark metrics of each episode (:mod:`wrappers.task_metrics`), when measured."""
 
     def add(
         self,

@@ -22,9 +22,9 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from sb3_maddpgk import MADDPGK
 from sb3_maddpgk.common.save_util import atomic_write_text
 from sb3_maddpgk.common.vec_env import EnvWorkerError
-from wrappers.benchmark import has_benchmark
 from wrappers.mpe import make_mpe_env
 from wrappers.positions import PositionFn
+from wrappers.task_metrics import has_benchmark
 from zoo.algos import ALGO_CLASSES, create_model, env_position_fn
 from zoo.callbacks import (
     CHECKPOINT_DIR,
@@ -67,7 +67,7 @@ def make_eval_env(
     """The evaluation env: one copy, seeded with ``seed + EVAL_SEED_OFFSET``.
 
     :param benchmark: made with mpe2's ``benchmark_data=True`` where the environment has the MADDPG paper's
-        benchmark metrics (:mod:`wrappers.benchmark`); only the evaluation env is, the training env is left as
+        benchmark metrics (:mod:`wrappers.task_metrics`); only the evaluation env is, the training env is left as
         configured
     :param position_fn: the training env's (:func:`zoo.algos.env_position_fn`)
     """

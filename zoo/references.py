@@ -30,7 +30,7 @@ Example (the references of ``docs/results/references.csv``, see docs/reproducing
 
 Episode ``i`` is reset with seed ``seed + i`` (the held-out evaluation seeds); its score is the team return
 (the sum over agents) that ``evaluate_policy`` and the zoo's ``EvalCallback`` report, with each group's return
-and the MADDPG paper's benchmark metrics (:mod:`wrappers.benchmark`) where the environment has them.
+and the MADDPG paper's benchmark metrics (:mod:`wrappers.task_metrics`) where the environment has them.
 :func:`load_references` reads the CSV back and :func:`gap_closed` places a return between no-op and reference.
 """
 
@@ -51,8 +51,8 @@ from scipy.optimize import linear_sum_assignment
 from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from sb3_maddpgk.common.vec_env import MultiAgentVecEnv
-from wrappers.benchmark import BenchmarkRecorder, has_benchmark
 from wrappers.mpe import make_mpe_env
+from wrappers.task_metrics import BenchmarkRecorder, has_benchmark
 from zoo.config import env_arg
 from zoo.runs import kwargs_label
 from zoo.sweep import parse_grid

@@ -22,7 +22,7 @@ A run lives in ``<log folder>/<algo>/<run name>/`` (``<env id>_<n>`` without ``-
 - ``evaluations.npz``: ``timesteps [n_evals]``, ``results`` and ``ep_lengths [n_evals, n_eval_episodes]``
   of the evaluations every ``--eval-freq`` steps, as SB3's ``EvalCallback`` writes them; for an environment
   with the MADDPG paper's benchmark metrics (simple_spread_v4, simple_tag_v4, simple_adversary_v3, see
-  :mod:`wrappers.benchmark`), also one ``[n_evals, n_eval_episodes]`` array per metric, named after it
+  :mod:`wrappers.task_metrics`), also one ``[n_evals, n_eval_episodes]`` array per metric, named after it
   (e.g. ``avg_distance``, ``collisions``, ``occupied_landmarks``), from an evaluation env made with
   ``benchmark_data=True``; with several agent groups, also each group's returns as ``results_<group>`` (an
   array a resumed run's earlier part lacked is NaN for its evaluations; see :class:`zoo.callbacks.EvalCallback`);

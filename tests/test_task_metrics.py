@@ -8,7 +8,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from sb3_maddpgk.common.evaluation import evaluate_policy
 from tests.zoo_fast import FAST_HYPERPARAMS
-from wrappers.benchmark import (
+from wrappers.mpe import make_mpe_env, make_mpe_parallel_env
+from wrappers.task_metrics import (
     BENCHMARKS,
     SUCCESS_DISTANCE,
     AdversaryBenchmark,
@@ -20,7 +21,6 @@ from wrappers.benchmark import (
     make_benchmark,
     reported_benchmark,
 )
-from wrappers.mpe import make_mpe_env, make_mpe_parallel_env
 from zoo import experiment, train
 from zoo.callbacks import EvalCallback
 
