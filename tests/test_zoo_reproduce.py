@@ -516,7 +516,7 @@ def test_a_tuning_check_runs_both_settings_as_they_are_on_held_out_seeds(tmp_pat
         is_tuned = planned.labels[run.path] == "MADDPG-K tuned"
         assert ("--conf-file" in run.command) == is_tuned
         assert (_arg(run.command, "--conf-file") == str(tuned)) if is_tuned else True
-    keys = reproduce.rate_keys(planned)
+    keys = estimate.rate_keys(planned)
     settings = {planned.labels[path]: hyperparams for path, (_, hyperparams) in keys.items()}
     assert (settings["MADDPG-K tuned"]["batch_size"], settings["MADDPG-K tuned"]["k"]) == (256, 1)
     assert (settings["MADDPG-K paper settings"]["batch_size"], settings["MADDPG-K paper settings"]["k"]) == (1024, 2)

@@ -12,6 +12,9 @@ The estimate of a run (:func:`run_seconds`) is ``warm-up steps / warm-up rate + 
 rate``, on one core; it leaves out the runs' evaluations (:func:`eval_steps`: 100 episodes of a paper run's
 50 000) and the start of their processes. :func:`wall_hours` schedules the runs in their order onto a
 number of slots, each run on the first that is free, as the sweep does.
+
+A figure's plan (:class:`zoo.figure_plan.Plan`) is estimated run by run (:func:`estimate_rows`, by line, N and
+observations :func:`estimate_summary`), and :func:`dry_run` prints it all for ``python -m zoo.reproduce ... --dry-run``.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import csv
 import heapq
 import math
+import shlex
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -27,8 +31,10 @@ from pathlib import Path
 from typing import Any
 
 from sb3_maddpgk.common.checks import check_int
+from zoo.figure_plan import Plan
+from zoo.runs import kwargs_label
 from zoo.sweep import REPO_ROOT
-from zoo.tables import write_csv
+from zoo.tables import markdown_table, write_csv
 from zoo.yaml_io import to_yaml
 
 RATES_CSV = REPO_ROOT / "docs" / "results" / "step_rates.csv"
@@ -232,3 +238,202 @@ def wall_hours(hours: Sequence[float], slots: int) -> float:
     for duration in hours:
         heapq.heappush(free, heapq.heappop(free) + duration)
     return max(free)
+
+
+def rate_keys(planned: Plan) -> dict[Path, tuple[RateKey, dict[str, Any]]]:
+    """Each run's step-rate key and checked hyperparameters (the budget's overrides on top), by run folder."""
+    from zoo.config import load_hyperparams
+
+    loaded: dict[tuple[str, str, tuple[str, ...], Path | None], tuple[RateKey, dict[str, Any]]] = {}
+    keys = {}
+    for run in planned.runs:
+        overrides = planned.hyperparams.get(run.path, planned.budget.hyperparams)
+        conf = planned.conf_files.get(run.path)
+        point = (run.algo, kwargs_label(run.env_kwargs), overrides, conf)
+        if point not in loaded:
+            hyperparams = load_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides, conf)
+            loaded[point] = rate_key(run.algo, run.env_id, hyperparams), hyperparams
+        keys[run.path] = loaded[point]
+    return keys
+
+
+ESTIMATE_COLUMNS = (
+    "line",
+    "algo",
+    "env",
+    "env_kwargs",
+    "seed",
+    "steps",
+    "learning_starts",
+    "warmup_steps_per_s",
+    "update_steps_per_s",
+    "cpu_hours",
+    "status",
+)
+"""The printed columns of :func:`estimate_rows` (``line``: an ablation's variant, else the algorithm); the CSV
+adds ``figure``, ``N``, ``observations``, ``rates_measured`` and ``command``."""
+
+
+def estimate_rows(planned: Plan, rates: Mapping[RateKey, StepRate]) -> list[dict[str, Any]]:
+    """One row per run of the plan: what it trains and its CPU-hours on one core from ``rates``
+    (:func:`zoo.estimate.run_seconds`); 0 for a finished run (the sweep skips it), None where ``rates``
+    lacks the run's key."""
+    keys = rate_keys(planned)
+    rows = []
+    for run in planned.runs:
+        key, hyperparams = keys[run.path]
+        rate = rates.get(key)
+        hours = (
+            None
+            if rate is None
+            else run_seconds(planned.n_timesteps, hyperparams["learning_starts"], rate) / 3600
+        )
+        rows.append(
+            {
+                "figure": planned.figure.name,
+                "line": planned.labels.get(run.path, run.algo),
+                "algo": run.algo,
+                "env": run.env_id,
+                "N": (hyperparams.get("env_kwargs") or {}).get("N", ""),
+                "observations": planned.observations[run.path],
+                "env_kwargs": to_yaml(run.env_kwargs, flow=True),
+                "seed": run.seed,
+                "steps": planned.n_timesteps,
+                "learning_starts": hyperparams["learning_starts"],
+                "warmup_steps_per_s": None if rate is None else round(rate.warmup, 1),
+                "update_steps_per_s": None if rate is None else round(rate.update, 1),
+                "cpu_hours": 0.0 if run.finished else hours,
+                "status": "finished, skipped" if run.finished else "to run" if rate is not None else "no rate",
+                "rates_measured": "" if rate is None else rate.measured,
+                "command": shlex.join(run.command),
+            }
+        )
+    return rows
+
+
+def estimate_summary(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of :func:`estimate_rows` by algorithm, N and observations: runs and CPU-hours (None where some
+    run has no rate)."""
+    groups: dict[tuple, list[Mapping[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row.get("line", row["algo"]), row["algo"], row["N"], row["observations"]), []).append(row)
+    summary = []
+    for (line, algo, n, observations), mine in groups.items():
+        hours = [row["cpu_hours"] for row in mine]
+        known = None not in hours
+        summary.append(
+            {
+                "line": line,
+                "algo": algo,
+                "N": n,
+                "observations": observations,
+                "runs": len(mine),
+                "to_run": sum(row["status"] != "finished, skipped" for row in mine),
+                "update_steps_per_s": mine[0]["update_steps_per_s"],
+                "cpu_hours_per_run": max(hours) if known else None,
+                "cpu_hours": sum(hours) if known else None,
+            }
+        )
+    return summary
+
+
+def _rates_line(path: Path, used: Sequence[StepRate]) -> str:
+    where = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
+    if not used:
+        return f"step rates: {where}: none of this plan's"
+    dates = sorted(rate.measured for rate in used)
+    machines = "; ".join(sorted({rate.machine for rate in used}))
+    return (
+        f"step rates: {where}, {len(used)} measured from {dates[0]} to {dates[-1]} (UTC) "
+        f"by --calibrate ({used[0].warmup_steps} warm-up and {used[0].update_steps} update steps each, one torch "
+        f"thread) on {machines}"
+    )
+
+
+def _hours(value: float | None) -> str:
+    return "missing" if value is None else f"{value:.1f}"
+
+
+def _shown(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    return [{key: "missing" if value is None else value for key, value in row.items()} for row in rows]
+
+
+def dry_run(
+    plans: Sequence[Plan],
+    rates_path: str | Path,
+    calibrate_missing: bool,
+    cpus: int,
+    slots: int,
+    backend: str,
+    out: Path | None,
+) -> list[dict[str, Any]]:
+    """Print each plan's runs and their estimate, from the rates CSV; ``calibrate_missing`` measures the rates it lacks
+    (adding them to it) first. Returns one row per figure (runs, CPU-hours, wall-clock hours).
+
+    :param slots: runs at a time, for the wall-clock hours
+    :param out: where to write ``<figure>_estimate.csv`` (None: nowhere)
+    """
+    from zoo.benchmark.common import set_single_thread
+
+    rates_path = Path(rates_path)
+    rates = read_rates(rates_path)
+    needed: dict[RateKey, dict[str, Any]] = {}
+    for planned in plans:
+        keys = rate_keys(planned)
+        for run in planned.runs:
+            if not run.finished:
+                key, hyperparams = keys[run.path]
+                needed.setdefault(key, hyperparams)
+    missing = [key for key in needed if key not in rates]
+    if calibrate_missing and missing:
+        # The runs train with one torch thread each; so does the calibration.
+        set_single_thread(1)
+        for i, key in enumerate(missing, start=1):
+            rate = calibrate(key.algo, key.env_id, needed[key])
+            rates[key] = rate
+            print(
+                f"[{i}/{len(missing)}] calibrated {key.algo} {key.env_id} {key.env_kwargs}: "
+                f"{rate.warmup:.0f} steps/s warm-up, {rate.update:.0f} steps/s with updates",
+                flush=True,
+            )
+            # Each rate is kept as it comes, so that a stopped calibration continues where it stopped.
+            write_rates(rates_path, list(rates.values()))
+    print(_rates_line(rates_path, [rates[key] for key in needed if key in rates]))
+    where = f"a Ray cluster of {cpus} CPUs" if backend == "ray" else f"{cpus} CPUs"
+    totals = []
+    for planned in plans:
+        rows = estimate_rows(planned, rates)
+        name = planned.figure.name
+        print(f"\n## {name}: {len(rows)} runs, {planned.budget.name} budget\n")
+        # A line is worth a column only in an ablation; elsewhere it is the algorithm.
+        drop = () if planned.figure.variants else ("line",)
+        print(markdown_table(_shown(rows), [column for column in ESTIMATE_COLUMNS if column not in drop]))
+        print()
+        summary = [{k: v for k, v in row.items() if k not in drop} for row in estimate_summary(rows)]
+        print(markdown_table(_shown(summary)))
+        hours = [row["cpu_hours"] for row in rows if row["status"] != "finished, skipped"]
+        lacking = sorted(
+            {f"{row['line']} {row['env_kwargs']}" for row in rows if row["status"] == "no rate"}
+        )
+        cpu = None if lacking else sum(hours)
+        wall = None if lacking else wall_hours(hours, slots)
+        print(f"\n{name}: {len(hours)} runs to run ({len(rows) - len(hours)} finished, skipped)")
+        if lacking:
+            print(f"{name}: no estimate: no measured rate for {', '.join(lacking)} (--calibrate measures them)")
+        else:
+            print(
+                f"{name}: {cpu:.1f} CPU-hours (one core each); {wall:.1f} hours of wall clock on {where}, "
+                f"{slots} runs at a time"
+            )
+        if out is not None:
+            print(f"table: {write_csv(out / f'{name}_estimate.csv', rows)}")
+        totals.append({"figure": name, "runs": len(rows), "to_run": len(hours), "cpu_hours": cpu, "wall_hours": wall})
+    if len(totals) > 1:
+        known = all(row["cpu_hours"] is not None for row in totals)
+        cpu = sum(row["cpu_hours"] for row in totals) if known else None
+        wall = sum(row["wall_hours"] for row in totals) if known else None
+        print(
+            f"\ntotal: {sum(row['to_run'] for row in totals)} runs to run, {_hours(cpu)} CPU-hours; "
+            f"{_hours(wall)} hours of wall clock on {where}, the figures one after another"
+        )
+    return totals
