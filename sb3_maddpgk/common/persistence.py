@@ -37,12 +37,19 @@ class PersistenceMixin:
         (:func:`~sb3_maddpgk.common.save_util.atomic_write`): a reader, or a run resumed after ``kill -9``, finds
         the old file or the whole new one. A file object is written as it is.
 
+        Beside each entry of SB3's ``data`` that SB3 cloudpickles (the policy class, the spaces, the schedule), the
+        zip holds a plain-data copy (:func:`plain_copies`), from which ``load(..., allow_pickle=False)`` reads it.
+
         :param path: the zip file, or a binary file object
         :param exclude: attributes to leave out, besides SB3's
         :param include: attributes to save that SB3 would leave out
         """
         save = super().save
-        atomic_sb3_save(path, lambda file: save(file, exclude, include), "zip")
+        setattr(self, PLAIN_COPIES, plain_copies(self, exclude, include))
+        try:
+            atomic_sb3_save(path, lambda file: save(file, exclude, include), "zip")
+        finally:
+            delattr(self, PLAIN_COPIES)
 
     def save_replay_buffer(self, path) -> None:
         """Save the replay buffer as plain data (:meth:`NeighborReplayBuffer.save`: an ``.npz`` archive, whatever
@@ -60,8 +67,8 @@ class PersistenceMixin:
     """Version of what a saved zip holds; a zip of another format is refused (the package version may differ)."""
 
     @staticmethod
-    def _saved_versions(path) -> tuple[Any, Any]:
-        """``sb3_maddpgk_version`` and ``sb3_maddpgk_save_format`` from a zip's ``data``, without loading it."""
+    def _saved_data(path) -> dict[str, Any]:
+        """A zip's ``data`` as JSON, nothing in it deserialized."""
         file = open_path(path, "r", suffix="zip") if isinstance(path, (str, os.PathLike)) else path
         position = file.tell() if not isinstance(path, (str, os.PathLike)) else None
         try:
@@ -74,7 +81,7 @@ class PersistenceMixin:
                 file.close()
             else:
                 file.seek(position)
-        return data.get("sb3_maddpgk_version"), data.get("sb3_maddpgk_save_format")
+        return data
 
     @classmethod
     def load(
@@ -85,21 +92,28 @@ class PersistenceMixin:
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
+        allow_pickle: bool = True,
         **kwargs,
     ) -> SelfPersistence:
         """Load a model saved with :meth:`save` (SB3's zip format), all or nothing.
 
         The networks and optimisers are read with ``torch.load(weights_only=True)``: tensors only. The zip's
         ``data`` (SB3's class parameters: the policy class, spaces, schedules) is partly cloudpickled, as in any
-        SB3 zip: load only files you trust.
+        SB3 zip, and SB3 unpickles it: with ``allow_pickle=False`` nothing is unpickled, each such entry is read from
+        its plain-data copy instead (:func:`plain_copies`; classes named only from trusted modules), and an entry
+        without one is refused, by name, before anything is loaded.
 
         :param path: the zip file
         :param env: env to continue training on (same agents and spaces), or ``None`` to only predict
+        :param custom_objects: SB3's: entries of ``data`` to take from here instead of the file
+        :param allow_pickle: unpickle the cloudpickled entries of ``data``, as SB3 does (only for files you trust);
+            False reads plain data only
         :raises ValueError: if the file is not a model saved by sb3-maddpgk, of this save format, with exactly
             the tensors of its networks and optimisers (none missing, none extra, of the right shapes), or the
-            env does not match
+            env does not match; with ``allow_pickle=False``, if an entry is cloudpickled without a plain-data copy
         """
-        version, save_format = cls._saved_versions(path)
+        data = cls._saved_data(path)
+        version, save_format = data.get("sb3_maddpgk_version"), data.get("sb3_maddpgk_save_format")
         if version is None:
             raise ValueError(
                 f"{path!r} was not saved by sb3-maddpgk (its data has no sb3_maddpgk_version): "
@@ -113,6 +127,8 @@ class PersistenceMixin:
                 f"{__version__}, which reads format {cls.SAVE_FORMAT}: load it with sb3-maddpgk {version} "
                 f"(pip install sb3-maddpgk=={version})"
             )
+        if not allow_pickle:
+            custom_objects = {**plain_objects(path, data, custom_objects), **(custom_objects or {})}
         if env is not None:
             env = as_multi_agent_vec_env(env)
         try:
@@ -140,6 +156,7 @@ class PersistenceMixin:
             )
         if version != __version__:
             warnings.warn(f"{path!r} was saved by sb3-maddpgk {version}, this is {__version__}", stacklevel=2)
+        vars(model).pop(PLAIN_COPIES, None)
         return model
 
     def set_parameters(
@@ -232,6 +249,63 @@ class PersistenceMixin:
             pickle and ``allow_pickle`` is False
         """
         self.set_training_state(training_state.load(path, allow_pickle=allow_pickle))
+
+
+PLAIN_COPIES = "sb3_maddpgk_plain_data"
+"""The entry of a zip's ``data`` that holds the plain-data copies of the entries SB3 cloudpickles."""
+
+
+def _json_able(value: Any) -> bool:
+    try:
+        json.dumps(value)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def plain_copies(model: Any, exclude: Iterable[str] | None = None, include: Iterable[str] | None = None) -> dict:
+    """Plain-data copies (:func:`~sb3_maddpgk.common.plain_data.encode`, arrays inline) of the attributes that
+    SB3's ``save`` writes to ``data`` and cloudpickles there, as it does (every attribute but the excluded ones and
+    the networks). An attribute that is not plain data (a lambda schedule, a class of the user's own) has none."""
+    excluded = set(exclude or ()) | set(model._excluded_save_params())
+    excluded -= set(include or ())
+    state_dicts, variables = model._get_torch_save_params()
+    excluded |= {name.split(".")[0] for name in [*state_dicts, *variables]}
+    copies = {}
+    for name, value in vars(model).items():
+        if name in excluded or name == PLAIN_COPIES or _json_able(value):
+            continue
+        try:
+            copies[name] = plain_data.encode(value)
+        except plain_data.PlainDataError:
+            continue
+    return copies
+
+
+def plain_objects(path: Any, data: Mapping[str, Any], custom_objects: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The entries of a zip's ``data`` that SB3 would unpickle, read from their plain-data copies instead.
+
+    :raises ValueError: naming each such entry without a readable copy (and not in ``custom_objects``)
+    """
+    copies = data.get(PLAIN_COPIES) or {}
+    objects, refused = {}, []
+    for name, entry in data.items():
+        if not (isinstance(entry, dict) and ":serialized:" in entry) or name in (custom_objects or {}):
+            continue
+        if name not in copies:
+            refused.append(f"{name} (no plain-data copy)")
+            continue
+        try:
+            objects[name] = plain_data.decode(copies[name])
+        except plain_data.PlainDataError as error:
+            refused.append(f"{name} ({error})")
+    if refused:
+        raise ValueError(
+            f"{path!r}: with allow_pickle=False nothing is unpickled, and these entries of its data are cloudpickled "
+            f"without a plain-data copy to read instead: {', '.join(refused)}. Pass them in custom_objects, or, if "
+            "you trust the file, load it with allow_pickle=True"
+        )
+    return objects
 
 
 def replay_buffer_file(path: Any) -> Any:
