@@ -8,8 +8,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from sb3_maddpgk.common.checks import check_int
-from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, SubprocPettingZooVecEnv
-from wrappers.positions import AgentPositions, has_mpe_world
+from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, PettingZooVecEnv, SubprocPettingZooVecEnv, has_mpe_world
+from wrappers.positions import AgentPositions
 from wrappers.registry import resolve_env
 
 VEC_ENV_CLASSES: dict[str, type[MultiAgentVecEnv]] = {

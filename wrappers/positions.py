@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from sb3_maddpgk.common.vec_env import POSITION_KEY
+from sb3_maddpgk.common.vec_env import POSITION_KEY, has_mpe_world
 
 PositionFn = Callable[[Any], Mapping[str, Any]]
 
@@ -34,12 +34,6 @@ def mpe_positions_and_velocities(env) -> dict[str, np.ndarray]:
     return {
         agent.name: np.concatenate([agent.state.p_pos, agent.state.p_vel]).astype(np.float64) for agent in world.agents
     }
-
-
-def has_mpe_world(env) -> bool:
-    """Whether ``env`` has an mpe2-style simulator world whose agents carry ``state.p_pos``."""
-    world = getattr(env.unwrapped, "world", None)
-    return world is not None and hasattr(world, "agents")
 
 
 class AgentPositions(BaseParallelWrapper):

@@ -47,6 +47,12 @@ POSITION_KEY = "position"
 """Key of an agent's position in its per-step info (set by ``wrappers.AgentPositions``)."""
 
 
+def has_mpe_world(env) -> bool:
+    """Whether ``env`` has an mpe2-style simulator world whose agents carry ``state.p_pos``."""
+    world = getattr(getattr(env, "unwrapped", env), "world", None)
+    return world is not None and hasattr(world, "agents")
+
+
 def _no_positions_error(agent: str) -> ValueError:
     return ValueError(
         f"The environment reports no position for agent {agent!r} (no {POSITION_KEY!r} key in its info). "
@@ -82,6 +88,9 @@ class ParallelEnvAdapter:
         # a wrapper that already holds the stacked positions (wrappers.AgentPositions) saves re-stacking infos
         fast = getattr(env, "agent_positions", None)
         self._positions_fn = fast if callable(fast) else None
+        # a raw mpe2 env reports no positions, but its simulator world holds them
+        world = env.unwrapped.world if has_mpe_world(env) else None
+        self._reads_world = world is not None and [agent.name for agent in world.agents] == self.agents
         self.positions: np.ndarray | None = None
         self._episode_returns = np.zeros(self.n_agents, dtype=np.float64)
         self._episode_length = 0
@@ -111,6 +120,8 @@ class ParallelEnvAdapter:
         try:
             return np.stack([infos[a][POSITION_KEY] for a in self.agents]).astype(np.float64, copy=False)
         except KeyError:
+            if self._reads_world:
+                return np.array([agent.state.p_pos for agent in self.env.unwrapped.world.agents], dtype=np.float64)
             return None
 
     def action_dict(self, actions: np.ndarray) -> dict[str, Any]:
