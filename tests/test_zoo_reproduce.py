@@ -324,7 +324,7 @@ def test_a_competitive_figure_scores_each_run_against_the_reference(tmp_path, mo
     the lines compared by their cross-play returns and score."""
     from zoo import crossplay
 
-    monkeypatch.setattr(reproduce, "CROSS_PLAY_EPISODES", 2)
+    monkeypatch.setattr(crossplay, "CROSS_PLAY_EPISODES", 2)
     out = tmp_path / "figures"
     argv = ["tag", "--seeds", "0", "1", "--episodes", "4", "-f", str(tmp_path / "logs"), "--out", str(out)]
     assert reproduce.main([*argv, "--jobs", "2"]) == 0
@@ -340,7 +340,7 @@ def test_a_competitive_figure_scores_each_run_against_the_reference(tmp_path, mo
     # A run's row is what zoo.crossplay gives its model on the same episodes.
     run = next(row for row in rows if row["algo"] == "maddpg" and row["seed"] == "1")
     path = tmp_path / "logs" / run["run"].removeprefix("<log folder>/")
-    assert float(run["score"]) == pytest.approx(crossplay.run_row(path, 2, reproduce.CROSS_PLAY_SEED)["score"])
+    assert float(run["score"]) == pytest.approx(crossplay.run_row(path, 2, crossplay.CROSS_PLAY_SEED)["score"])
     with open(out / "tag_crossplay_compare.csv") as f:
         compared = list(csv.DictReader(f))
     assert [(row["measure"], row["n_seeds_a"]) for row in compared[:3]] == [("adversary", "2"), ("agent", "2"),

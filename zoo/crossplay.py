@@ -23,11 +23,15 @@ folder that ``zoo.train`` wrote (its final ``<env id>.zip`` and ``config.yml``);
 :mod:`zoo.references`' policies the same way (``no-op`` is the floor: a side that stands still). The table (one
 row per run or policy: each group's cross-play return and the score) is printed and, with ``--out``, written as
 CSV.
+
+A reproduction's competitive figure scores its finished runs so, beside the reference policies, and compares its
+lines by their cross-play (:func:`write_cross_play`: ``<figure>_crossplay.csv``, ``<figure>_crossplay_compare.csv``).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -43,9 +47,10 @@ from wrappers.mpe import check_env_kwargs, make_mpe_env
 from zoo.algos import ALGO_CLASSES, env_position_fn
 from zoo.config import env_arg, parse_kv
 from zoo.enjoy import model_in_run, run_env_kwargs
+from zoo.figure_plan import Plan, line_pairs, shown_run_dir
 from zoo.references import POLICIES, REFERENCES, make_policy
 from zoo.runs import load_run_config
-from zoo.tables import markdown_table, write_csv
+from zoo.tables import columns_of, markdown_table, write_csv
 from zoo.yaml_io import to_yaml
 
 SCORE = "score"
@@ -193,6 +198,123 @@ def policy_row(name: str, env_id: str, env_kwargs: Mapping[str, Any], episodes: 
         "seed": None,
         "steps": 0,
         **results,
+    }
+
+
+CROSS_PLAY_EPISODES = 50
+"""Episodes per group of the cross-play of each run (:func:`zoo.crossplay.cross_play`)."""
+CROSS_PLAY_SEED = 1000
+"""Cross-play episode ``i`` is reset with this seed + ``i``: the held-out seeds of ``zoo.references``."""
+
+
+def write_cross_play(
+    planned: Plan,
+    labels_of: Mapping[Path, str],
+    groups_of: Mapping[Path, str],
+    out: Path,
+    episodes: int = CROSS_PLAY_EPISODES,
+    seed: int = CROSS_PLAY_SEED,
+) -> dict[str, Any]:
+    """The cross-play of every finished run of a competitive figure (:mod:`zoo.crossplay`) and of the reference
+    policies, per panel: ``<figure>_crossplay.csv`` (a row per run and policy) and ``<figure>_crossplay_compare.csv``
+    (the pairs of :func:`line_pairs`: the difference of mean cross-play returns and scores, with a bootstrap CI)."""
+    # Here, not at the top: a study's cross-play objective has no use for the statistics (nor scipy).
+    from zoo.plots import statistics
+
+    name = planned.figure.name
+    runs = [run for run in planned.runs if run.finished and run.path in labels_of]
+    if not runs:
+        return {}
+    rows: list[dict[str, Any]] = []
+    panel_kwargs: dict[str, dict[str, Any]] = {}
+    for run in runs:
+        config = load_run_config(run.path)
+        panel_kwargs.setdefault(groups_of[run.path], run_env_kwargs(config))
+    for panel, env_kwargs in panel_kwargs.items():
+        for policy in POLICIES:
+            row = policy_row(policy, planned.figure.env_id, env_kwargs, episodes, seed)
+            rows.append({"panel": panel, "line": policy, **row})
+    for run in runs:
+        row = run_row(run.path, episodes, seed)
+        row["run"] = shown_run_dir(run.path, planned.folder)
+        rows.append({"panel": groups_of[run.path], "line": labels_of[run.path], **row})
+    measures = [column for column in rows[0] if column not in ROW_KEYS and column not in ("panel", "line")]
+    columns = ["panel", "line", *ROW_KEYS, *measures]
+    files = {"crossplay": out / f"{name}_crossplay.csv", "crossplay_compare": out / f"{name}_crossplay_compare.csv"}
+    write_csv(files["crossplay"], rows, columns)
+
+    means = []
+    for panel in panel_kwargs:
+        for line in dict.fromkeys(row["line"] for row in rows if row["panel"] == panel):
+            mine = [row for row in rows if row["panel"] == panel and row["line"] == line]
+            means.append(
+                {
+                    "panel": panel,
+                    "line": line,
+                    "seeds": len(mine) if mine[0]["algo"] not in POLICIES else "-",
+                    **{m: f"{np.mean([row[m] for row in mine]):.2f}" for m in measures},
+                }
+            )
+    compared = []
+    lines = [argparse.Namespace(label=labels_of[run.path], algo=run.algo) for run in runs]
+    for panel in panel_kwargs:
+        for a, b in line_pairs(planned, lines):
+            side = {
+                label: [
+                    row for row in rows if (row["panel"], row["line"]) == (panel, label) and row["algo"] not in POLICIES
+                ]
+                for label in (a, b)
+            }
+            if not side[a] or not side[b]:
+                continue
+            for measure in measures:
+                values_a = np.array([row[measure] for row in side[a]], dtype=np.float64)
+                values_b = np.array([row[measure] for row in side[b]], dtype=np.float64)
+                low, high = statistics.difference_interval(values_a, values_b, 0.95, 2000, 0)
+                difference = float(values_a.mean() - values_b.mean())
+                verdict = statistics.difference_verdict(a, b, low, high)
+                compared.append(
+                    {
+                        "panel": panel,
+                        "measure": measure,
+                        "a": a,
+                        "b": b,
+                        "n_seeds_a": len(values_a),
+                        "n_seeds_b": len(values_b),
+                        "mean_a": float(values_a.mean()),
+                        "mean_b": float(values_b.mean()),
+                        "difference": difference,
+                        "difference_low": low,
+                        "difference_high": high,
+                        "verdict": verdict,
+                    }
+                )
+    write_csv(files["crossplay_compare"], compared, columns_of(compared) if compared else None)
+    compare_md = ""
+    if compared:
+        compare_md = markdown_table(
+            [
+                {
+                    "panel": row["panel"] or "-",
+                    "measure": row["measure"],
+                    "a − b": f"{row['a']} − {row['b']}",
+                    "seeds": f"{row['n_seeds_a']} / {row['n_seeds_b']}",
+                    "mean a / b": f"{row['mean_a']:.2f} / {row['mean_b']:.2f}",
+                    "difference (95% CI)": f"{row['difference']:+.2f} [{row['difference_low']:+.2f}, "
+                    f"{row['difference_high']:+.2f}]"
+                    if not math.isnan(row["difference_low"])
+                    else f"{row['difference']:+.2f} (no CI)",
+                    "verdict": row["verdict"],
+                }
+                for row in compared
+            ]
+        )
+    return {
+        "files": files,
+        "markdown": markdown_table(
+            [{**row, "panel": row["panel"] or "-"} for row in means], ["panel", "line", "seeds", *measures]
+        ),
+        "compare_markdown": compare_md,
     }
 
 

@@ -105,10 +105,9 @@ from sb3_maddpgk.common.checks import check_int
 from sb3_maddpgk.common.save_util import atomic_write_text
 from zoo import crossplay, estimate, sweep
 from zoo.checks import check_ints
-from zoo.enjoy import run_env_kwargs
 from zoo.figure_plan import MAX_CYCLES, Budget, FigureSpec, Plan, Variant, check_sizes, line_pairs, shown_run_dir
 from zoo.plots import drawing, load, statistics
-from zoo.references import POLICIES, load_references
+from zoo.references import load_references
 from zoo.runs import MONITOR_NAME, kwargs_label, load_run_config
 from zoo.signals import EXIT_INTERRUPTED, sigterm_as_keyboard_interrupt
 from zoo.tables import columns_of, dims_label, markdown_table, write_csv
@@ -578,7 +577,9 @@ def write_figure(
     crossed = {}
     if planned.figure.env_id in crossplay.COMPETITIVE:
         labels_of = {curve.path: curve.label for curve in trained}
-        crossed = _write_cross_play(planned, labels_of, groups_of, out, CROSS_PLAY_EPISODES, CROSS_PLAY_SEED)
+        crossed = crossplay.write_cross_play(
+            planned, labels_of, groups_of, out, crossplay.CROSS_PLAY_EPISODES, crossplay.CROSS_PLAY_SEED
+        )
         files.update(crossed.get("files", {}))
     rows = run_rows(planned)
     columns = columns_of(rows)
@@ -667,9 +668,9 @@ def write_figure(
         text.write(
             "## Cross-play: each side against the hand-coded reference\n\n"
             f"Each finished run's final model, one group at a time, against `zoo.references`' hand-coded policy "
-            f"playing the other groups ({CROSS_PLAY_EPISODES} episodes per group, episode i reset with seed "
-            f"{CROSS_PLAY_SEED} + i, as `python -m zoo.crossplay` scores it): each group's return per agent, and "
-            "the score, their sum. No-op, random and the reference itself are scored the same way. Mean over "
+            f"playing the other groups ({crossplay.CROSS_PLAY_EPISODES} episodes per group, episode i reset with seed "
+            f"{crossplay.CROSS_PLAY_SEED} + i, as `python -m zoo.crossplay` scores it): each group's return per agent, "
+            "and the score, their sum. No-op, random and the reference itself are scored the same way. Mean over "
             f"seeds; `{name}_crossplay.csv` has each run.\n\n" + crossed["markdown"] + "\n\n"
         )
         if crossed["compare_markdown"]:
@@ -747,120 +748,6 @@ def _write_measures(
     files["measures_compare"] = out / f"{name}_measures_compare.csv"
     write_csv(files["measures_compare"], compared, columns_of(compared))
     return {"files": files, "markdown": markdown}
-
-
-CROSS_PLAY_EPISODES = 50
-"""Episodes per group of the cross-play of each run (:func:`zoo.crossplay.cross_play`)."""
-CROSS_PLAY_SEED = 1000
-"""Cross-play episode ``i`` is reset with this seed + ``i``: the held-out seeds of ``zoo.references``."""
-
-
-def _write_cross_play(
-    planned: Plan,
-    labels_of: Mapping[Path, str],
-    groups_of: Mapping[Path, str],
-    out: Path,
-    episodes: int = CROSS_PLAY_EPISODES,
-    seed: int = CROSS_PLAY_SEED,
-) -> dict[str, Any]:
-    """The cross-play of every finished run of a competitive figure (:mod:`zoo.crossplay`) and of the reference
-    policies, per panel: ``<figure>_crossplay.csv`` (a row per run and policy) and ``<figure>_crossplay_compare.csv``
-    (the pairs of :func:`line_pairs`: the difference of mean cross-play returns and scores, with a bootstrap CI)."""
-    name = planned.figure.name
-    runs = [run for run in planned.runs if run.finished and run.path in labels_of]
-    if not runs:
-        return {}
-    rows: list[dict[str, Any]] = []
-    panel_kwargs: dict[str, dict[str, Any]] = {}
-    for run in runs:
-        config = load_run_config(run.path)
-        panel_kwargs.setdefault(groups_of[run.path], run_env_kwargs(config))
-    for panel, env_kwargs in panel_kwargs.items():
-        for policy in POLICIES:
-            row = crossplay.policy_row(policy, planned.figure.env_id, env_kwargs, episodes, seed)
-            rows.append({"panel": panel, "line": policy, **row})
-    for run in runs:
-        row = crossplay.run_row(run.path, episodes, seed)
-        row["run"] = shown_run_dir(run.path, planned.folder)
-        rows.append({"panel": groups_of[run.path], "line": labels_of[run.path], **row})
-    measures = [column for column in rows[0] if column not in crossplay.ROW_KEYS and column not in ("panel", "line")]
-    columns = ["panel", "line", *crossplay.ROW_KEYS, *measures]
-    files = {"crossplay": out / f"{name}_crossplay.csv", "crossplay_compare": out / f"{name}_crossplay_compare.csv"}
-    write_csv(files["crossplay"], rows, columns)
-
-    means = []
-    for panel in panel_kwargs:
-        for line in dict.fromkeys(row["line"] for row in rows if row["panel"] == panel):
-            mine = [row for row in rows if row["panel"] == panel and row["line"] == line]
-            means.append(
-                {
-                    "panel": panel,
-                    "line": line,
-                    "seeds": len(mine) if mine[0]["algo"] not in POLICIES else "-",
-                    **{m: f"{np.mean([row[m] for row in mine]):.2f}" for m in measures},
-                }
-            )
-    compared = []
-    lines = [argparse.Namespace(label=labels_of[run.path], algo=run.algo) for run in runs]
-    for panel in panel_kwargs:
-        for a, b in line_pairs(planned, lines):
-            side = {
-                label: [
-                    row for row in rows if (row["panel"], row["line"]) == (panel, label) and row["algo"] not in POLICIES
-                ]
-                for label in (a, b)
-            }
-            if not side[a] or not side[b]:
-                continue
-            for measure in measures:
-                values_a = np.array([row[measure] for row in side[a]], dtype=np.float64)
-                values_b = np.array([row[measure] for row in side[b]], dtype=np.float64)
-                low, high = statistics.difference_interval(values_a, values_b, 0.95, 2000, 0)
-                difference = float(values_a.mean() - values_b.mean())
-                verdict = statistics.difference_verdict(a, b, low, high)
-                compared.append(
-                    {
-                        "panel": panel,
-                        "measure": measure,
-                        "a": a,
-                        "b": b,
-                        "n_seeds_a": len(values_a),
-                        "n_seeds_b": len(values_b),
-                        "mean_a": float(values_a.mean()),
-                        "mean_b": float(values_b.mean()),
-                        "difference": difference,
-                        "difference_low": low,
-                        "difference_high": high,
-                        "verdict": verdict,
-                    }
-                )
-    write_csv(files["crossplay_compare"], compared, columns_of(compared) if compared else None)
-    compare_md = ""
-    if compared:
-        compare_md = markdown_table(
-            [
-                {
-                    "panel": row["panel"] or "-",
-                    "measure": row["measure"],
-                    "a − b": f"{row['a']} − {row['b']}",
-                    "seeds": f"{row['n_seeds_a']} / {row['n_seeds_b']}",
-                    "mean a / b": f"{row['mean_a']:.2f} / {row['mean_b']:.2f}",
-                    "difference (95% CI)": f"{row['difference']:+.2f} [{row['difference_low']:+.2f}, "
-                    f"{row['difference_high']:+.2f}]"
-                    if not math.isnan(row["difference_low"])
-                    else f"{row['difference']:+.2f} (no CI)",
-                    "verdict": row["verdict"],
-                }
-                for row in compared
-            ]
-        )
-    return {
-        "files": files,
-        "markdown": markdown_table(
-            [{**row, "panel": row["panel"] or "-"} for row in means], ["panel", "line", "seeds", *measures]
-        ),
-        "compare_markdown": compare_md,
-    }
 
 
 # ------------------------------------------------------------------------------------------------ command line
