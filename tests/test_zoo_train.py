@@ -15,14 +15,12 @@ from zoo.experiment import ExperimentManager
 from zoo.runs import load_monitor, load_run_config, run_dir
 from zoo.yaml_io import load_yaml
 
-FAST = [*FAST_HYPERPARAMS, "--verbose", "0"]
-
 
 def argv(log_folder, *extra, n=200, name="spread_s0"):
     return [
         "--algo", "maddpgk", "--env", "simple_spread_v4", "--env-kwargs", "N:3", "--seed", "0",
         "-f", str(log_folder), "--run-name", name, "-n", str(n), "--eval-freq", "100", "--eval-episodes", "2",
-        *FAST, *extra,
+        *FAST_HYPERPARAMS, "--verbose", "0", *extra,
     ]  # fmt: skip
 
 
