@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from sb3_maddpgk import MADDPGK
 from sb3_maddpgk.common.action_heads import ACTION_MODES
 from sb3_maddpgk.common.neighbors import STRATEGIES
+from tests.zoo_fast import tiny_hyperparams
 from wrappers.registry import resolve_env
 from zoo import train
 from zoo.config import ACTIVATIONS, ALGO_KEYS, NOISE_TYPES, OPTIMIZERS, POLICY_KWARGS, ZOO_KEYS, format_kv
@@ -30,7 +31,10 @@ ENV = "simple_spread_v4"
 KEYS = (*ZOO_KEYS, *ALGO_KEYS["maddpgk"])
 ENV_ARGUMENTS = tuple(resolve_env(ENV).arguments())
 # Learn after 20 steps of small batches; three agents of width-8 networks.
-TINY = ["learning_starts:20", "batch_size:8", "train_freq:10", "buffer_size:500", "policy_kwargs:{net_arch: [8]}"]
+# Its own values: which fuzzed inputs are accepted, and how long each trains, depend on them.
+TINY = tiny_hyperparams(
+    learning_starts=20, batch_size=8, train_freq=10, buffer_size=500, policy_kwargs={"net_arch": [8]}
+)
 
 # ------------------------------------------------------------------------------------------------ values
 
@@ -362,7 +366,7 @@ def small_inputs():
 
 def small_argv(folder, pairs, env_kwargs, extra=(), algo="maddpgk", env=ENV):
     argv = base_argv(folder, "-n", "60", "--eval-freq", "0", *extra, algo=algo, env=env)
-    argv += ["--hyperparams", *TINY, *(format_kv(key, value) for key, value in pairs)]
+    argv += [*TINY, *(format_kv(key, value) for key, value in pairs)]
     if env_kwargs:
         argv += ["--env-kwargs", *(format_kv(key, value) for key, value in env_kwargs.items())]
     return argv
