@@ -43,6 +43,23 @@ def model():
     return model
 
 
+def with_data(source, target, edit):
+    """A copy of the model zip ``source`` at ``target`` whose ``data`` (as JSON) ``edit`` changed in place."""
+    with zipfile.ZipFile(source) as original, zipfile.ZipFile(target, "w") as copy:
+        for item in original.infolist():
+            content = original.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(content)
+                edit(data)
+                content = json.dumps(data).encode()
+            copy.writestr(item, content)
+    return target
+
+
+def pickled(value):
+    return base64.b64encode(pickle.dumps(value)).decode()
+
+
 def roundtrip(value, arrays=None):
     return decode(json.loads(json.dumps(encode(value, arrays))), arrays)
 
@@ -115,17 +132,13 @@ def test_encoding_refuses_what_cannot_be_named_again():
 def test_a_model_loads_without_unpickling_and_predicts_the_same(model, tmp_path, marker):
     model.save(tmp_path / "model.zip")
     # every cloudpickled entry is replaced by a pickle that would create the marker if run
-    crafted = tmp_path / "crafted.zip"
-    with zipfile.ZipFile(tmp_path / "model.zip") as source, zipfile.ZipFile(crafted, "w") as target:
-        for item in source.infolist():
-            content = source.read(item.filename)
-            if item.filename == "data":
-                data = json.loads(content)
-                for entry in data.values():
-                    if isinstance(entry, dict) and ":serialized:" in entry:
-                        entry[":serialized:"] = base64.b64encode(pickle.dumps(RunsCode(marker))).decode()
-                content = json.dumps(data).encode()
-            target.writestr(item, content)
+
+    def every_pickle_runs_code(data):
+        for entry in data.values():
+            if isinstance(entry, dict) and ":serialized:" in entry:
+                entry[":serialized:"] = pickled(RunsCode(marker))
+
+    crafted = with_data(tmp_path / "model.zip", tmp_path / "crafted.zip", every_pickle_runs_code)
     loaded = MADDPGK.load(crafted, allow_pickle=False)
     assert not marker.exists()
     obs = make_mpe_env("simple_spread_v4", N=3, seed=5).reset()
@@ -140,16 +153,12 @@ def test_a_model_loads_without_unpickling_and_predicts_the_same(model, tmp_path,
 
 def test_a_model_without_plain_copies_is_refused_by_name_before_anything_runs(model, tmp_path, marker):
     model.save(tmp_path / "model.zip")
-    crafted = tmp_path / "old.zip"
-    with zipfile.ZipFile(tmp_path / "model.zip") as source, zipfile.ZipFile(crafted, "w") as target:
-        for item in source.infolist():
-            content = source.read(item.filename)
-            if item.filename == "data":
-                data = json.loads(content)
-                del data["sb3_maddpgk_plain_data"]
-                data["policy_class"][":serialized:"] = base64.b64encode(pickle.dumps(RunsCode(marker))).decode()
-                content = json.dumps(data).encode()
-            target.writestr(item, content)
+
+    def as_before_plain_copies(data):
+        del data["sb3_maddpgk_plain_data"]
+        data["policy_class"][":serialized:"] = pickled(RunsCode(marker))
+
+    crafted = with_data(tmp_path / "model.zip", tmp_path / "old.zip", as_before_plain_copies)
     with pytest.raises(ValueError, match=r"allow_pickle=False.*policy_class \(no plain-data copy\).*observation_space"):
         MADDPGK.load(crafted, allow_pickle=False)
     assert not marker.exists()
@@ -157,15 +166,11 @@ def test_a_model_without_plain_copies_is_refused_by_name_before_anything_runs(mo
 
 def test_a_plain_copy_naming_an_untrusted_function_is_refused(model, tmp_path):
     model.save(tmp_path / "model.zip")
-    crafted = tmp_path / "crafted.zip"
-    with zipfile.ZipFile(tmp_path / "model.zip") as source, zipfile.ZipFile(crafted, "w") as target:
-        for item in source.infolist():
-            content = source.read(item.filename)
-            if item.filename == "data":
-                data = json.loads(content)
-                data["sb3_maddpgk_plain_data"]["lr_schedule"] = {"__global__": "os:system"}
-                content = json.dumps(data).encode()
-            target.writestr(item, content)
+
+    def schedule_names_os_system(data):
+        data["sb3_maddpgk_plain_data"]["lr_schedule"] = {"__global__": "os:system"}
+
+    crafted = with_data(tmp_path / "model.zip", tmp_path / "crafted.zip", schedule_names_os_system)
     with pytest.raises(ValueError, match=r"lr_schedule \(name 'os:system' is from module 'os'"):
         MADDPGK.load(crafted, allow_pickle=False)
 
