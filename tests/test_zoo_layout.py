@@ -36,7 +36,7 @@ def zoo_imports(path):
 
 def test_no_zoo_module_imports_one_that_imports_it_back():
     graph = {name: zoo_imports(path) for name, path in MODULES.items()}
-    assert {"zoo.experiment", "zoo.config"} <= graph["zoo.train"] and "zoo.plots.drawing" in graph["zoo.reproduce"]
+    assert {"zoo.experiment", "zoo.config"} <= graph["zoo.train"] and "zoo.plots.drawing" in graph["zoo.report"]
 
     def cycle_from(name, stack):
         if name in stack:

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from zoo import estimate, reproduce, sweep
+from zoo import estimate, figure_plan, report, reproduce, sweep
 from zoo.config import load_hyperparams
 from zoo.references import load_references
 from zoo.runs import load_run_config
@@ -253,7 +253,7 @@ def test_a_committed_table_names_runs_from_the_log_folder_also_through_a_linked_
     (logs / "maddpgk" / "run_s1").mkdir(parents=True)
     (logs / "k0").symlink_to(kept / "k0")
     cwd = tmp_path / "elsewhere"
-    shown = reproduce.shown_run_dir
+    shown = figure_plan.shown_run_dir
     assert shown(logs / "maddpgk" / "run_s1", logs, cwd) == "<log folder>/maddpgk/run_s1"
     # A sweep resolves its log folder, so a linked line's runs come with the link's target.
     assert shown(kept / "k0" / "maddpgk" / "run_s0", logs, cwd) == "<log folder>/k0/maddpgk/run_s0"
@@ -417,7 +417,7 @@ def test_an_ablation_figure_has_a_line_per_variant_and_compares_its_pairs(tmp_pa
         final = -140.0 + shift + run.seed + (1.0 if "128" in label else 0.0)
         results = np.array([[-160.0] * 2, [final] * 2])
         np.savez(run.path / "evaluations.npz", timesteps=np.array([100, 200]), results=results)
-    files = reproduce.write_figure(planned, tmp_path / "out", references=None)
+    files = report.write_figure(planned, tmp_path / "out", references=None)
     with open(files["final"]) as f:
         finals = {row["label"]: float(row["final_mean"]) for row in csv.DictReader(f)}
     assert finals == {
@@ -458,7 +458,7 @@ def test_the_adversary_figure_tables_each_groups_return_and_the_success_rates(tm
             results_adversary=np.array([[-20.0, -20.0], [-25.0, -25.0]]),
             agent_success=np.array([[0.0, 0.0], [1.0, 0.0]]), adversary_success=np.array([[0.0, 0.0], [0.0, 0.0]]),
         )
-    files = reproduce.write_figure(planned, tmp_path / "out")
+    files = report.write_figure(planned, tmp_path / "out")
     with open(files["measures"]) as f:
         rows = {(row["measure"], row["algo"]): row for row in csv.DictReader(f)}
     measures = ("return_agent", "return_adversary", "agent_success", "adversary_success")
@@ -555,7 +555,7 @@ def test_the_committed_tuned_file_holds_each_tuned_entry_and_the_papers_elsewher
     )
     for name in ("tuned-spread-n3", "tuned-spread-n5"):
         reproduce.check_plan(reproduce.plan(name, "long", tmp_path))
-        settings = [reproduce._settings_file(v) for v in reproduce.FIGURES[name].variants]
+        settings = [report._settings_file(v) for v in reproduce.FIGURES[name].variants]
         assert settings == ["zoo/hyperparams/maddpgk.yml", "zoo/hyperparams/tuned/maddpgk.yml"]
     # The competitive entries, from the cross-play studies.
     tag = load_hyperparams("maddpgk", "simple_tag_v4", None, None, conf)
