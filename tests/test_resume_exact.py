@@ -12,19 +12,15 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_maddpgk import MADDPGK
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
+from tests.conftest import random_actions, tiny
+from tests.zoo_fast import tiny_hyperparams
 from wrappers.mpe import make_mpe_env
 from zoo import experiment, train
 from zoo.runs import load_monitor, run_dir
 
-# Learning from step 100, an update every 50 steps: the 1,000 steps after the stop hold 20 updates.
-HYPERPARAMS = [
-    "--hyperparams",
-    "learning_starts:100",
-    "batch_size:32",
-    "train_freq:50",
-    "buffer_size:2000",
-    "policy_kwargs:{net_arch: [16]}",
-]
+# Learning from step 100, an update every 50 steps: the 1,000 steps after the stop hold 20 updates. The buffer
+# holds every step of the run.
+HYPERPARAMS = tiny_hyperparams(learning_starts=100, train_freq=50, buffer_size=2000)
 STEPS, STOP_AT = 1800, 720
 
 
@@ -106,7 +102,7 @@ def test_sigterm_then_resume_continues_exactly(tmp_path, monkeypatch, capsys):
 
 def test_training_state_is_what_makes_the_resume_exact(tmp_path):
     """Without the training state (the model and buffer alone, SB3's way), the resumed run diverges."""
-    kwargs = dict(learning_starts=100, batch_size=32, train_freq=50, buffer_size=1000, policy_kwargs={"net_arch": [16]})
+    kwargs = tiny(learning_starts=100, train_freq=50)
 
     class StopAt(BaseCallback):
         def _on_step(self):
@@ -146,16 +142,16 @@ def test_request_stop_before_learn_stops_at_once():
 
 
 def test_env_state_makes_another_copy_step_the_same():
-    rng = np.random.default_rng(0)
     source = make_mpe_env("simple_spread_v4", n_envs=2, seed=0)
     source.reset()
+    source.action_space.seed(0)
     for _ in range(30):  # mid-episode, after an episode end
-        source.step(rng.integers(0, 5, (2, 3)))
+        source.step(random_actions(source))
     target = make_mpe_env("simple_spread_v4", n_envs=2, seed=5)
     target.reset()
     target.set_env_state(source.get_env_state())
     for _ in range(40):
-        actions = rng.integers(0, 5, (2, 3))
+        actions = random_actions(source)
         (obs, rewards, dones, infos), (obs2, rewards2, dones2, infos2) = source.step(actions), target.step(actions)
         np.testing.assert_array_equal(obs2, obs)
         np.testing.assert_array_equal(rewards2, rewards)
@@ -203,21 +199,21 @@ def test_training_state_of_another_step_is_refused(tmp_path):
 
 
 def test_subprocess_env_state_is_captured_and_restored_in_the_workers():
-    rng = np.random.default_rng(1)
     source = make_mpe_env("simple_spread_v4", n_envs=2, seed=0, vec="subproc")
     target = make_mpe_env("simple_spread_v4", n_envs=2, seed=9, vec="subproc")
     same_process = make_mpe_env("simple_spread_v4", n_envs=2, seed=9)
     try:
         source.reset(), target.reset(), same_process.reset()
+        source.action_space.seed(1)
         for _ in range(10):
-            source.step(rng.integers(0, 5, (2, 3)))
+            source.step(random_actions(source))
         state = source.get_env_state()
         with pytest.raises(ValueError, match="state of env copy 1 cannot be read"):
             target.set_env_state({**state, "copies": [state["copies"][0], b"junk"]})
         target.set_env_state(state)
         same_process.set_env_state(state)  # a state moves between the two kinds of vec env
         for _ in range(20):
-            actions = rng.integers(0, 5, (2, 3))
+            actions = random_actions(source)
             obs = source.step(actions)[0]
             np.testing.assert_array_equal(target.step(actions)[0], obs)
             np.testing.assert_array_equal(same_process.step(actions)[0], obs)
