@@ -3,10 +3,10 @@
 As rl-baselines3-zoo's ``ExperimentManager``, which ``python -m zoo.train`` drives (the layout of a run's
 folder is described there)::
 
-    experiment = ExperimentManager(args, hyperparams, command)
-    model = experiment.setup_experiment()      # checks, envs, model (or the newest checkpoint), run files, callbacks
-    if experiment.learn(model):                # False: stopped by Ctrl-C or SIGTERM, a checkpoint saved
-        experiment.save_trained_model(model)   # last: a run is finished exactly when its model exists
+    with ExperimentManager(args, hyperparams, command) as experiment:  # the run's folder is locked till the end
+        model = experiment.setup_experiment()     # checks, envs, model (or the newest checkpoint), files, callbacks
+        if experiment.learn(model):               # False: stopped by Ctrl-C or SIGTERM, a checkpoint saved
+            experiment.save_trained_model(model)  # last: a run is finished exactly when its model exists
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from zoo.callbacks import (
     save_checkpoint,
 )
 from zoo.config import split_hyperparams
+from zoo.run_lock import RunLock, lock_run_folder
 from zoo.runs import EVALUATIONS_NAME, MONITOR_NAME, is_finished, load_run_config, model_name, run_dir, save_run_config
 from zoo.signals import stop_on_signal
 from zoo.yaml_io import atomic_save_yaml, load_yaml, to_yaml
@@ -101,6 +102,9 @@ class ExperimentManager:
         self.env = self.eval_env = None
         self.monitor: MonitorCallback | None = None
         self.callbacks: list[BaseCallback] = []
+        self.lock: RunLock | None = None
+        """The run folder's lock (:mod:`zoo.run_lock`), held from :meth:`setup_experiment` to :meth:`unlock`."""
+        self._made_folders: list[Path] = []
 
     @property
     def checkpoint_dir(self) -> Path:
@@ -110,35 +114,70 @@ class ExperimentManager:
         """Check the run, make its envs and its model (on ``--resume``, the newest checkpoint with its replay buffer),
         write ``config.yml``, ``args.yml`` and ``command.txt``, and wire the callbacks.
 
-        Every check comes before any file is written.
+        Every check comes before any file is written. The run's folder is locked first (a named run's, made where
+        missing, before its earlier attempt is read; an unnamed run's once its id is claimed), and stays locked until
+        :meth:`unlock`; a run that fails its checks is unlocked and leaves none of the folders it made.
 
+        :raises RunFolderBusy: another process writes the run's folder (nothing is written)
         :raises ValueError: a finished run, a ``--resume`` without a checkpoint or with other hyperparameters, an
             environment or a model its arguments do not fit, named in the message
         """
         args = self.args
         self.n_timesteps = n_timesteps_of(args.algo, args.env, self.hyperparams)
-        self.checkpoint = self._checkpoint_to_resume()
-        start_steps = checkpoint_steps(self.checkpoint) if self.checkpoint is not None else 0
-        # A resumed run's env gets a fresh seed so it does not replay the first episodes.
-        position_fn = env_position_fn(self.hyperparams)
-        self.env = make_mpe_env(
-            args.env,
-            n_envs=self.n_envs,
-            vec=args.vec,
-            seed=args.seed + start_steps,
-            position_fn=position_fn,
-            **self.env_kwargs,
-        )
+        if args.run_name is not None:
+            self._lock_named_run()
         try:
+            self.checkpoint = self._checkpoint_to_resume()
+            start_steps = checkpoint_steps(self.checkpoint) if self.checkpoint is not None else 0
+            # A resumed run's env gets a fresh seed so it does not replay the first episodes.
+            position_fn = env_position_fn(self.hyperparams)
+            self.env = make_mpe_env(
+                args.env,
+                n_envs=self.n_envs,
+                vec=args.vec,
+                seed=args.seed + start_steps,
+                position_fn=position_fn,
+                **self.env_kwargs,
+            )
             if args.eval_freq > 0:
                 self.eval_env = make_eval_env(args.env, args.seed, self.env_kwargs, position_fn=position_fn)
             model = self._load_checkpoint() if self.checkpoint is not None else self._create_model()
+            self._save_run_files(model)
         except BaseException:
             self.close()
+            self.unlock()
+            self._remove_made_folders()
             raise
-        self._save_run_files(model)
         self.callbacks = self._create_callbacks()
         return model
+
+    def _lock_named_run(self) -> None:
+        """Lock the folder of a named run, making it (and the folders above it) where missing: it may hold an
+        earlier attempt, which the checks read and a new start removes."""
+        self._made_folders = [folder for folder in (self.path, *self.path.parents) if not folder.exists()]
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.lock = lock_run_folder(self.path, self.command)
+
+    def _remove_made_folders(self) -> None:
+        """Remove the folders :meth:`_lock_named_run` made, deepest first, as long as they are empty."""
+        for folder in self._made_folders:
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        self._made_folders = []
+
+    def unlock(self) -> None:
+        """Unlock the run's folder (its lock file removed), once the run has ended, however it ended."""
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
+
+    def __enter__(self) -> ExperimentManager:
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.unlock()
 
     def _checkpoint_to_resume(self) -> Path | None:
         """On ``--resume``, the newest checkpoint of the run, after checking that the run is the one asked for."""
@@ -226,6 +265,8 @@ class ExperimentManager:
         args = self.args
         # Without --run-name the id is claimed only now, so a run that failed its checks takes none.
         self.path = run_dir(args.log_folder, args.algo, args.env, args.run_name, create=True)
+        if self.lock is None:
+            self.lock = lock_run_folder(self.path, self.command)
         if self.checkpoint is None:
             # An earlier attempt's evaluations would stand for this run's until its first evaluation, or for good.
             (self.path / EVALUATIONS_NAME).unlink(missing_ok=True)

@@ -1,4 +1,4 @@
-"""Stopping on Ctrl-C or SIGTERM, and the exit statuses of a stopped or failed run."""
+"""Stopping on Ctrl-C or SIGTERM, and the exit statuses of a stopped, failed or refused run."""
 
 from __future__ import annotations
 
@@ -11,6 +11,9 @@ EXIT_INTERRUPTED = 130
 """Exit status of a run or a study stopped by Ctrl-C or SIGTERM (128 + SIGINT, as shells report Ctrl-C)."""
 EXIT_FAILED = 1
 """Exit status of a run that stopped on an error (a non-finite loss, an env worker that died)."""
+EXIT_BUSY = 75
+"""Exit status of a run refused because another process writes its folder (``EX_TEMPFAIL`` of BSD's
+``sysexits.h``: a temporary failure, to try again later)."""
 
 
 def _raise_keyboard_interrupt(signum, frame):

@@ -16,8 +16,13 @@ continue a stopped run from its checkpoint instead, run the command in the first
 Ctrl-C or SIGTERM stops the sweep: its runs get SIGTERM (``zoo.train`` then stops after its current
 rollout's updates and saves a checkpoint it resumes from exactly), a second SIGTERM after half a grace
 period (it stops at once), then SIGKILL; the table names the runs stopped and those not started.
-Exit status: 0 every run finished (now or before), 1 some run failed, 2 bad arguments (nothing
-run), 130 stopped.
+Exit status: 0 every run finished (now or before), 1 some run failed or was busy, 2 bad arguments
+(nothing run), 130 stopped.
+
+A run's folder is written by one process at a time (:mod:`zoo.run_lock`): the sweep locks it before it writes
+the run's ``sweep.log`` and hands the lock to the run. A run whose folder another process writes (a second sweep
+of the same runs, on this machine or another sharing the file system) is not run and not counted as failed: it
+is ``busy``, its row naming that process.
 
 Example, three sizes of simple_spread, two algorithms, three seeds, two at a time::
 
@@ -49,6 +54,7 @@ from typing import Any
 from sb3_maddpgk.common.checks import check_int
 from zoo import tables
 from zoo.checks import check_ints
+from zoo.run_lock import RunFolderBusy, RunLock, lock_run_folder
 from zoo.runs import check_run_name, is_finished, kwargs_label, model_name, run_dir
 from zoo.signals import EXIT_INTERRUPTED, sigterm_as_keyboard_interrupt
 from zoo.threads import blas_thread_env
@@ -95,15 +101,16 @@ class Run:
         return is_finished(self.path, self.env_id)
 
 
-STATUSES = ("finished", "skipped", "failed", "stopped", "pending")
+STATUSES = ("finished", "skipped", "failed", "busy", "stopped", "pending")
 """What can become of a run (see :class:`RunResult`)."""
 
 
 @dataclass
 class RunResult:
     """What became of a run: ``status`` is ``finished``, ``skipped`` (finished before), ``failed``
-    (see ``error``, ``tail`` and the log), ``stopped`` (by Ctrl-C or SIGTERM of the sweep: while it ran, or
-    on Ray, while it ran or waited) or ``pending`` (not started)."""
+    (see ``error``, ``tail`` and the log), ``busy`` (not run: another process writes its folder, named in
+    ``error``), ``stopped`` (by Ctrl-C or SIGTERM of the sweep: while it ran, or on Ray, while it ran or waited)
+    or ``pending`` (not started)."""
 
     run: Run
     status: str
@@ -265,9 +272,10 @@ def exit_error(returncode: int) -> str:
         return f"killed by signal {-returncode}"
 
 
-def _child_env(command: Sequence[str]) -> dict[str, str]:
+def _child_env(command: Sequence[str], lock: RunLock) -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
+    env.update(lock.child_env())
     if "--threads" in command:
         # BLAS pools start before torch reads --threads: keep them to the run's share too, whatever count this
         # process was given (the run's own flag says how many CPUs it may use).
@@ -296,7 +304,8 @@ def _stop(process: subprocess.Popen) -> None:
 
 def run_one(run: Run, timeout: float | None = None, stop: threading.Event | None = None) -> RunResult:
     """Execute one run (unless finished) with its output in ``<run dir>/sweep.log``; a run that fails,
-    whichever way, gives a ``failed`` result rather than an exception (an interrupt is raised again).
+    whichever way, gives a ``failed`` result rather than an exception (an interrupt is raised again), and a run
+    whose folder another process writes a ``busy`` one, its folder left as it was.
 
     The run's process gets a session of its own, so that Ctrl-C at the terminal reaches only the sweep,
     which stops the run once: a run sent SIGINT by the terminal and then SIGTERM by the sweep while it
@@ -307,10 +316,26 @@ def run_one(run: Run, timeout: float | None = None, stop: threading.Event | None
     """
     if run.finished:
         return RunResult(run, "skipped")
-    log = run.path / LOG_NAME
     start = time.monotonic()
     try:
         run.path.mkdir(parents=True, exist_ok=True)
+        # Held until the run has ended, and handed to it: no other sweep or run starts on the folder meanwhile,
+        # nor writes over this run's log.
+        lock = lock_run_folder(run.path, shlex.join(run.command))
+    except RunFolderBusy as error:
+        return RunResult(run, "busy", time.monotonic() - start, None, str(error))
+    except OSError as error:
+        return RunResult(run, "failed", time.monotonic() - start, None, f"cannot start: {error}")
+    with lock:
+        return _run_locked(run, lock, start, timeout, stop)
+
+
+def _run_locked(
+    run: Run, lock: RunLock, start: float, timeout: float | None, stop: threading.Event | None
+) -> RunResult:
+    """:func:`run_one` once the run's folder is locked by ``lock``."""
+    log = run.path / LOG_NAME
+    try:
         out = open(log, "w")  # noqa: SIM115
     except OSError as error:
         return RunResult(run, "failed", time.monotonic() - start, None, f"cannot start: {error}")
@@ -326,7 +351,8 @@ def run_one(run: Run, timeout: float | None = None, stop: threading.Event | None
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
                 cwd=REPO_ROOT,
-                env=_child_env(run.command),
+                env=_child_env(run.command, lock),
+                pass_fds=() if lock.fileno() is None else (lock.fileno(),),
                 start_new_session=True,
             )
         except OSError as error:
@@ -523,7 +549,7 @@ def _cell(text: str) -> str:
 
 def summary_table(results: Sequence[RunResult]) -> str:
     """The results as a Markdown table, then the counts, each failed run with its log and its log's tail,
-    and the runs not finished (stopped or not started)."""
+    each busy run with the process that writes its folder, and the runs not finished (stopped or not started)."""
     rows = [{**row, "error": _cell(row["error"])} for row in result_rows(results)]
     lines = [tables.markdown_table(rows, ("algo", "env", "env_kwargs", "seed", "status", "seconds", "error")), ""]
     counts = {status: sum(r.status == status for r in results) for status in STATUSES}
@@ -534,6 +560,8 @@ def summary_table(results: Sequence[RunResult]) -> str:
         if r.status == "failed":
             lines.append(f"failed: {r.run.algo}/{r.run.name}: {r.error}" + (f"; log: {r.log}" if r.log else ""))
             lines += [f"    {line}" for line in r.tail.splitlines()]
+        elif r.status == "busy":
+            lines.append(f"busy: {r.run.algo}/{r.run.name}: {r.error}")
     unfinished = [
         f"{r.run.algo}/{r.run.name} ({words[r.status] if r.status == 'pending' else r.status})"
         for r in results
@@ -642,7 +670,7 @@ def _plan_runs(args: argparse.Namespace) -> list[Run]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The command line; returns the exit status: 0 when every run is finished, 1 when a run failed,
+    """The command line; returns the exit status: 0 when every run is finished, 1 when a run failed or was busy,
     :data:`~zoo.signals.EXIT_INTERRUPTED` (130) when Ctrl-C or SIGTERM stopped the sweep. Bad arguments
     exit with status 2 (``SystemExit``, as argparse's), before any run starts."""
     parser = make_parser()
@@ -664,7 +692,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def report(result: RunResult) -> None:
         results[index[result.run.path]] = result
-        why = f"  {_cell(result.message)}" if result.status in ("failed", "stopped") else ""
+        why = f"  {_cell(result.message)}" if result.status in ("failed", "busy", "stopped") else ""
         why += f"; log: {result.log}" if why and result.log is not None else ""
         print(
             f"[{next(done)}/{len(runs)}] {result.status:8} {result.run.algo}/{result.run.name} "
@@ -688,14 +716,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"table: {csv_path}")
     retry = [r for r in results if r.status in ("failed", "stopped", "pending")]
     if retry:
-        finished = len(results) - len(retry)
+        finished = sum(r.status in ("finished", "skipped") for r in results)
         print(
             f"{'interrupted: ' if interrupted else ''}{len(retry)} runs not finished: the same command runs them "
             f"again, from scratch, and skips the {finished} finished"
         )
+    busy = sum(r.status == "busy" for r in results)
+    if busy:
+        # Not retried here: the other process is running them, and the same command skips them once it has.
+        print(
+            f"{busy} runs not run: another process writes their folders (named above); the same command runs "
+            "them once it has ended, unless it finished them"
+        )
     if interrupted:
         return EXIT_INTERRUPTED
-    return 1 if any(r.status == "failed" for r in results) else 0
+    return 1 if any(r.status in ("failed", "busy") for r in results) else 0
 
 
 if __name__ == "__main__":

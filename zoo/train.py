@@ -32,6 +32,11 @@ A run lives in ``<log folder>/<algo>/<run name>/`` (``<env id>_<n>`` without ``-
   stopped by Ctrl-C or SIGTERM (it then exits with status 130);
 - ``<env id>.zip``: the trained model, written last, so the run is finished exactly when it exists.
 
+One process writes a run's folder at a time: a run locks it before it writes anything, until it ends
+(``.run.lock``, removed then; see :mod:`zoo.run_lock`). Another ``zoo.train`` of the same folder is refused,
+naming the process that writes it, and exits with status 75. A killed run's lock holds nothing: ``--resume``
+goes on.
+
 ``--resume`` (with the same ``--run-name``) loads the checkpoint with the most steps and its replay buffer
 and trains the remaining steps, the step count going on from the checkpoint's.
 
@@ -60,8 +65,9 @@ from wrappers.mpe import VEC_ENV_CLASSES
 from zoo.checks import check_ints
 from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv
 from zoo.experiment import ExperimentManager
+from zoo.run_lock import RunFolderBusy
 from zoo.runs import check_run_name
-from zoo.signals import EXIT_FAILED, EXIT_INTERRUPTED
+from zoo.signals import EXIT_BUSY, EXIT_FAILED, EXIT_INTERRUPTED
 
 # ------------------------------------------------------------------------------------------------ arguments
 
@@ -347,7 +353,8 @@ def prepare(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, Any]]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Train one run, or tune with ``--optimize``; return 0 when finished, :data:`EXIT_INTERRUPTED` when stopped
     (a run saves a checkpoint that ``--resume`` continues from), :data:`EXIT_FAILED` on a non-finite loss
-    (nothing saved after it: the previous checkpoints are the good ones)."""
+    (nothing saved after it: the previous checkpoints are the good ones), :data:`EXIT_BUSY` when another process
+    writes the run's folder (nothing written)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = make_parser()
     try:
@@ -365,27 +372,34 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(str(error))
         return optimize.run_study(args, study)
 
-    experiment = ExperimentManager(args, hyperparams, shlex.join([sys.executable, "-m", "zoo.train", *argv]))
-    try:
-        model = experiment.setup_experiment()
-    except (ValueError, TypeError) as error:
-        parser.error(str(error))
-    try:
-        finished = experiment.learn(model)
-    except Exception as error:
-        # Nothing was saved after the error: the newest checkpoint is the last good one.
-        good = experiment.last_good_checkpoint()
-        where = f"the last good checkpoint is {good} (continue with --resume)" if good else "no checkpoint was saved"
-        if isinstance(error, FloatingPointError):  # its message names the loss, the step and the likely cause
-            # The error last, as a traceback ends, where a sweep's summary reads it.
-            print(f"Training stopped on a non-finite value; {where}\nFloatingPointError: {error}", file=sys.stderr)
-            return EXIT_FAILED
-        print(f"Training stopped on an error; {where}", file=sys.stderr)
-        raise
-    if not finished:
-        return EXIT_INTERRUPTED
-    experiment.save_trained_model(model)
-    return 0
+    command = shlex.join([sys.executable, "-m", "zoo.train", *argv])
+    # The run's folder stays locked until the run has ended, however it ends.
+    with ExperimentManager(args, hyperparams, command) as experiment:
+        try:
+            model = experiment.setup_experiment()
+        except RunFolderBusy as error:
+            print(f"{parser.prog}: error: {error}", file=sys.stderr)
+            return EXIT_BUSY
+        except (ValueError, TypeError) as error:
+            parser.error(str(error))
+        try:
+            finished = experiment.learn(model)
+        except Exception as error:
+            # Nothing was saved after the error: the newest checkpoint is the last good one.
+            good = experiment.last_good_checkpoint()
+            where = (
+                f"the last good checkpoint is {good} (continue with --resume)" if good else "no checkpoint was saved"
+            )
+            if isinstance(error, FloatingPointError):  # its message names the loss, the step and the likely cause
+                # The error last, as a traceback ends, where a sweep's summary reads it.
+                print(f"Training stopped on a non-finite value; {where}\nFloatingPointError: {error}", file=sys.stderr)
+                return EXIT_FAILED
+            print(f"Training stopped on an error; {where}", file=sys.stderr)
+            raise
+        if not finished:
+            return EXIT_INTERRUPTED
+        experiment.save_trained_model(model)
+        return 0
 
 
 if __name__ == "__main__":
