@@ -283,11 +283,7 @@ def estimate_rows(planned: Plan, rates: Mapping[RateKey, StepRate]) -> list[dict
     for run in planned.runs:
         key, hyperparams = keys[run.path]
         rate = rates.get(key)
-        hours = (
-            None
-            if rate is None
-            else run_seconds(planned.n_timesteps, hyperparams["learning_starts"], rate) / 3600
-        )
+        hours = None if rate is None else run_seconds(planned.n_timesteps, hyperparams["learning_starts"], rate) / 3600
         rows.append(
             {
                 "figure": planned.figure.name,
@@ -412,9 +408,7 @@ def dry_run(
         summary = [{k: v for k, v in row.items() if k not in drop} for row in estimate_summary(rows)]
         print(markdown_table(_shown(summary)))
         hours = [row["cpu_hours"] for row in rows if row["status"] != "finished, skipped"]
-        lacking = sorted(
-            {f"{row['line']} {row['env_kwargs']}" for row in rows if row["status"] == "no rate"}
-        )
+        lacking = sorted({f"{row['line']} {row['env_kwargs']}" for row in rows if row["status"] == "no rate"})
         cpu = None if lacking else sum(hours)
         wall = None if lacking else wall_hours(hours, slots)
         print(f"\n{name}: {len(hours)} runs to run ({len(rows) - len(hours)} finished, skipped)")

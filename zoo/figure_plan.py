@@ -153,9 +153,11 @@ def line_pairs(planned: Plan, curves: Sequence[Curve]) -> list[tuple[str, str]]:
     variant_labels = [variant.label for variant in planned.figure.variants]
     in_order = sorted(
         curves,
-        key=lambda curve: variant_labels.index(curve.label)
-        if curve.label in variant_labels
-        else planned.figure.algos.index(curve.algo),
+        key=lambda curve: (
+            variant_labels.index(curve.label)
+            if curve.label in variant_labels
+            else planned.figure.algos.index(curve.algo)
+        ),
     )
     labels = list(dict.fromkeys(curve.label for curve in in_order))
     return list(planned.figure.pairs) or [(labels[0], other) for other in labels[1:]]

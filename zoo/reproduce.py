@@ -192,9 +192,7 @@ FIGURES: dict[str, FigureSpec] = {
         ("maddpgk",),
         "Ablation: the critic's neighbours k, simple_spread N=5",
         (5,),
-        variants=tuple(
-            Variant(f"k{k}", f"MADDPG-K k={k}", "maddpgk", (f"k:{k}",)) for k in (2, 0, 1, 4)
-        ),
+        variants=tuple(Variant(f"k{k}", f"MADDPG-K k={k}", "maddpgk", (f"k:{k}",)) for k in (2, 0, 1, 4)),
         n_seeds=ABLATION_SEEDS,
     ),
     "ablation-width": FigureSpec(
@@ -208,9 +206,7 @@ FIGURES: dict[str, FigureSpec] = {
             for width in (32, 64, 128)
             for algo, label in (("maddpgk", "MADDPG-K"), ("maddpg", "MADDPG"))
         ),
-        pairs=tuple(
-            (f"MADDPG-K critic {width}x{width}", f"MADDPG critic {width}x{width}") for width in (32, 64, 128)
-        )
+        pairs=tuple((f"MADDPG-K critic {width}x{width}", f"MADDPG critic {width}x{width}") for width in (32, 64, 128))
         + (("MADDPG-K critic 32x32", "MADDPG critic 64x64"),),
         n_seeds=ABLATION_SEEDS,
     ),
@@ -232,7 +228,11 @@ FIGURES: dict[str, FigureSpec] = {
         "tuned-spread-n3", "simple_spread_v4", "Tuned against paper settings, simple_spread N=3", (3,), 6000, {3: -40.0}
     ),
     "tuned-spread-n5": _tuning_check(
-        "tuned-spread-n5", "simple_spread_v4", "Tuned against paper settings, simple_spread N=5", (5,), 12_000,
+        "tuned-spread-n5",
+        "simple_spread_v4",
+        "Tuned against paper settings, simple_spread N=5",
+        (5,),
+        12_000,
         {5: -120.0},
     ),
     # Tag and adversary at 100k steps, four times the 25k their studies scored trials at (their entries' n_timesteps).

@@ -121,7 +121,7 @@ def evaluation_key(measure: str) -> str:
     if measure == "return":
         return "results"
     if measure.startswith("return_"):
-        return f"results_{measure[len('return_'):]}"
+        return f"results_{measure[len('return_') :]}"
     return measure
 
 
@@ -129,7 +129,7 @@ def _measure_of(key: str) -> str | None:
     if key == "results":
         return "return"
     if key.startswith("results_"):
-        return f"return_{key[len('results_'):]}"
+        return f"return_{key[len('results_') :]}"
     return None if key in ("timesteps", "ep_lengths") else key
 
 

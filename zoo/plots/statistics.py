@@ -448,9 +448,7 @@ def comparisons(
         panels.setdefault((curve.env_id, curve.group), {})[curve.label] = curve
     rows = []
     for (env_id, group), lines in panels.items():
-        wanted = pairs if pairs is not None else [
-            (a, b) for i, a in enumerate(lines) for b in list(lines)[i + 1 :]
-        ]
+        wanted = pairs if pairs is not None else [(a, b) for i, a in enumerate(lines) for b in list(lines)[i + 1 :]]
         for label_a, label_b in wanted:
             if label_a not in lines or label_b not in lines:
                 continue
