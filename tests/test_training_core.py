@@ -15,7 +15,7 @@ import torch as th
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_maddpgk import MADDPGK
-from tests.by_hand import check_one_train_step, collect, perturb_targets, two_copies
+from tests.by_hand import LR, check_one_train_step, collect, perturb_targets, two_copies
 from wrappers import make_mpe_env
 
 ONE_TEAM = (("agent", 4, 2, 1),)
@@ -222,3 +222,17 @@ def test_learn_on_the_subprocess_env_equals_learn_in_process():
     assert subproc.replay_buffer.storage["dones"].sum() == 0  # simple_spread only truncates
     for a, b in zip(_parameters(dummy.policy), _parameters(subproc.policy), strict=True):
         th.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_each_agents_gradient_is_clipped_to_max_grad_norm_before_its_step():
+    # plain SGD: a member's step is -lr times its clipped gradient, so its norm is lr * min(|g|, max_grad_norm)
+    max_grad_norm = 1e-3
+    model = collect(ONE_TEAM, 2, max_grad_norm=max_grad_norm)
+    modules = [*model.policy.critics.values(), *model.policy.actors.values()]
+    before = [_parameters(module) for module in modules]
+    model.train(1, model.batch_size)
+    for module, old in zip(modules, before):
+        steps = [(new.detach() - was).flatten(1) for new, was in zip(module.parameters(), old)]
+        norms = th.cat(steps, dim=1).norm(dim=1)  # one per agent: its rows of every parameter
+        assert len(norms) == 4
+        np.testing.assert_allclose(norms.numpy(), LR * max_grad_norm, rtol=1e-3)
