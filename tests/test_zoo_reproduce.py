@@ -538,6 +538,22 @@ def test_a_stopped_reproduction_exits_130_with_what_is_left_and_no_traceback(tmp
         assert [row["status"] for row in csv.DictReader(f)] == ["finished", "stopped"]
 
 
+def test_a_run_another_process_writes_fails_the_reproduction_naming_its_holder(tmp_path, capsys, monkeypatch):
+    def one_busy(runs, jobs, timeout, on_result):
+        for run in runs[:-1]:
+            on_result(sweep.RunResult(run, "finished", 1.0))
+        on_result(sweep.RunResult(runs[-1], "busy", 0.0, error="held by pid 4242"))
+
+    page = tmp_path / "figure.md"
+    page.write_text("the figure\n")
+    monkeypatch.setattr(sweep, "run_local", one_busy)
+    monkeypatch.setattr(reproduce, "write_figure", lambda *args: {"md": str(page)})
+    argv = ["tag", "--seeds", "0", "--episodes", "4", "-f", str(tmp_path / "logs"), "--out", str(tmp_path / "out")]
+    assert reproduce.main(argv) == 1
+    err = capsys.readouterr().err
+    assert "busy: maddpgk/" in err and "held by pid 4242" in err
+
+
 def test_the_committed_tuned_file_holds_each_tuned_entry_and_the_papers_elsewhere(tmp_path):
     from zoo.config import load_hyperparams
 

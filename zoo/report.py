@@ -484,7 +484,7 @@ def _markdown_runs(results: FigureResults) -> str:
         "`train_seconds` is a run's wall time as its monitor recorded it, with other runs sharing the machine: "
         "the runtime figure, not this column, compares speeds. `eval_*`: the last evaluation "
         f"({results.planned.budget.eval_episodes} deterministic episodes on a separately seeded env), the MADDPG "
-        "paper's benchmark metrics included (see wrappers/benchmark.py).\n\n"
+        "paper's benchmark metrics included (see wrappers/task_metrics.py).\n\n"
     )
     columns = results.columns
     shown = [

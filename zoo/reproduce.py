@@ -490,7 +490,8 @@ def _dry_run_main(parser: argparse.ArgumentParser, args: argparse.Namespace, log
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The command line; 0 when every run finished, 1 when some failed (the figure is drawn from the rest)."""
+    """The command line; 0 when every run finished, 1 when some failed or were busy (another process writes their
+    folders; the figure is drawn from the rest)."""
     from zoo.benchmark.common import machine_line, set_single_thread
     from zoo.benchmark.runtime import check_runtime, runtime, write_runtime
 
@@ -593,12 +594,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERRUPTED if interrupted else 1
     print(Path(files["md"]).read_text())
     print("\n".join(f"{kind}: {path}" for kind, path in files.items()))
-    failed = [result for result in results if result.status == "failed"]
-    for result in failed:
-        print(f"failed: {result.run.algo}/{result.run.name}: {result.error}; log: {result.log}", file=sys.stderr)
+    # a busy run is not in the figure either: another process writes its folder
+    missing = [result for result in results if result.status in ("failed", "busy")]
+    for result in missing:
+        where = f"; log: {result.log}" if result.status == "failed" else ""
+        print(f"{result.status}: {result.run.algo}/{result.run.name}: {result.error}{where}", file=sys.stderr)
     if interrupted:
         return EXIT_INTERRUPTED
-    return 1 if failed else 0
+    return 1 if missing else 0
 
 
 if __name__ == "__main__":
