@@ -1,5 +1,5 @@
 """Saving and loading a multi-agent off-policy algorithm: SB3's zip and buffer formats, written atomically and
-read all or nothing, and the training state that lets a later process continue :meth:`learn` exactly."""
+read all or nothing, and the stop and the training state that let a later process continue :meth:`learn` exactly."""
 
 from __future__ import annotations
 
@@ -13,7 +13,11 @@ from operator import attrgetter
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.save_util import load_from_zip_file, open_path
+from stable_baselines3.common.type_aliases import RolloutReturn, TrainFreq
 
 from sb3_maddpgk.common import plain_data, training_state
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
@@ -26,8 +30,9 @@ SelfPersistence = TypeVar("SelfPersistence", bound="PersistenceMixin")
 
 class PersistenceMixin:
     """Saving and loading for an SB3 ``OffPolicyAlgorithm`` of many agents (listed before it among the bases):
-    SB3's ``save``, ``load``, ``set_parameters`` and replay buffer methods, atomic and all or nothing, and the
-    training state. The algorithm has ``agent_groups`` and a :class:`NeighborReplayBuffer`.
+    SB3's ``save``, ``load``, ``set_parameters`` and replay buffer methods, atomic and all or nothing, and what
+    lets a later process continue a run exactly: :meth:`request_stop` and the training state. The algorithm has
+    ``agent_groups``, a :class:`NeighborReplayBuffer` and ``_stop_requested``.
     """
 
     def save(self, path, exclude: Iterable[str] | None = None, include: Iterable[str] | None = None) -> None:
@@ -226,6 +231,34 @@ class PersistenceMixin:
     # the state of a run between two calls of learn -----------------------------------------------------
 
     TRAINING_STATE_FORMAT: ClassVar[int] = training_state.FORMAT
+
+    def request_stop(self) -> None:
+        """Make :meth:`learn` return at the next point it can continue from exactly: once the current rollout's
+        gradient steps are done (within ``train_freq`` steps and their updates).
+
+        ``learn(..., reset_num_timesteps=False)`` then goes on as if never stopped; with
+        :meth:`save_training_state` (and the model and its replay buffer) a later process does too. Safe to call
+        from a signal handler or another thread; a stop asked for before ``learn`` starts stops it at once.
+        """
+        self._stop_requested = True
+
+    def collect_rollouts(
+        self,
+        env,
+        callback: BaseCallback,
+        train_freq: TrainFreq,
+        replay_buffer: ReplayBuffer,
+        action_noise: ActionNoise | None = None,
+        learning_starts: int = 0,
+        log_interval: int | None = None,
+    ) -> RolloutReturn:
+        """SB3's, stopping before the rollout when :meth:`request_stop` was called."""
+        if self._stop_requested:
+            self._stop_requested = False
+            return RolloutReturn(0, 0, continue_training=False)
+        return super().collect_rollouts(
+            env, callback, train_freq, replay_buffer, action_noise, learning_starts, log_interval
+        )
 
     def get_training_state(self) -> dict[str, Any]:
         """See :func:`~sb3_maddpgk.common.training_state.capture`."""

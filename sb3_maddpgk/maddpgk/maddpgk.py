@@ -16,7 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, Schedule, TrainFreq
+from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
 
 from sb3_maddpgk.common.agent_groups import AgentGroup, AgentGroups, sample_actions
@@ -331,34 +331,6 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
             if problem is not None:
                 raise FloatingPointError(f"check_finite at step {self.num_timesteps}: {problem}")
         return total_timesteps, callback
-
-    def request_stop(self) -> None:
-        """Make :meth:`learn` return at the next point it can continue from exactly: once the current rollout's
-        gradient steps are done (within ``train_freq`` steps and their updates).
-
-        ``learn(..., reset_num_timesteps=False)`` then goes on as if never stopped; with
-        :meth:`save_training_state` (and the model and its replay buffer) a later process does too. Safe to call
-        from a signal handler or another thread; a stop asked for before ``learn`` starts stops it at once.
-        """
-        self._stop_requested = True
-
-    def collect_rollouts(
-        self,
-        env,
-        callback: BaseCallback,
-        train_freq: TrainFreq,
-        replay_buffer: ReplayBuffer,
-        action_noise: ActionNoise | None = None,
-        learning_starts: int = 0,
-        log_interval: int | None = None,
-    ) -> RolloutReturn:
-        """SB3's, stopping before the rollout when :meth:`request_stop` was called."""
-        if self._stop_requested:
-            self._stop_requested = False
-            return RolloutReturn(0, 0, continue_training=False)
-        return super().collect_rollouts(
-            env, callback, train_freq, replay_buffer, action_noise, learning_starts, log_interval
-        )
 
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
