@@ -60,3 +60,26 @@ def check_train_freq(train_freq: Any) -> int | tuple[int, str]:
             raise ValueError(f'train_freq must be an int or (n, "step" | "episode"), got {train_freq!r}')
         return check_int("train_freq[0]", train_freq[0]), train_freq[1]
     return check_int("train_freq", train_freq)
+
+
+def check_number(name: str, value: Any, *, positive: bool = False, allow_none: bool = False) -> Any:
+    """``value`` if it is a number ``>= 0`` (``> 0`` where ``positive``), or None where allowed.
+
+    :raises ValueError: naming ``name``, the value and what was expected
+    """
+    if value is None and allow_none:
+        return None
+    if not isinstance(value, (int, float)) or (value <= 0 if positive else value < 0):
+        what = "a positive number" if positive else "a non-negative number"
+        raise ValueError(f"{name} must be {what}{' or None' if allow_none else ''}, got {value!r}")
+    return value
+
+
+def check_flag(name: str, value: Any) -> bool:
+    """``value`` as a ``bool`` if it is one (NumPy's included).
+
+    :raises TypeError: naming ``name`` and the value
+    """
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return bool(value)

@@ -21,7 +21,14 @@ from stable_baselines3.common.utils import check_for_correct_spaces, polyak_upda
 
 from sb3_maddpgk.common.agent_groups import AgentGroup, AgentGroups, sample_actions
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer, NeighborReplayBufferSamples
-from sb3_maddpgk.common.checks import check_fraction, check_int, check_train_freq, non_finite_message
+from sb3_maddpgk.common.checks import (
+    check_flag,
+    check_fraction,
+    check_int,
+    check_number,
+    check_train_freq,
+    non_finite_message,
+)
 from sb3_maddpgk.common.critic_inputs import (
     critic_input_dim,
     critic_layout,
@@ -156,12 +163,9 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         train_freq = check_train_freq(train_freq)
         check_fraction("tau", tau, low_open=True)
         check_fraction("gamma", gamma)
-        if max_grad_norm is not None and (not isinstance(max_grad_norm, (int, float)) or max_grad_norm <= 0):
-            raise ValueError(f"max_grad_norm must be a positive number or None, got {max_grad_norm!r}")
-        if not isinstance(actor_regularization, (int, float)) or actor_regularization < 0:
-            raise ValueError(f"actor_regularization must be a non-negative number, got {actor_regularization!r}")
-        if not isinstance(check_finite, (bool, np.bool_)):
-            raise TypeError(f"check_finite must be True or False, got {check_finite!r}")
+        check_number("max_grad_norm", max_grad_norm, positive=True, allow_none=True)
+        check_number("actor_regularization", actor_regularization)
+        check_flag("check_finite", check_finite)
         if action_noise is not None and not isinstance(action_noise, ActionNoise):
             raise TypeError(f"action_noise must be an SB3 ActionNoise or None, got {type(action_noise).__name__}")
         if replay_buffer_class is not None and not (
