@@ -53,7 +53,8 @@ def main(argv: list[str] | None = None) -> None:
     noop_mean, noop_std = evaluate_policy(NoOpPolicy(noop_env), noop_env, n_eval_episodes=args.eval_episodes)
     print(f"simple_spread_v4 N={args.N}: no-op (every agent idle) team return {noop_mean:.1f} +- {noop_std:.1f}")
     random_mean, random_std = evaluate_policy(
-        RandomPolicy(env.action_space, args.seed), make_mpe_env("simple_spread_v4", N=args.N, seed=eval_seed),
+        RandomPolicy(env.action_space, args.seed),
+        make_mpe_env("simple_spread_v4", N=args.N, seed=eval_seed),
         n_eval_episodes=args.eval_episodes,
     )
     print(f"simple_spread_v4 N={args.N}: random policy team return {random_mean:.1f} +- {random_std:.1f}")

@@ -133,9 +133,7 @@ def synchronize(device) -> None:
         th.cuda.synchronize(device)
 
 
-def time_matmul(
-    shape: tuple[int, int, int, int], min_seconds: float = 0.02, repeats: int = 1, device="cpu"
-) -> float:
+def time_matmul(shape: tuple[int, int, int, int], min_seconds: float = 0.02, repeats: int = 1, device="cpu") -> float:
     """Median seconds of one ``th.bmm`` at ``shape``, each repetition looped to at least ``min_seconds``."""
     import torch as th
 
