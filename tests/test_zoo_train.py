@@ -392,6 +392,9 @@ def test_a_run_started_again_from_scratch_drops_the_earlier_attempts_evaluations
     # An attempt that did not finish (no final model), started again without --resume and never evaluated: no
     # evaluation of the first attempt is left.
     (path / "simple_spread_v4.zip").unlink()
+    (path / "checkpoints").mkdir(exist_ok=True)
+    (path / "checkpoints" / "interrupted_training_state.npz").write_bytes(b"an earlier attempt's")
     assert train.main(argv(tmp_path, "--eval-freq", "-1")) == 0
     assert not (path / "evaluations.npz").exists()
+    assert not (path / "checkpoints" / "interrupted_training_state.npz").exists()
     assert len(load_monitor(path / "monitor.csv")["r"]) == 8

@@ -256,8 +256,9 @@ class ExperimentManager:
             raise ValueError(f"{args.algo} on {args.env}: {error}") from error
         if self.checkpoint_dir.is_dir():
             # Checkpoints of an earlier attempt at this run would be taken for this one's by --resume.
-            for stale in [*self.checkpoint_dir.glob("*.zip"), *self.checkpoint_dir.glob("*.pkl")]:
-                stale.unlink()
+            for pattern in ("*.zip", "*.pkl", "*.npz"):
+                for stale in list(self.checkpoint_dir.glob(pattern)):
+                    stale.unlink()
         return model
 
     def _save_run_files(self, model: MADDPGK) -> None:
