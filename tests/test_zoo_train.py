@@ -5,8 +5,10 @@ import signal
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.save_util import save_to_pkl
 
 from sb3_maddpgk import MADDPGK
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from sb3_maddpgk.common.neighbors import Embedding, Lookahead
 from tests.zoo_fast import FAST_HYPERPARAMS
 from wrappers.mpe import make_mpe_env
@@ -115,6 +117,27 @@ def test_resume_keeps_the_replay_buffer(tmp_path, monkeypatch):
     assert train.main(argv(tmp_path, "--resume", n=100)) == 0
     # The interrupted step had been counted but not stored, so the buffer holds one transition less.
     assert sizes == [(50, 49)]
+
+
+def test_resume_reads_an_older_pickled_buffer_only_with_allow_pickle(tmp_path, monkeypatch, capsys):
+    on_step = callbacks.MonitorCallback._on_step
+    monkeypatch.setattr(
+        callbacks.MonitorCallback,
+        "_on_step",
+        lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.num_timesteps >= 50 else on_step(self),
+    )
+    assert train.main(argv(tmp_path, n=100)) == train.EXIT_INTERRUPTED
+    monkeypatch.setattr(callbacks.MonitorCallback, "_on_step", on_step)
+    checkpoints = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "spread_s0") / "checkpoints"
+    buffer = checkpoints / "interrupted_replay_buffer.pkl"
+    save_to_pkl(buffer, NeighborReplayBuffer.load(buffer))  # as an older version wrote it
+    with pytest.raises(SystemExit) as error:
+        train.main(argv(tmp_path, "--resume", n=100))
+    assert error.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{buffer} is not plain data" in err and "add --allow-pickle" in err
+    with pytest.warns(UserWarning, match="read as a pickle"):
+        assert train.main(argv(tmp_path, "--resume", "--allow-pickle", n=100)) == 0
 
 
 def test_resume_without_checkpoint_fails_before_training(tmp_path, capsys):

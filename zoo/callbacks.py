@@ -74,12 +74,17 @@ def save_checkpoint(model: MADDPGK, path: Path, training_state: Mapping[str, Any
     return path
 
 
-def load_training_state(checkpoint: Path) -> dict[str, Any] | None:
-    """The training state saved with ``checkpoint``, or None (a periodic checkpoint, saved mid-rollout)."""
+def load_training_state(checkpoint: Path, allow_pickle: bool = False) -> dict[str, Any] | None:
+    """The training state saved with ``checkpoint``, or None (a periodic checkpoint, saved mid-rollout).
+
+    :param allow_pickle: also read the ``.pkl`` an older version pickled there (with a warning)
+    """
     path = training_state_path(checkpoint)
+    if not path.is_file() and allow_pickle and path.with_suffix(".pkl").is_file():
+        path = path.with_suffix(".pkl")
     if not path.is_file():
         return None
-    return training_state_file.load(path)
+    return training_state_file.load(path, allow_pickle=allow_pickle)
 
 
 def check_finite_parameters(model: MADDPGK) -> None:

@@ -20,6 +20,7 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from sb3_maddpgk import MADDPGK
+from sb3_maddpgk.common import plain_data
 from sb3_maddpgk.common.save_util import atomic_write_text
 from sb3_maddpgk.common.vec_env import EnvWorkerError
 from wrappers.mpe import make_mpe_env
@@ -195,6 +196,12 @@ class ExperimentManager:
         checkpoint = newest_checkpoint(self.checkpoint_dir) if self.checkpoint_dir.is_dir() else None
         if checkpoint is None:
             raise ValueError(f"--resume: no checkpoint with its replay buffer in {self.checkpoint_dir}")
+        buffer = replay_buffer_path(checkpoint)
+        if not args.allow_pickle and not plain_data.is_npz(buffer):
+            raise ValueError(
+                f"--resume: {buffer} is not plain data: a replay buffer pickled by an older version, and unpickling "
+                "can run code, so it is not read. If you trust the run, add --allow-pickle"
+            )
         if config.get("seed") is not None:
             args.seed = int(config["seed"])
         # The checkpoint holds the hyperparameters it was trained with; others on the command line would
@@ -211,8 +218,8 @@ class ExperimentManager:
         model = ALGO_CLASSES[args.algo].load(
             self.checkpoint, env=self.env, device=args.device, tensorboard_log=args.tensorboard_log
         )
-        model.load_replay_buffer(replay_buffer_path(self.checkpoint))
-        state = load_training_state(self.checkpoint)
+        model.load_replay_buffer(replay_buffer_path(self.checkpoint), allow_pickle=self.args.allow_pickle)
+        state = load_training_state(self.checkpoint, allow_pickle=self.args.allow_pickle)
         if state is not None and state["model"].get("num_timesteps") != model.num_timesteps:
             # A stop killed between the state's save and the zip's: the zip is the older one.
             print(f"The training state beside {self.checkpoint} is of another step: not used", file=sys.stderr)

@@ -111,6 +111,12 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
     parser.add_argument("--verbose", type=int, default=1, choices=(0, 1, 2), help="0 quiet, 1 info, 2 debug")
     parser.add_argument("--resume", action="store_true", help="continue the run --run-name from its newest checkpoint")
+    parser.add_argument(
+        "--allow-pickle",
+        action="store_true",
+        help="with --resume: also read a checkpoint's replay buffer and training state pickled by an older version "
+        "(unpickling can run code: only for runs you trust)",
+    )
     tuning = parser.add_argument_group(
         "hyperparameter tuning", "with --optimize: an Optuna study instead of one run (see zoo.optimize)"
     )
