@@ -97,6 +97,18 @@ def test_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch):
         assert evaluations["timesteps"].tolist() == [200]
 
 
+def interrupt_at_50(tmp_path, monkeypatch):
+    """A 100-step run stopped by Ctrl-C at step 50 (it saves its interrupted checkpoint); later runs go unstopped."""
+    on_step = callbacks.MonitorCallback._on_step
+    monkeypatch.setattr(
+        callbacks.MonitorCallback,
+        "_on_step",
+        lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.num_timesteps >= 50 else on_step(self),
+    )
+    assert train.main(argv(tmp_path, n=100)) == train.EXIT_INTERRUPTED
+    monkeypatch.setattr(callbacks.MonitorCallback, "_on_step", on_step)
+
+
 def test_resume_keeps_the_replay_buffer(tmp_path, monkeypatch):
     sizes = []
     learn = MADDPGK.learn
@@ -105,14 +117,7 @@ def test_resume_keeps_the_replay_buffer(tmp_path, monkeypatch):
         sizes.append((self.num_timesteps, self.replay_buffer.size()))
         return learn(self, *args, **kwargs)
 
-    on_step = callbacks.MonitorCallback._on_step
-    monkeypatch.setattr(
-        callbacks.MonitorCallback,
-        "_on_step",
-        lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.num_timesteps >= 50 else on_step(self),
-    )
-    assert train.main(argv(tmp_path, n=100)) == train.EXIT_INTERRUPTED
-    monkeypatch.setattr(callbacks.MonitorCallback, "_on_step", on_step)
+    interrupt_at_50(tmp_path, monkeypatch)
     monkeypatch.setattr(MADDPGK, "learn", record_buffer)
     assert train.main(argv(tmp_path, "--resume", n=100)) == 0
     # The interrupted step had been counted but not stored, so the buffer holds one transition less.
@@ -120,14 +125,7 @@ def test_resume_keeps_the_replay_buffer(tmp_path, monkeypatch):
 
 
 def test_resume_reads_an_older_pickled_buffer_only_with_allow_pickle(tmp_path, monkeypatch, capsys):
-    on_step = callbacks.MonitorCallback._on_step
-    monkeypatch.setattr(
-        callbacks.MonitorCallback,
-        "_on_step",
-        lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.num_timesteps >= 50 else on_step(self),
-    )
-    assert train.main(argv(tmp_path, n=100)) == train.EXIT_INTERRUPTED
-    monkeypatch.setattr(callbacks.MonitorCallback, "_on_step", on_step)
+    interrupt_at_50(tmp_path, monkeypatch)
     checkpoints = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "spread_s0") / "checkpoints"
     buffer = checkpoints / "interrupted_replay_buffer.pkl"
     save_to_pkl(buffer, NeighborReplayBuffer.load(buffer))  # as an older version wrote it
@@ -148,13 +146,7 @@ def test_resume_without_checkpoint_fails_before_training(tmp_path, capsys):
 
 
 def test_resume_refuses_other_hyperparameters(tmp_path, monkeypatch, capsys):
-    on_step = callbacks.MonitorCallback._on_step
-    monkeypatch.setattr(
-        callbacks.MonitorCallback,
-        "_on_step",
-        lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.num_timesteps >= 50 else on_step(self),
-    )
-    assert train.main(argv(tmp_path, n=100)) == train.EXIT_INTERRUPTED
+    interrupt_at_50(tmp_path, monkeypatch)
     with pytest.raises(SystemExit):
         train.main(argv(tmp_path, "--resume", "--hyperparams", "learning_rate:0.5", n=100))
     assert "hyperparameters ['learning_rate'] differ" in capsys.readouterr().err
