@@ -117,11 +117,12 @@ class ParallelEnvAdapter:
     def _read_positions(self, infos: Mapping[str, Mapping[str, Any]]) -> np.ndarray | None:
         if self._positions_fn is not None:
             return self._positions_fn()
+        if self._reads_world and POSITION_KEY not in infos.get(self.agents[0], {}):
+            # checked, not caught: a raw mpe2 env would otherwise raise and catch at every step
+            return np.array([agent.state.p_pos for agent in self.env.unwrapped.world.agents], dtype=np.float64)
         try:
             return np.stack([infos[a][POSITION_KEY] for a in self.agents]).astype(np.float64, copy=False)
         except KeyError:
-            if self._reads_world:
-                return np.array([agent.state.p_pos for agent in self.env.unwrapped.world.agents], dtype=np.float64)
             return None
 
     def action_dict(self, actions: np.ndarray) -> dict[str, Any]:
