@@ -207,19 +207,16 @@ class PersistenceMixin:
         previous = self.replay_buffer
         if plain_data.is_npz(path):
             try:
-                buffer = NeighborReplayBuffer.load(path, device=self.device)
+                self.replay_buffer = NeighborReplayBuffer.load(path, device=self.device)
             except ValueError as error:
                 raise ValueError(f"{path!r} holds no replay buffer: {error}") from error
-            if not buffer.agent_groups.same_layout(self.agent_groups):
-                raise ValueError(f"The replay buffer in {path!r} was made for other agents or spaces")
-            self.replay_buffer = buffer
-            return
-        plain_data.check_pickle_allowed(path, "replay buffer", allow_pickle, "load_replay_buffer")
-        try:
-            super().load_replay_buffer(path, truncate_last_traj)
-        except AssertionError as error:
-            self.replay_buffer = previous
-            raise ValueError(f"{path!r} holds no NeighborReplayBuffer: {error}") from error
+        else:
+            plain_data.check_pickle_allowed(path, "replay buffer", allow_pickle, "load_replay_buffer")
+            try:
+                super().load_replay_buffer(path, truncate_last_traj)
+            except AssertionError as error:
+                self.replay_buffer = previous
+                raise ValueError(f"{path!r} holds no NeighborReplayBuffer: {error}") from error
         buffer = self.replay_buffer
         if not isinstance(buffer, NeighborReplayBuffer):
             self.replay_buffer = previous
