@@ -1,0 +1,195 @@
+"""The JaxMARL backend (wrappers.make_jaxmarl_env) against mpe2: from the same state and the same actions, the same
+observations, rewards, episode ends and positions; and the vec env's interface."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("jaxmarl")
+
+from wrappers import make_jaxmarl_env, make_mpe_parallel_env  # noqa: E402
+
+TOLERANCE = 1e-3
+STEPS = 25
+"""mpe2's max_cycles: the steps compared, one whole episode."""
+
+
+def _mpe2_from_state(env_id, kwargs, venv, e=0, seed=0):
+    """An mpe2 parallel env of the same task, its world put in copy ``e``'s state of ``venv``."""
+    par = make_mpe_parallel_env(env_id, **kwargs)
+    par.reset(seed=seed)
+    raw = par.unwrapped
+    world = raw.world
+    state = venv.state
+    pos, vel, c = (np.asarray(x[e], dtype=np.float64) for x in (state.p_pos, state.p_vel, state.c))
+    n = len(world.agents)
+    for i, agent in enumerate(world.agents):
+        agent.state.p_pos = pos[i].copy()
+        agent.state.p_vel = vel[i].copy()
+        agent.state.c = c[i].copy()
+    for j, landmark in enumerate(world.landmarks):
+        landmark.state.p_pos = pos[n + j].copy()
+        landmark.state.p_vel = vel[n + j].copy()
+    if state.goal is not None:  # simple_adversary: every agent's goal landmark
+        goal = world.landmarks[int(np.asarray(state.goal)[e])]
+        for agent in world.agents:
+            agent.goal_a = goal
+    return par, raw
+
+
+def _mpe2_obs(raw):
+    return [np.asarray(raw.scenario.observation(agent, raw.world)) for agent in raw.world.agents]
+
+
+def _check_obs(ours, theirs, widths, what):
+    for i, (row, expected) in enumerate(zip(ours, theirs)):
+        assert len(expected) == widths[i], f"{what}: agent {i} width {widths[i]}, mpe2 {len(expected)}"
+        np.testing.assert_allclose(row[: widths[i]], expected, atol=TOLERANCE, err_msg=f"{what}: agent {i}")
+        assert not row[widths[i] :].any(), f"{what}: agent {i}'s padding is not zero"
+
+
+def _actions(rng, venv):
+    if venv.continuous_actions:
+        return rng.uniform(0.0, 1.0, size=(venv.num_envs, venv.n_agents, 5)).astype(np.float32)
+    return rng.integers(0, 5, size=(venv.num_envs, venv.n_agents))
+
+
+def _compare(env_id, kwargs, seed=0):
+    venv = make_jaxmarl_env(env_id, n_envs=2, seed=seed, **kwargs)
+    obs = venv.reset()
+    par, raw = _mpe2_from_state(env_id, kwargs, venv)
+    agents = list(par.possible_agents)
+    assert agents == list(venv.possible_agents)
+    widths = venv.model.obs_widths
+    _check_obs(obs[0], _mpe2_obs(raw), widths, "reset")
+    rng = np.random.default_rng(seed)
+    for t in range(kwargs.get("max_cycles", STEPS)):
+        actions = _actions(rng, venv)
+        obs, rewards, dones, infos = venv.step(actions)
+        their_obs, their_rewards, terminations, truncations, _ = par.step(
+            {a: actions[0, i] for i, a in enumerate(agents)}
+        )
+        what = f"{env_id} {kwargs} step {t + 1}"
+        last = infos[0]["terminal_observation"] if dones[0] else obs[0]
+        _check_obs(last, [their_obs[a] for a in agents], widths, what)
+        np.testing.assert_allclose(rewards[0], [their_rewards[a] for a in agents], atol=TOLERANCE, err_msg=what)
+        positions = infos[0]["final_positions"] if dones[0] else venv.positions()[0]
+        np.testing.assert_allclose(
+            positions, [agent.state.p_pos for agent in raw.world.agents], atol=TOLERANCE, err_msg=what
+        )
+        ended = all(truncations.values()) or all(terminations.values())
+        assert bool(dones[0]) == ended, what
+        if ended:
+            assert infos[0]["TimeLimit.truncated"] == all(truncations.values())
+    assert dones[0], "the episode ends after max_cycles steps"
+
+
+SPREAD_CASES = [
+    {"N": 3},
+    {"N": 5},
+    {"N": 9},
+    {"N": 3, "num_agent_neighbors": 4, "num_landmark_neighbors": 4},  # more slots than entities: zero-padded
+    {"N": 5, "num_agent_neighbors": 2, "num_landmark_neighbors": 3},
+    {"N": 9, "num_agent_neighbors": 3, "num_landmark_neighbors": 2},
+    {"N": 5, "num_agent_neighbors": 2},  # landmarks unbounded, in world order
+    {"N": 3, "continuous_actions": True},
+    {"N": 5, "num_agent_neighbors": 2, "num_landmark_neighbors": 3, "continuous_actions": True},
+    {"N": 4, "local_ratio": 0.2, "max_cycles": 10},
+]
+
+
+@pytest.mark.parametrize("kwargs", SPREAD_CASES, ids=lambda k: ",".join(f"{a}={b}" for a, b in k.items()))
+def test_simple_spread_matches_mpe2(kwargs):
+    _compare("simple_spread_v4", kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},
+        {"continuous_actions": True},
+        {"num_good": 2, "num_adversaries": 3, "num_obstacles": 1},  # JaxMARL's own rewards hold for one good agent
+        {"num_good": 2, "num_adversaries": 2, "num_agent_neighbors": 2, "num_landmark_neighbors": 1},
+    ],
+    ids=lambda k: ",".join(f"{a}={b}" for a, b in k.items()) or "default",
+)
+def test_simple_tag_matches_mpe2(kwargs):
+    _compare("simple_tag_v4", kwargs, seed=3)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"N": 3, "continuous_actions": True}, {"N": 4, "num_agent_neighbors": 2, "num_landmark_neighbors": 2}],
+    ids=lambda k: ",".join(f"{a}={b}" for a, b in k.items()) or "default",
+)
+def test_simple_adversary_matches_mpe2(kwargs):
+    _compare("simple_adversary_v3", kwargs, seed=5)
+
+
+def test_many_copies_one_call_and_sb3_infos():
+    venv = make_jaxmarl_env("simple_spread_v4", n_envs=8, seed=1, N=3)
+    obs = venv.reset()
+    assert obs.shape == (8, 3, 18) and obs.dtype == np.float32
+    assert venv.positions().shape == (8, 3, 2)
+    rng = np.random.default_rng(0)
+    total = np.zeros(8)
+    for t in range(25):
+        obs, rewards, dones, infos = venv.step(_actions(rng, venv))
+        total += rewards.sum(axis=1)
+        assert rewards.shape == (8, 3) and dones.shape == (8,)
+        if t < 24:
+            assert not dones.any()
+            assert not infos[0]["terminated"].any() and not infos[0]["truncated"].any()
+    assert dones.all()
+    for e, info in enumerate(infos):
+        assert info["TimeLimit.truncated"] is True
+        assert info["truncated"].all() and not info["terminated"].any()
+        assert info["terminal_observation"].shape == (3, 18)
+        assert info["episode"]["l"] == 25
+        np.testing.assert_allclose(info["episode"]["r"], total[e], rtol=1e-5)
+        np.testing.assert_allclose(info["episode"]["group_returns"]["agent"], total[e], rtol=1e-5)
+    # the copies were reset: the next observation is a new episode's, not the last one
+    assert not np.allclose(obs, np.stack([info["terminal_observation"] for info in infos]))
+
+
+def test_seeding_is_reproducible_and_copies_differ():
+    a = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=7, N=3)
+    b = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=7, N=3)
+    c = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=8, N=3)
+    oa, ob, oc = a.reset(), b.reset(), c.reset()
+    np.testing.assert_array_equal(oa, ob)
+    assert not np.allclose(oa, oc)
+    assert not np.allclose(oa[0], oa[1])
+    actions = np.zeros((3, 3), dtype=np.int64)
+    for _ in range(30):  # past an auto-reset
+        sa, sb = a.step(actions), b.step(actions)
+    np.testing.assert_array_equal(sa[0], sb[0])
+    np.testing.assert_array_equal(a.positions(), b.positions())
+    # reset(seed) starts the same episodes again
+    np.testing.assert_array_equal(a.reset(seed=7), oa)
+
+
+def test_bad_arguments_are_refused_before_jax_runs():
+    with pytest.raises(ValueError, match="no JaxMARL backend"):
+        make_jaxmarl_env("simple_push_v3")
+    with pytest.raises(ValueError, match="radius"):
+        make_jaxmarl_env("simple_spread_v4", radius=0.5)
+    with pytest.raises(ValueError, match="knn_mode"):
+        make_jaxmarl_env("simple_spread_v4", knn_mode="masked")
+    with pytest.raises(ValueError, match="takes no argument 'num_good'"):
+        make_jaxmarl_env("simple_spread_v4", num_good=2)
+    with pytest.raises(ValueError, match="N"):
+        make_jaxmarl_env("simple_spread_v4", N=0)
+    with pytest.raises(ValueError, match="n_envs"):
+        make_jaxmarl_env("simple_spread_v4", n_envs=0)
+    with pytest.raises(ValueError, match="device"):
+        make_jaxmarl_env("simple_spread_v4", device="quantum")
+
+
+def test_registry_id_and_cuda_device():
+    venv = make_jaxmarl_env("mpe/simple_spread-v4", n_envs=1, seed=0, N=3)
+    assert venv.reset().shape == (1, 3, 18)
+    import jax
+
+    if not any(d.platform == "gpu" for d in jax.devices()):
+        with pytest.raises(ValueError, match="no gpu device"):
+            make_jaxmarl_env("simple_spread_v4", device="cuda")
