@@ -31,7 +31,10 @@ Keys are the algorithm's constructor arguments (:data:`ALGO_KEYS`) and the zoo's
 - ``n_timesteps``: environment steps of training (all copies together);
 - ``n_envs``: copies of the environment stepped together;
 - ``env_kwargs``: the environment's arguments, checked by :func:`wrappers.mpe.check_env_kwargs`;
-- ``policy``: the policy name, ``MlpPolicy``.
+- ``policy``: the policy name, ``MlpPolicy``;
+- ``backend``: the simulator of the training env, ``mpe2`` (the default) or ``jaxmarl`` (mpe2's tasks on
+  JaxMARL's MPE, all copies in one jitted step: :func:`wrappers.make_jaxmarl_env`); evaluation runs on mpe2
+  either way.
 
 MADDPG-K's ``metric`` ranks neighbours: ``euclidean`` (the default) by where the agents stand, ``lookahead``
 by where they will be in ``lookahead_horizon`` seconds (a number > 0, default 1.0; only with ``metric:
@@ -116,13 +119,17 @@ seconds if they keep their velocities (:class:`~sb3_maddpgk.common.neighbors.Loo
 DEFAULT_LOOKAHEAD_HORIZON = 1.0
 """``lookahead_horizon`` of ``metric: lookahead`` when none is given, in seconds (10 mpe2 steps)."""
 
-ZOO_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy")
+ZOO_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "backend")
 """Keys the train script reads itself; it passes the others to the algorithm."""
 
 MERGED_KEYS = ("env_kwargs", "policy_kwargs", "replay_buffer_kwargs")
 """Mappings merged key by key across entries and overrides."""
 
 POLICIES = ("MlpPolicy",)
+
+BACKENDS = ("mpe2", "jaxmarl")
+"""Values of ``backend``: the simulator the training env runs on (:func:`zoo.experiment.make_train_env`);
+evaluation is on mpe2 either way."""
 
 ACTIVATIONS: dict[str, type[th.nn.Module]] = {
     "ReLU": th.nn.ReLU,
@@ -440,6 +447,7 @@ VALIDATORS: dict[str, Validator] = {
     "n_envs": _int(1),
     "env_kwargs": _mapping,
     "policy": _choice(POLICIES),
+    "backend": _choice(BACKENDS),
     "learning_rate": _float(0.0, low_open=True),
     "buffer_size": _int(1),
     "learning_starts": _int(0),

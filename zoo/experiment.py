@@ -63,6 +63,31 @@ def n_timesteps_of(algo: str, env_id: str, hyperparams: Mapping[str, Any]) -> in
     return int(n_timesteps)
 
 
+def make_train_env(
+    env_id: str,
+    backend: str,
+    n_envs: int,
+    seed: int,
+    env_kwargs: Mapping[str, Any],
+    vec: str = "dummy",
+    position_fn: PositionFn | None = None,
+):
+    """The training env of a run: ``n_envs`` copies on mpe2 (``make_mpe_env``) or on JaxMARL
+    (``make_jaxmarl_env``, one jitted step for every copy).
+
+    :raises ValueError: a backend the run cannot use (JaxMARL with ``--vec subproc`` or ``metric: lookahead``)
+    """
+    if backend == "jaxmarl":
+        if vec != "dummy":
+            raise ValueError(f"--vec {vec}: the jaxmarl backend steps every copy in one call; leave --vec out")
+        if position_fn is not None:
+            raise ValueError("metric: lookahead needs velocities the jaxmarl backend does not report; use backend mpe2")
+        from wrappers.jaxmarl import make_jaxmarl_env
+
+        return make_jaxmarl_env(env_id, n_envs=n_envs, seed=seed, **env_kwargs)
+    return make_mpe_env(env_id, n_envs=n_envs, vec=vec, seed=seed, position_fn=position_fn, **env_kwargs)
+
+
 def make_eval_env(
     env_id: str, seed: int, env_kwargs: Mapping[str, Any], benchmark: bool = True, position_fn: PositionFn | None = None
 ):
@@ -96,6 +121,7 @@ class ExperimentManager:
         self.n_timesteps: int | None = zoo_params.get("n_timesteps")
         self.n_envs = int(zoo_params.get("n_envs", 1))
         self.env_kwargs = dict(zoo_params.get("env_kwargs") or {})
+        self.backend = str(zoo_params.get("backend") or "mpe2")
         self.path = run_dir(args.log_folder, args.algo, args.env, args.run_name)
         """The run's folder; without ``--run-name`` the next free id, claimed by :meth:`setup_experiment`."""
         self.checkpoint: Path | None = None
@@ -132,13 +158,14 @@ class ExperimentManager:
             start_steps = checkpoint_steps(self.checkpoint) if self.checkpoint is not None else 0
             # A resumed run's env gets a fresh seed so it does not replay the first episodes.
             position_fn = env_position_fn(self.hyperparams)
-            self.env = make_mpe_env(
+            self.env = make_train_env(
                 args.env,
+                self.backend,
                 n_envs=self.n_envs,
-                vec=args.vec,
                 seed=args.seed + start_steps,
+                env_kwargs=self.env_kwargs,
+                vec=args.vec,
                 position_fn=position_fn,
-                **self.env_kwargs,
             )
             if args.eval_freq > 0:
                 self.eval_env = make_eval_env(args.env, args.seed, self.env_kwargs, position_fn=position_fn)

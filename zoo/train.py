@@ -63,7 +63,7 @@ from stable_baselines3.common.utils import get_device
 from sb3_maddpgk.common.checks import one_line
 from wrappers.mpe import VEC_ENV_CLASSES
 from zoo.checks import check_ints
-from zoo.config import ALGOS, env_arg, hyperparams_path, load_hyperparams, parse_kv
+from zoo.config import ALGOS, BACKENDS, env_arg, hyperparams_path, load_hyperparams, parse_kv
 from zoo.experiment import ExperimentManager
 from zoo.run_lock import RunFolderBusy
 from zoo.runs import check_run_name
@@ -99,6 +99,12 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=None, help="random seed (default: drawn at random and recorded)")
     parser.add_argument("--n-timesteps", "-n", type=int, default=None, help="training steps (overrides n_timesteps)")
     parser.add_argument("--n-envs", type=int, default=None, help="env copies stepped together (overrides n_envs)")
+    parser.add_argument(
+        "--backend",
+        default=None,
+        choices=BACKENDS,
+        help="simulator of the training env (overrides backend; default mpe2); evaluation is on mpe2",
+    )
     parser.add_argument("--vec", default="dummy", choices=sorted(VEC_ENV_CLASSES), help="vec env of the copies")
     parser.add_argument("--tensorboard-log", "-tb", default=None, help="TensorBoard log folder")
     parser.add_argument("--eval-freq", type=int, default=25_000, help="evaluate every this many steps (<= 0: never)")
@@ -347,6 +353,8 @@ def prepare(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, Any]]:
         overrides["n_timesteps"] = args.n_timesteps
     if args.n_envs is not None:
         overrides["n_envs"] = args.n_envs
+    if args.backend is not None:
+        overrides["backend"] = args.backend
     hyperparams = load_hyperparams(
         args.algo, args.env, env_kwargs, overrides, hyperparams_path(args.algo, args.conf_file)
     )
