@@ -193,3 +193,21 @@ def test_registry_id_and_cuda_device():
     if not any(d.platform == "gpu" for d in jax.devices()):
         with pytest.raises(ValueError, match="no gpu device"):
             make_jaxmarl_env("simple_spread_v4", device="cuda")
+
+
+def test_quiet_steps_share_one_read_only_info_and_team_reward_still_adds_its_own():
+    from sb3_maddpgk import TeamReward
+
+    venv = make_jaxmarl_env("simple_spread_v4", n_envs=4, seed=2, N=3)
+    venv.reset()
+    _, _, dones, infos = venv.step(np.zeros((4, 3), dtype=np.int64))
+    assert not dones.any()
+    assert all(info is infos[0] for info in infos)  # no new dicts for the garbage collector on most steps
+    with pytest.raises(TypeError):
+        infos[0]["mine"] = 1
+    team = TeamReward(venv)
+    team.reset()
+    _, rewards, _, team_infos = team.step(np.zeros((4, 3), dtype=np.int64))
+    assert rewards.shape == (4,)
+    np.testing.assert_allclose(team_infos[1]["agent_rewards"].sum(), rewards[1], rtol=1e-6)
+    assert "agent_rewards" not in infos[0]

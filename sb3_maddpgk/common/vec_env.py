@@ -843,8 +843,8 @@ class TeamReward(VecEnvWrapper):
 
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
-        for info, agent_rewards in zip(infos, rewards):
-            info["agent_rewards"] = agent_rewards
+        # new dicts: a vec env may hand out read-only infos, shared between its steps
+        infos = [{**info, "agent_rewards": agent_rewards} for info, agent_rewards in zip(infos, rewards)]
         return obs, rewards.sum(axis=1, dtype=np.float32), dones, infos
 
     def positions(self) -> np.ndarray:
