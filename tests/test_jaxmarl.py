@@ -211,3 +211,31 @@ def test_quiet_steps_share_one_read_only_info_and_team_reward_still_adds_its_own
     assert rewards.shape == (4,)
     np.testing.assert_allclose(team_infos[1]["agent_rewards"].sum(), rewards[1], rtol=1e-6)
     assert "agent_rewards" not in infos[0]
+
+
+def test_env_state_round_trip_goes_on_exactly(tmp_path):
+    from sb3_maddpgk.common import plain_data
+
+    a = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=4, N=3)
+    b = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=99, N=3)
+    a.reset()
+    b.reset()
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        a.step(_actions(rng, a))
+    path = tmp_path / "state.npz"
+    arrays: dict = {}
+    plain_data.save_npz(path, plain_data.encode(a.get_env_state(), arrays), arrays)  # plain data: no pickle
+    b.set_env_state(plain_data.decode(*plain_data.load_npz(path)))
+    np.testing.assert_array_equal(b.current_observations(), a.current_observations())
+    for _ in range(15):  # to the end of the episode, its reset in the same call
+        actions = _actions(rng, a)
+        out_a, out_b = a.step(actions), b.step(actions)
+        for x, y in zip(out_a[:3], out_b[:3]):
+            np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(a.positions(), b.positions())
+    assert out_a[2].all()
+    np.testing.assert_array_equal(out_a[3][0]["terminal_observation"], out_b[3][0]["terminal_observation"])
+    assert out_a[3][0]["episode"]["r"] == out_b[3][0]["episode"]["r"]
+    with pytest.raises(ValueError, match="copies"):
+        make_jaxmarl_env("simple_spread_v4", n_envs=2, seed=0, N=3).set_env_state(a.get_env_state())

@@ -377,8 +377,8 @@ class _Model:
     def _step(self, keys, state, t, returns, actions):
         """Every copy's step with auto-reset: ``(keys, state, t, returns)`` after it, and the observations to act
         on next (the reset ones where an episode ended), the rewards, which episodes ended, their last
-        observations and positions, their returns and lengths. The resets are computed only in a step where some
-        episode ends (one in ``max_cycles``)."""
+        observations and positions, their returns and lengths, and every copy's positions after the step. The
+        resets are computed only in a step where some episode ends (one in ``max_cycles``)."""
         jax, jnp = self.jax, self.jnp
         keys, reset_keys, stepped, last_obs, reward, t, returns = jax.vmap(self._step_one)(
             keys, state, t, returns, actions
@@ -394,7 +394,10 @@ class _Model:
             return jax.tree.map(pick, fresh, stepped), pick(fresh_obs, last_obs)
 
         new_state, obs = jax.lax.cond(jnp.any(done), reset_ended, lambda _: (stepped, last_obs), None)
-        out = (obs, reward, done, last_obs, stepped.p_pos[:, : self.n], returns, t)
+        # the agents' positions after the step (the reset ones where an episode ended) come out of this call too:
+        # read from the carried state instead, they would cost an op-by-op slice of JAX per step
+        positions = new_state.p_pos[:, : self.n]
+        out = (obs, reward, done, last_obs, stepped.p_pos[:, : self.n], returns, t, positions)
         t_next = jnp.where(done, 0, t).astype(jnp.int32)  # the carry keeps its dtypes: one compilation
         returns_next = jnp.where(done[:, None], 0.0, returns).astype(jnp.float32)
         return (keys, new_state, t_next, returns_next), out
@@ -466,6 +469,7 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
         self._no_agent_infos = no_agent_infos
         self._carry = None
         self._obs = None
+        self._current_positions = None
         self._actions = None
         self._entropy = int(np.random.SeedSequence().entropy % (2**63))
 
@@ -496,6 +500,7 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
         returns = jax.device_put(jnp.zeros((self.num_envs, self.n_agents), dtype=jnp.float32), self.device)
         self._carry = (keys, state, t, returns)
         self._obs = obs
+        self._current_positions = None
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = [{} for _ in range(self.num_envs)]
@@ -513,45 +518,57 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
     def step_wait(self):
         carry, out = self.model.step_batch(*self._carry, self._actions)
         self._carry = carry
-        obs, reward, done, last_obs, last_positions, returns, lengths = out
+        obs, reward, done, last_obs, last_positions, returns, lengths, positions = out
         self._obs = obs
+        self._current_positions = positions
         dones = np.asarray(done)
         rewards = np.array(reward)
         obs_np = np.array(obs)
         if not dones.any():
             return obs_np, rewards, dones.copy(), [self._quiet_info] * self.num_envs
+        return obs_np, rewards, dones.copy(), self._ended_infos(dones, last_obs, last_positions, returns, lengths)
+
+    def _ended_infos(self, dones, last_obs, last_positions, returns, lengths) -> list[Any]:
+        """The infos of a step where some episodes ended: SB3's per-copy dict for each of those, the shared quiet
+        one for the others. Every array is converted once for all the ended copies, each dict holding its own rows
+        (at a thousand copies a Python loop of per-copy conversions cost more than the simulation's step)."""
         finished = np.flatnonzero(dones)
-        last_obs, last_positions = np.asarray(last_obs), np.asarray(last_positions)
-        returns, lengths = np.asarray(returns), np.asarray(lengths)
+        last_obs = np.array(np.asarray(last_obs)[finished])
+        final_positions = np.asarray(last_positions)[finished].astype(np.float64)
+        agent_returns = np.asarray(returns)[finished].astype(np.float64)
+        totals = agent_returns.sum(axis=1).tolist()
+        group_totals = [(g.name, agent_returns[:, g.indices].sum(axis=1).tolist()) for g in self.agent_groups]
+        lengths = np.asarray(lengths)[finished].tolist()
         n = self.n_agents
-        truncated = np.ones(n, dtype=bool)
-        terminated = np.zeros(n, dtype=bool)
+        terminated = np.zeros((len(finished), n), dtype=bool)
+        truncated = np.ones((len(finished), n), dtype=bool)
         infos: list[Any] = [self._quiet_info] * self.num_envs
         now = round(time.time() - self._start, 6)
-        groups = [(g.name, g.indices) for g in self.agent_groups]
-        for e in finished.tolist():
-            agent_returns = returns[e].astype(np.float64)
+        no_agent_infos = self._no_agent_infos
+        for row, e in enumerate(finished.tolist()):
             infos[e] = {
-                "terminated": terminated.copy(),
-                "truncated": truncated.copy(),
-                "agent_infos": self._no_agent_infos,
-                "terminal_observation": last_obs[e].copy(),
+                "terminated": terminated[row],
+                "truncated": truncated[row],
+                "agent_infos": no_agent_infos,
+                "terminal_observation": last_obs[row],
                 "TimeLimit.truncated": True,
-                "final_positions": last_positions[e].astype(np.float64),
+                "final_positions": final_positions[row],
                 "episode": {
-                    "r": float(agent_returns.sum()),
-                    "l": int(lengths[e]),
+                    "r": totals[row],
+                    "l": lengths[row],
                     "t": now,
-                    "agent_returns": agent_returns,
-                    "group_returns": {name: float(agent_returns[idx].sum()) for name, idx in groups},
+                    "agent_returns": agent_returns[row],
+                    "group_returns": {name: values[row] for name, values in group_totals},
                 },
             }
-        return obs_np, rewards, dones.copy(), infos
+        return infos
 
     def _positions(self) -> np.ndarray | None:
         if self._carry is None:
             return None
-        return np.asarray(self._carry[1].p_pos[:, : self.n_agents], dtype=np.float64)
+        if self._current_positions is None:  # after a reset or a restore: from the state
+            self._current_positions = self._carry[1].p_pos[:, : self.n_agents]
+        return np.asarray(self._current_positions, dtype=np.float64)
 
     @property
     def state(self):
@@ -585,14 +602,19 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
         rows = [copy[0] for copy in copies]
         _, state, _, _ = self._carry
         names = rows[0]["jaxmarl_state"].keys()
-        state = state.replace(
-            **{name: jnp.asarray(np.stack([r["jaxmarl_state"][name] for r in rows])) for name in names}
-        )
-        keys = jnp.asarray(np.stack([r["key"] for r in rows]))
+        like = {name: getattr(state, name) for name in names}  # this env's leaves: their shapes and dtypes
+
+        def stacked(name):
+            value = np.stack([np.asarray(r["jaxmarl_state"][name]) for r in rows])
+            return jnp.asarray(value.reshape(like[name].shape).astype(like[name].dtype))
+
+        state = state.replace(**{name: stacked(name) for name in names})
+        keys = jnp.asarray(np.stack([np.asarray(r["key"]) for r in rows]).reshape(self._carry[0].shape))
         t = jnp.asarray(np.array([r["t"] for r in rows], dtype=np.int32))
         returns = jnp.asarray(np.stack([r["returns"] for r in rows]).astype(np.float32))
         self._carry = jax.device_put((keys, state, t, returns), self.device)
         self._obs = self.model.obs_batch(state)
+        self._current_positions = None
 
     def current_observations(self) -> np.ndarray:
         """The observation of every copy's current state, ``[n_envs, n_agents, obs_max]``."""
@@ -602,6 +624,7 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
 
     def close(self) -> None:
         self._carry = None
+        self._current_positions = None
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """An attribute of JaxMARL's environment (one holds every copy), once per index."""
