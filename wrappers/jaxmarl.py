@@ -99,6 +99,36 @@ _NOT_SUPPORTED = {
 """mpe2 arguments this backend takes only at their default value."""
 
 
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Standard output, at the file descriptor, to /dev/null (and ``sys.stdout`` as it was, after): one of the
+    modules JaxMARL imports replaces ``sys.stdout``, so ``contextlib.redirect_stdout`` alone does not hold."""
+    stdout = sys.stdout
+    try:
+        fd = stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # not a real file (a notebook, a test's capture)
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+        sys.stdout = stdout
+        return
+    stdout.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), fd)
+            try:
+                with contextlib.redirect_stdout(io.StringIO()):
+                    yield
+            finally:
+                for stream in {id(sys.stdout): sys.stdout, id(stdout): stdout}.values():
+                    with contextlib.suppress(Exception):
+                        stream.flush()
+                os.dup2(saved, fd)
+    finally:
+        os.close(saved)
+        sys.stdout = stdout
+
+
 def _import_jax(threads: int | None):
     """Import JAX (and JaxMARL), with XLA's CPU thread pool set to ``threads`` where JAX is not imported yet and
     ``XLA_FLAGS`` does not set it already."""
@@ -111,7 +141,7 @@ def _import_jax(threads: int | None):
     try:
         import jax
 
-        with contextlib.redirect_stdout(io.StringIO()):  # JaxMARL prints what optional environments it found
+        with _quiet_stdout():  # JaxMARL prints which of its optional environments it found
             import jaxmarl
     except ImportError as error:
         raise ImportError(f"make_jaxmarl_env needs JaxMARL and JAX, which are not installed: {INSTALL_HINT}") from error

@@ -89,7 +89,12 @@ def make_train_env(
 
 
 def make_eval_env(
-    env_id: str, seed: int, env_kwargs: Mapping[str, Any], benchmark: bool = True, position_fn: PositionFn | None = None
+    env_id: str,
+    seed: int,
+    env_kwargs: Mapping[str, Any],
+    benchmark: bool = True,
+    position_fn: PositionFn | None = None,
+    backend: str = "mpe2",
 ):
     """The evaluation env: one copy, seeded with ``seed + EVAL_SEED_OFFSET``.
 
@@ -97,7 +102,14 @@ def make_eval_env(
         benchmark metrics (:mod:`wrappers.task_metrics`); only the evaluation env is, the training env is left as
         configured
     :param position_fn: the training env's (:func:`zoo.algos.env_position_fn`)
+    :param backend: ``mpe2`` (the default: returns are compared on mpe2 itself), or ``jaxmarl`` for evaluations
+        along the way where mpe2 is too slow (at N=48 it steps a few times a second; with ``benchmark_data``,
+        under once); the same observations, without the benchmark metrics
     """
+    if backend == "jaxmarl":
+        from wrappers.jaxmarl import make_jaxmarl_env
+
+        return make_jaxmarl_env(env_id, n_envs=1, seed=seed + EVAL_SEED_OFFSET, **env_kwargs)
     kwargs = {**env_kwargs, "benchmark_data": True} if benchmark and has_benchmark(env_id) else dict(env_kwargs)
     return make_mpe_env(env_id, n_envs=1, seed=seed + EVAL_SEED_OFFSET, position_fn=position_fn, **kwargs)
 
@@ -168,7 +180,13 @@ class ExperimentManager:
                 position_fn=position_fn,
             )
             if args.eval_freq > 0:
-                self.eval_env = make_eval_env(args.env, args.seed, self.env_kwargs, position_fn=position_fn)
+                self.eval_env = make_eval_env(
+                    args.env,
+                    args.seed,
+                    self.env_kwargs,
+                    position_fn=position_fn,
+                    backend=getattr(args, "eval_backend", None) or "mpe2",
+                )
             model = self._load_checkpoint() if self.checkpoint is not None else self._create_model()
             self._save_run_files(model)
         except BaseException:

@@ -54,6 +54,7 @@ from typing import Any
 from sb3_maddpgk.common.checks import check_int
 from zoo import tables
 from zoo.checks import check_ints
+from zoo.config import BACKENDS as SIMULATORS
 from zoo.run_lock import RunFolderBusy, RunLock, lock_run_folder
 from zoo.runs import check_run_name, is_finished, kwargs_label, model_name, run_dir
 from zoo.signals import EXIT_INTERRUPTED, sigterm_as_keyboard_interrupt
@@ -610,6 +611,12 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--eval-freq", type=int, default=None, help="zoo.train's --eval-freq for every run")
     parser.add_argument("--eval-episodes", type=int, default=None, help="zoo.train's --eval-episodes for every run")
     parser.add_argument("--save-freq", type=int, default=None, help="zoo.train's --save-freq for every run")
+    parser.add_argument(
+        "--eval-backend",
+        default=None,
+        choices=SIMULATORS,
+        help="zoo.train's --eval-backend for every run (the simulator of its evaluations; default mpe2)",
+    )
     parser.add_argument("--backend", choices=BACKENDS, default="local")
     parser.add_argument(
         "--jobs",
@@ -649,7 +656,7 @@ def _plan_runs(args: argparse.Namespace) -> list[Run]:
     if not prefix:
         raise ValueError(f"--train-command must name a program, got {args.train_command!r}")
     train_args = []
-    for flag in ("eval_freq", "eval_episodes", "save_freq"):
+    for flag in ("eval_freq", "eval_episodes", "save_freq", "eval_backend"):
         if getattr(args, flag) is not None:
             train_args += [f"--{flag.replace('_', '-')}", str(getattr(args, flag))]
     runs = expand(

@@ -105,6 +105,12 @@ def make_parser() -> argparse.ArgumentParser:
         choices=BACKENDS,
         help="simulator of the training env (overrides backend; default mpe2); evaluation is on mpe2",
     )
+    parser.add_argument(
+        "--eval-backend",
+        default="mpe2",
+        choices=BACKENDS,
+        help="simulator of the evaluations along the way (default mpe2; jaxmarl where mpe2 is too slow, e.g. N=48)",
+    )
     parser.add_argument("--vec", default="dummy", choices=sorted(VEC_ENV_CLASSES), help="vec env of the copies")
     parser.add_argument("--tensorboard-log", "-tb", default=None, help="TensorBoard log folder")
     parser.add_argument("--eval-freq", type=int, default=25_000, help="evaluate every this many steps (<= 0: never)")
