@@ -9,6 +9,8 @@ pytest.importorskip("jaxmarl")
 from wrappers import make_jaxmarl_env, make_mpe_parallel_env  # noqa: E402
 
 TOLERANCE = 1e-3
+COPIES = 2
+"""Copies of every env here: JAX compiles a step once per task, arguments and number of copies."""
 STEPS = 25
 """mpe2's max_cycles: the steps compared, one whole episode."""
 
@@ -54,7 +56,7 @@ def _actions(rng, venv):
 
 
 def _compare(env_id, kwargs, seed=0):
-    venv = make_jaxmarl_env(env_id, n_envs=2, seed=seed, **kwargs)
+    venv = make_jaxmarl_env(env_id, n_envs=COPIES, seed=seed, **kwargs)
     obs = venv.reset()
     par, raw = _mpe2_from_state(env_id, kwargs, venv)
     agents = list(par.possible_agents)
@@ -126,16 +128,16 @@ def test_simple_adversary_matches_mpe2(kwargs):
 
 
 def test_many_copies_one_call_and_sb3_infos():
-    venv = make_jaxmarl_env("simple_spread_v4", n_envs=8, seed=1, N=3)
+    venv = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=1, N=3)
     obs = venv.reset()
-    assert obs.shape == (8, 3, 18) and obs.dtype == np.float32
-    assert venv.positions().shape == (8, 3, 2)
+    assert obs.shape == (COPIES, 3, 18) and obs.dtype == np.float32
+    assert venv.positions().shape == (COPIES, 3, 2)
     rng = np.random.default_rng(0)
-    total = np.zeros(8)
+    total = np.zeros(COPIES)
     for t in range(25):
         obs, rewards, dones, infos = venv.step(_actions(rng, venv))
         total += rewards.sum(axis=1)
-        assert rewards.shape == (8, 3) and dones.shape == (8,)
+        assert rewards.shape == (COPIES, 3) and dones.shape == (COPIES,)
         if t < 24:
             assert not dones.any()
             assert not infos[0]["terminated"].any() and not infos[0]["truncated"].any()
@@ -152,14 +154,14 @@ def test_many_copies_one_call_and_sb3_infos():
 
 
 def test_seeding_is_reproducible_and_copies_differ():
-    a = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=7, N=3)
-    b = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=7, N=3)
-    c = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=8, N=3)
+    a = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=7, N=3)
+    b = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=7, N=3)
+    c = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=8, N=3)
     oa, ob, oc = a.reset(), b.reset(), c.reset()
     np.testing.assert_array_equal(oa, ob)
     assert not np.allclose(oa, oc)
     assert not np.allclose(oa[0], oa[1])
-    actions = np.zeros((3, 3), dtype=np.int64)
+    actions = np.zeros((COPIES, 3), dtype=np.int64)
     for _ in range(30):  # past an auto-reset
         sa, sb = a.step(actions), b.step(actions)
     np.testing.assert_array_equal(sa[0], sb[0])
@@ -186,8 +188,8 @@ def test_bad_arguments_are_refused_before_jax_runs():
 
 
 def test_registry_id_and_cuda_device():
-    venv = make_jaxmarl_env("mpe/simple_spread-v4", n_envs=1, seed=0, N=3)
-    assert venv.reset().shape == (1, 3, 18)
+    venv = make_jaxmarl_env("mpe/simple_spread-v4", n_envs=COPIES, seed=0, N=3)
+    assert venv.reset().shape == (COPIES, 3, 18)
     import jax
 
     if not any(d.platform == "gpu" for d in jax.devices()):
@@ -198,17 +200,17 @@ def test_registry_id_and_cuda_device():
 def test_quiet_steps_share_one_read_only_info_and_team_reward_still_adds_its_own():
     from sb3_maddpgk import TeamReward
 
-    venv = make_jaxmarl_env("simple_spread_v4", n_envs=4, seed=2, N=3)
+    venv = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=2, N=3)
     venv.reset()
-    _, _, dones, infos = venv.step(np.zeros((4, 3), dtype=np.int64))
+    _, _, dones, infos = venv.step(np.zeros((COPIES, 3), dtype=np.int64))
     assert not dones.any()
     assert all(info is infos[0] for info in infos)  # no new dicts for the garbage collector on most steps
     with pytest.raises(TypeError):
         infos[0]["mine"] = 1
     team = TeamReward(venv)
     team.reset()
-    _, rewards, _, team_infos = team.step(np.zeros((4, 3), dtype=np.int64))
-    assert rewards.shape == (4,)
+    _, rewards, _, team_infos = team.step(np.zeros((COPIES, 3), dtype=np.int64))
+    assert rewards.shape == (COPIES,)
     np.testing.assert_allclose(team_infos[1]["agent_rewards"].sum(), rewards[1], rtol=1e-6)
     assert "agent_rewards" not in infos[0]
 
@@ -216,8 +218,8 @@ def test_quiet_steps_share_one_read_only_info_and_team_reward_still_adds_its_own
 def test_env_state_round_trip_goes_on_exactly(tmp_path):
     from sb3_maddpgk.common import plain_data
 
-    a = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=4, N=3)
-    b = make_jaxmarl_env("simple_spread_v4", n_envs=3, seed=99, N=3)
+    a = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=4, N=3)
+    b = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=99, N=3)
     a.reset()
     b.reset()
     rng = np.random.default_rng(1)
@@ -238,4 +240,4 @@ def test_env_state_round_trip_goes_on_exactly(tmp_path):
     np.testing.assert_array_equal(out_a[3][0]["terminal_observation"], out_b[3][0]["terminal_observation"])
     assert out_a[3][0]["episode"]["r"] == out_b[3][0]["episode"]["r"]
     with pytest.raises(ValueError, match="copies"):
-        make_jaxmarl_env("simple_spread_v4", n_envs=2, seed=0, N=3).set_env_state(a.get_env_state())
+        make_jaxmarl_env("simple_spread_v4", n_envs=COPIES + 1, seed=0, N=3).set_env_state(a.get_env_state())
