@@ -62,6 +62,14 @@ _SORT_WHOLE_UP_TO = 48
 # Pairs (envs x agents x agents) up to which one piece of brute force serves a whole search.
 _SMALL_PAIRS = 1 << 15
 
+# A few smallest of each row are picked by rounds of argmin (each round one pass over the rows, its pick then
+# masked) rather than sorted or partitioned, up to this many: at 128 envs x 48 agents and K = 2 about 8x
+# cheaper than a whole sort, at one env of 48 agents 2x; beyond about 8 picks (or on short rows of one env) the
+# sort wins. Timed against _smallest's other paths alone, at 48 and 6,144 rows of 16 to 400 columns.
+_ROUNDS_UP_TO = 8
+# Distance entries (rows x columns) from which a call has rows enough for rounds on rows as short as 16 to 24.
+_ROUNDS_MANY = 1 << 16
+
 # Rounding slack when a candidate radius from scipy's or the grid's own arithmetic is compared
 # with the oracle's exact squared distances; far above a few ulps, far below any real gap.
 _SLACK = 1e-9
@@ -471,6 +479,10 @@ def _smallest(dist: np.ndarray, count: int, labels: np.ndarray | None = None) ->
     the cut too.
     """
     w = dist.shape[-1]
+    if labels is None and count < w and _by_rounds(dist.size // max(w, 1), w, count):
+        cols = _argmin_rounds(dist, count)
+        if cols is not None:
+            return cols
     if count >= w or w <= _SORT_WHOLE_UP_TO:
         return _sorted(dist, labels)[..., :count]
     part = np.argpartition(dist, count, axis=-1)
@@ -485,6 +497,34 @@ def _smallest(dist: np.ndarray, count: int, labels: np.ndarray | None = None) ->
     if whole.any():
         cols[whole] = _sorted(dist[whole], None if labels is None else labels[whole])[..., :count]
     return cols
+
+
+def _by_rounds(rows: int, w: int, count: int) -> bool:
+    """Whether :func:`_argmin_rounds` is the cheaper way to the ``count`` smallest of ``rows`` rows of ``w``."""
+    if count > _ROUNDS_UP_TO:
+        return False
+    if rows * w >= _ROUNDS_MANY:
+        return w >= 24 or count <= 3
+    return w >= 100 or (w >= _SORT_WHOLE_UP_TO and count <= 3)
+
+
+def _argmin_rounds(dist: np.ndarray, count: int) -> np.ndarray | None:
+    """Column positions of each row's ``count`` smallest entries of ``dist [..., w]`` in (value, position) order,
+    as a stable sort gives them: ``count`` rounds of ``argmin`` (the first of equal values, the lower position),
+    each masking its pick with +inf in a copy. None where a row has fewer than ``count`` entries below +inf (a
+    masked pick could not be told from a real one); the caller sorts then."""
+    w = dist.shape[-1]
+    rows = np.array(dist, dtype=np.float64, copy=True).reshape(-1, w)
+    out = np.empty((rows.shape[0], count), dtype=np.intp)
+    every = np.arange(rows.shape[0])
+    for j in range(count):
+        cols = rows.argmin(axis=1)
+        if np.isposinf(rows[every, cols]).any():
+            return None
+        out[:, j] = cols
+        if j + 1 < count:
+            rows[every, cols] = np.inf
+    return out.reshape(*dist.shape[:-1], count)
 
 
 def _sorted(dist: np.ndarray, labels: np.ndarray | None) -> np.ndarray:

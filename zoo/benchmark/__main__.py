@@ -23,6 +23,7 @@ BENCHMARKS = {
     "neighbors": "neighbour search strategies against brute force, gather cost, buffer memory",
     "adapter": "the vec env's overhead over bare mpe2 stepping",
     "vmas": "collection inside learn() on VMAS against VMAS stepping alone",
+    "jaxmarl": "the JaxMARL backend: collection against its step, learn() against mpe2's, runtime to n=400",
     "peers": "learn() steps/s beside AgileRL's MADDPG, in the same run",
     "gpu": "the throughput and update figures on a CUDA device",
     "kill_save": "saves killed with SIGKILL mid-write: does the target still load, old or new?",
