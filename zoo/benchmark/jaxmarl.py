@@ -460,18 +460,25 @@ def _skip_reason(
     return None
 
 
-def runtime(agents: Sequence[int], repeats: int, max_seconds: float = 900.0, verbose: bool = True) -> list[dict]:
+def runtime(
+    agents: Sequence[int],
+    repeats: int,
+    max_seconds: float = 900.0,
+    verbose: bool = True,
+    episodes: int | None = None,
+) -> list[dict]:
     """Seconds per 100 training episodes at each n on the jaxmarl backend: MADDPG-K, MADDPG and the backend alone,
     ``runtime_episodes(n)`` episodes per round, interleaved; a model that would not fit (memory, or
-    ``max_seconds`` for its warm-up and rounds) is a row with its ``skipped`` reason instead."""
+    ``max_seconds`` for its warm-up and rounds) is a row with its ``skipped`` reason instead. ``episodes``: the
+    episodes timed per round at every n (default :func:`runtime_episodes`)."""
     from sb3_maddpgk.common.memory import format_bytes
     from wrappers import make_jaxmarl_env
     from zoo.tables import dims_label
 
     rows: list[dict] = []
     for n in agents:
-        episodes = runtime_episodes(n)
-        steps = episodes * MAX_CYCLES
+        episodes_timed = episodes or runtime_episodes(n)
+        steps = episodes_timed * MAX_CYCLES
         probe = make_jaxmarl_env(ENV_ID, n_envs=1, seed=0, **env_kwargs(n))
         spaces = (probe.agent_groups.obs_max, probe.agent_groups.action_max)
         models, reserved = {}, 0
@@ -479,7 +486,13 @@ def runtime(agents: Sequence[int], repeats: int, max_seconds: float = 900.0, ver
             reason = _skip_reason(algo, n, spaces, rows, repeats, max_seconds, reserved)
             if reason is not None:
                 rows.append(
-                    {"n_agents": n, "algo": algo, "skipped": reason, "repeats": repeats, "episodes_timed": episodes}
+                    {
+                        "n_agents": n,
+                        "algo": algo,
+                        "skipped": reason,
+                        "repeats": repeats,
+                        "episodes_timed": episodes_timed,
+                    }
                 )
                 if verbose:
                     print(f"n={n:3d} {algo:8s} skipped: {reason}", flush=True)
@@ -500,7 +513,7 @@ def runtime(agents: Sequence[int], repeats: int, max_seconds: float = 900.0, ver
         candidates["jaxmarl"] = lambda v=probe, s=steps, r=rng: s / jax_steps_per_second(v, s, r)
         times = interleaved(candidates, repeats)
         for name, values in times.items():
-            median, low, high = summary([value * 100 / episodes for value in values])
+            median, low, high = summary([value * 100 / episodes_timed for value in values])
             estimate = memory_estimate(name, n, *spaces) if name in models else {}
             rows.append(
                 {
@@ -510,7 +523,7 @@ def runtime(agents: Sequence[int], repeats: int, max_seconds: float = 900.0, ver
                     "min": low,
                     "max": high,
                     "repeats": repeats,
-                    "episodes_timed": episodes,
+                    "episodes_timed": episodes_timed,
                     "critic_input_dims": dims_label(models[name].policy.critic_input_dims) if name in models else "",
                     "memory_estimate": format_bytes(sum(estimate.values())) if estimate else "",
                 }
@@ -571,6 +584,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--learn-repeats", type=int, default=3)
     parser.add_argument("--runtime-agents", type=int, nargs="+", default=RUNTIME_AGENTS)
     parser.add_argument("--runtime-repeats", type=int, default=3)
+    parser.add_argument("--runtime-episodes", type=int, default=None, help="episodes per round (max(4, 160 // n))")
     parser.add_argument(
         "--max-seconds", type=float, default=900.0, help="a runtime model's budget (warm-up and rounds)"
     )
@@ -599,7 +613,9 @@ def main(argv: list[str] | None = None) -> None:
         plot(rows, f"{out}.png", machine)
         print(f"wrote {out}.csv and {out}.png")
     if "runtime" in args.parts:
-        runtime_rows = runtime(args.runtime_agents, args.runtime_repeats, max_seconds=args.max_seconds)
+        runtime_rows = runtime(
+            args.runtime_agents, args.runtime_repeats, max_seconds=args.max_seconds, episodes=args.runtime_episodes
+        )
         write_csv(f"{out}_runtime.csv", runtime_rows)
         plot_runtime(runtime_rows, f"{out}_runtime.png", machine)
         by = {(r["n_agents"], r["algo"]): r.get("seconds_per_100_episodes") for r in runtime_rows}
