@@ -566,7 +566,7 @@ def plot_runtime(rows: Sequence[Mapping[str, Any]], path: str, machine: str) -> 
     ax.set_title("Runtime scaling on the jaxmarl backend, simple_spread", fontsize=10)
     ax.legend(fontsize=7)
     if notes:
-        ax.text(0.01, 0.99, "\n".join(notes), transform=ax.transAxes, va="top", fontsize=6, wrap=True)
+        ax.text(0.99, 0.01, "\n".join(notes), transform=ax.transAxes, ha="right", va="bottom", fontsize=6)
     return save_figure(figure, path, machine)
 
 
