@@ -3,7 +3,8 @@
 A run's cost has two phases: ``learning_starts`` steps of uniformly random actions without updates
 (the warm-up), then steps with the actors' actions and an update every ``train_freq`` steps, whose cost
 dominates. :func:`calibrate` trains a model with a run's hyperparameters (one torch thread, as the runs
-use) for a few thousand steps of each phase and times them; a :class:`StepRate` holds what it measured,
+use) on the run's simulator (mpe2, or jaxmarl's copies for ``backend: jaxmarl``) for a few thousand steps of
+each phase and times them in CPU seconds of its process; a :class:`StepRate` holds what it measured,
 and the rates CSV (:data:`RATES_CSV`, :func:`read_rates`, :func:`write_rates`) keeps them, with when and
 where they were measured. A run's rates are those of its :class:`RateKey`: the algorithm, the
 environment's arguments and the hyperparameters a step's cost depends on (:data:`COST_SETTINGS`).
@@ -40,8 +41,12 @@ from zoo.yaml_io import to_yaml
 RATES_CSV = REPO_ROOT / "docs" / "results" / "step_rates.csv"
 """The committed step rates, written by ``python -m zoo.reproduce ... --calibrate``."""
 
-COST_SETTINGS = ("n_envs", "train_freq", "gradient_steps", "batch_size", "net_arch", "k")
-"""The hyperparameters a step's cost depends on (``net_arch`` from ``policy_kwargs``)."""
+COST_SETTINGS = ("n_envs", "train_freq", "gradient_steps", "batch_size", "net_arch", "k", "backend")
+"""The hyperparameters a step's cost depends on (``net_arch`` from ``policy_kwargs``; ``backend`` in a key only
+where it is not mpe2, so that the rates measured before it was a setting keep their keys)."""
+
+SIMULATOR_SETTINGS = ("backend", "n_envs", "train_freq", "gradient_steps")
+"""The overrides that put a run on a simulator other than mpe2 (:func:`zoo.reproduce.backend_overrides`)."""
 
 RATE_COLUMNS = (
     "algo",
@@ -101,6 +106,9 @@ def rate_key(algo: str, env_id: str, hyperparams: Mapping[str, Any]) -> RateKey:
         "net_arch": (hyperparams.get("policy_kwargs") or {}).get("net_arch"),
         "k": hyperparams.get("k"),
     }
+    backend = hyperparams.get("backend") or "mpe2"
+    if backend != "mpe2":
+        settings["backend"] = backend
     env_kwargs = dict(sorted((hyperparams.get("env_kwargs") or {}).items()))
     return RateKey(algo, env_id, to_yaml(env_kwargs, flow=True), to_yaml(settings, flow=True))
 
@@ -172,41 +180,55 @@ def calibrate(
     update_steps: int = UPDATE_STEPS,
     seed: int = 0,
 ) -> StepRate:
-    """Time both phases of a run with checked ``hyperparams`` in this process (set its torch threads first).
+    """Time both phases of a run with checked ``hyperparams`` in this process (set its torch threads first), on
+    the run's simulator (``backend``: mpe2 or jaxmarl, whose reset and step JAX compiles before the timing).
 
     The model learns ``max(warmup_steps, batch_size)`` steps with ``learning_starts`` there (random actions,
-    no updates), then ``update_steps`` more with the run's updates, both rounded up to whole ``train_freq``.
+    no updates), then ``update_steps`` more with the run's updates, both rounded up to whole rollouts
+    (``train_freq`` steps of every one of the ``n_envs`` copies).
     """
-    from wrappers.mpe import make_mpe_env
+    import numpy as np
+
     from zoo.algos import create_model, env_position_fn
     from zoo.benchmark.common import machine_line
+    from zoo.experiment import make_train_env
 
     check_int("warmup_steps", warmup_steps)
     check_int("update_steps", update_steps)
     hyperparams = dict(hyperparams)
     warmup_steps = max(warmup_steps, hyperparams["batch_size"])
     train_freq = hyperparams["train_freq"]
+    n_envs = int(hyperparams.get("n_envs", 1))
     if isinstance(train_freq, int):
         # Whole rollouts, so that every warm-up step is random and every update is timed.
-        warmup_steps = -(-warmup_steps // train_freq) * train_freq
-        update_steps = -(-update_steps // train_freq) * train_freq
+        rollout = train_freq * n_envs
+        warmup_steps = -(-warmup_steps // rollout) * rollout
+        update_steps = -(-update_steps // rollout) * rollout
     hyperparams["learning_starts"] = warmup_steps
     measured = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    env = make_mpe_env(
+    backend = hyperparams.get("backend") or "mpe2"
+    env = make_train_env(
         env_id,
-        n_envs=hyperparams.get("n_envs", 1),
+        backend,
+        n_envs=n_envs,
         seed=seed,
+        env_kwargs=hyperparams.get("env_kwargs", {}),
         position_fn=env_position_fn(hyperparams),
-        **hyperparams.get("env_kwargs", {}),
     )
     try:
+        if backend != "mpe2":
+            # JAX compiles the reset and the step at their first call, once per process: not timed.
+            env.reset()
+            env.step(np.stack([env.action_space.sample() for _ in range(env.num_envs)]))
         model = create_model(algo, env, hyperparams, seed=seed)
-        start = time.perf_counter()
+        # CPU seconds of this process, every thread: what a CPU-hour counts, and what the other processes of a
+        # busy machine do not stretch as they stretch the wall clock.
+        start = time.process_time()
         model.learn(warmup_steps)
-        warmup_seconds, warmed = time.perf_counter() - start, model.num_timesteps
-        start = time.perf_counter()
+        warmup_seconds, warmed = time.process_time() - start, model.num_timesteps
+        start = time.process_time()
         model.learn(update_steps, reset_num_timesteps=False)
-        update_seconds, updated = time.perf_counter() - start, model.num_timesteps - warmed
+        update_seconds, updated = time.process_time() - start, model.num_timesteps - warmed
     finally:
         env.close()
     return StepRate(
@@ -354,6 +376,72 @@ def _shown(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     return [{key: "missing" if value is None else value for key, value in row.items()} for row in rows]
 
 
+def backend_rows(
+    compare: Mapping[str, Sequence[Plan] | str], rates: Mapping[RateKey, StepRate], slots: int
+) -> list[dict[str, Any]]:
+    """One row per simulator of ``compare`` (its plans of the same figures, or why it cannot run them): the runs,
+    copies per run, CPU-hours of every run (finished or not: the whole reproduction on that simulator) and the
+    wall-clock hours with ``slots`` runs at a time, the figures one after another; None where a rate is missing
+    (``missing`` names the lines)."""
+    rows = []
+    for backend, plans in compare.items():
+        if isinstance(plans, str):
+            rows.append({"backend": backend, "copies_per_run": "", "runs": "", "cpu_hours": None, "wall_hours": None,
+                         "missing": "", "note": plans})  # fmt: skip
+            continue
+        runs, cpu, wall, lacking = 0, 0.0, 0.0, []
+        for planned in plans:
+            keys = rate_keys(planned)
+            hours = []
+            for run in planned.runs:
+                key, hyperparams = keys[run.path]
+                rate = rates.get(key)
+                if rate is None:
+                    lacking.append(f"{planned.figure.name}: {run.algo} {to_yaml(run.env_kwargs, flow=True)}")
+                else:
+                    hours.append(run_seconds(planned.n_timesteps, hyperparams["learning_starts"], rate) / 3600)
+            runs += len(planned.runs)
+            cpu += sum(hours)
+            wall += wall_hours(hours, slots) if hours else 0.0
+        copies = sorted({planned.n_envs for planned in plans})
+        rows.append(
+            {
+                "backend": backend,
+                "copies_per_run": ", ".join(map(str, copies)),
+                "runs": runs,
+                "cpu_hours": None if lacking else cpu,
+                "wall_hours": None if lacking else wall,
+                "missing": ", ".join(dict.fromkeys(lacking)),
+                "note": "",
+            }
+        )
+    return rows
+
+
+def _print_backends(rows: Sequence[Mapping[str, Any]], where: str, slots: int) -> None:
+    print("\nCPU-hours on each simulator (every run of these figures, finished or not; evaluations left out):\n")
+    shown = [
+        {
+            "backend": row["backend"],
+            "copies per run": row["copies_per_run"],
+            "runs": row["runs"],
+            "CPU-hours": _hours(row["cpu_hours"]) if not row["note"] else "cannot run",
+            f"wall-clock hours ({slots} at a time)": _hours(row["wall_hours"]) if not row["note"] else "",
+        }
+        for row in rows
+    ]
+    print(markdown_table(shown))
+    for row in rows:
+        if row["note"]:
+            print(f"{row['backend']}: {row['note']}")
+        elif row["missing"]:
+            print(
+                f"{row['backend']}: no estimate: no measured rate for {row['missing']} "
+                f"(--backend {row['backend']} --calibrate measures them)"
+            )
+    print(f"(wall clock on {where}, the figures one after another)")
+
+
 def dry_run(
     plans: Sequence[Plan],
     rates_path: str | Path,
@@ -362,12 +450,16 @@ def dry_run(
     slots: int,
     backend: str,
     out: Path | None,
+    compare: Mapping[str, Sequence[Plan] | str] | None = None,
 ) -> list[dict[str, Any]]:
     """Print each plan's runs and their estimate, from the rates CSV; ``calibrate_missing`` measures the rates it lacks
     (adding them to it) first. Returns one row per figure (runs, CPU-hours, wall-clock hours).
 
     :param slots: runs at a time, for the wall-clock hours
+    :param backend: where the runs run, ``local`` or ``ray`` (the wall clock's wording)
     :param out: where to write ``<figure>_estimate.csv`` (None: nowhere)
+    :param compare: the same figures on each simulator (``mpe2``, ``jaxmarl``), planned, or why it cannot run
+        them: their CPU-hours side by side after the rest (:func:`backend_rows`; only ``plans``' are calibrated)
     """
     from zoo.benchmark.common import set_single_thread
 
@@ -401,6 +493,14 @@ def dry_run(
         rows = estimate_rows(planned, rates)
         name = planned.figure.name
         print(f"\n## {name}: {len(rows)} runs, {planned.budget.name} budget\n")
+        if planned.backend != "mpe2":
+            settings = sorted(
+                {
+                    " ".join(o for o in planned.hyperparams[run.path] if o.partition(":")[0] in SIMULATOR_SETTINGS)
+                    for run in planned.runs
+                }
+            )
+            print(f"trained on {planned.backend}, evaluated on mpe2: --hyperparams {'; '.join(settings)}\n")
         # A line is worth a column only in an ablation; elsewhere it is the algorithm.
         drop = () if planned.figure.variants else ("line",)
         print(markdown_table(_shown(rows), [column for column in ESTIMATE_COLUMNS if column not in drop]))
@@ -430,4 +530,6 @@ def dry_run(
             f"\ntotal: {sum(row['to_run'] for row in totals)} runs to run, {_hours(cpu)} CPU-hours; "
             f"{_hours(wall)} hours of wall clock on {where}, the figures one after another"
         )
+    if compare:
+        _print_backends(backend_rows(compare, rates, slots), where, slots)
     return totals

@@ -124,6 +124,10 @@ class Plan:
     """Run folder -> its hyperparameter file, where it is not ``zoo/hyperparams/<algo>.yml``."""
     folder: Path | None = None
     """The log folder the runs are under."""
+    backend: str = "mpe2"
+    """The simulator the runs train on (``mpe2`` or ``jaxmarl``, the zoo's ``backend`` key); evaluation is on mpe2."""
+    n_envs: int = 1
+    """Env copies each run trains on (``jaxmarl``: :data:`zoo.reproduce.JAXMARL_N_ENVS` unless chosen)."""
 
 
 def check_sizes(sizes: Sequence[int] | None) -> None:

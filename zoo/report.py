@@ -378,6 +378,11 @@ def _markdown_intro(results: FigureResults, png: str, command: str, machine: str
             else f"hyperparameters of zoo/hyperparams with {list(budget.hyperparams) or 'no overrides'}.\n"
         )
     )
+    if planned.backend != "mpe2":
+        text.write(
+            f"\nTrained on {planned.backend} ({planned.n_envs} env copies per run at each run's own "
+            "transitions per gradient step: the overrides in its command), evaluated on mpe2.\n"
+        )
     if planned.figure.variants:
         text.write("\nThe lines, each with its settings and the overrides on top:\n\n")
         text.write(

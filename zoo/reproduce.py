@@ -5,6 +5,7 @@
     python -m zoo.reproduce runtime --budget quick --out docs/results/quick
     python -m zoo.reproduce spread --budget quick --dry-run      # the runs and their CPU-hours, running none
     python -m zoo.reproduce all --budget paper --backend ray --cpus 64 --dry-run
+    python -m zoo.reproduce spread --budget quick --backend jaxmarl   # trained on JaxMARL, evaluated on mpe2
 
 Figures (:data:`FIGURES`):
 
@@ -50,6 +51,16 @@ Every run is evaluated deterministically on 50 episodes of a separately seeded e
 Runs are ``zoo.train`` runs started by :mod:`zoo.sweep` (``--jobs`` at a time, or on a Ray cluster with
 ``--backend ray``) into ``<log folder>/<algo>/<run name>`` with ``<log folder>`` = ``logs/reproduce/<budget>``
 by default; a finished run is skipped, so an interrupted reproduction continues where it stopped.
+
+``--backend`` also chooses the simulator the runs train on: ``mpe2`` (the default, one env copy per run, as the
+paper's) or ``jaxmarl`` (mpe2's tasks on JaxMARL's MPE, :func:`wrappers.make_jaxmarl_env`: ``--n-envs`` copies,
+default :data:`JAXMARL_N_ENVS`, in one jitted step), e.g. ``--backend jaxmarl ray``. A jaxmarl run gets the
+overrides ``backend:jaxmarl n_envs:<n> train_freq:<t> gradient_steps:<g>`` (:func:`backend_overrides`: the
+``update_schedule`` that keeps its transitions per gradient step, ``train_freq:25 gradient_steps:16`` at 64
+copies for the paper's 100) and goes into ``logs/reproduce/<budget>-jaxmarl`` (``-jaxmarl-<n>envs`` at other
+copy counts), so the two simulators' runs never mix. Evaluation is on mpe2 either way, so the figures of both
+compare on the same evaluations and references. ``runtime`` times mpe2 alone, and the ``lookahead`` line of
+``ablation-metric`` needs mpe2's velocities: both refuse jaxmarl.
 Then, in ``--out`` (default ``<log folder>/figures``):
 
 - ``<figure>.png``: learning curves, one panel per N and observation kind: the evaluations' team return
@@ -84,7 +95,10 @@ and its wall-clock hours with ``--jobs`` runs at a time (default: ``--cpus`` / `
 the CPUs of this machine or of the cluster); ``all`` does every figure and the total. A run whose rate
 the file lacks has no estimate, and says so; ``--calibrate`` measures those rates (a few thousand steps
 of each distinct algorithm and environment, with the run's hyperparameters) and adds them to the file.
-With ``--out``, ``<figure>_estimate.csv`` holds the rows and each run's command.
+With ``--out``, ``<figure>_estimate.csv`` holds the rows and each run's command. Last, a table of the CPU-hours
+of the same figures on each simulator (mpe2 and jaxmarl, every run counted, finished or not), from the rates of
+each (a jaxmarl rate's key has ``backend: jaxmarl`` and its copies in its settings; ``--calibrate`` measures the
+chosen ``--backend``'s).
 """
 
 from __future__ import annotations
@@ -93,12 +107,16 @@ import argparse
 import os
 import shlex
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 from sb3_maddpgk.common.checks import check_int
+from sb3_maddpgk.common.schedule import update_schedule
 from zoo import estimate, sweep
 from zoo.checks import check_ints
+from zoo.config import BACKENDS as SIMULATORS
 from zoo.figure_plan import MAX_CYCLES, Budget, FigureSpec, Plan, Variant, check_sizes
 from zoo.references import load_references
 from zoo.report import REFERENCES_CSV, THRESHOLD_GAP, write_figure
@@ -116,6 +134,59 @@ BOUNDED: dict[str, dict[str, int]] = {
 """The bounded-observation arguments of each environment's figure."""
 
 OBSERVATIONS = ("full", "bounded")
+
+JAXMARL_N_ENVS = 64
+"""Env copies of each run on ``--backend jaxmarl`` unless ``--n-envs`` says otherwise (one jitted step for all)."""
+
+
+def default_log_folder(budget: str, backend: str = "mpe2", n_envs: int | None = None) -> Path:
+    """Where a reproduction's runs go without ``--log-folder``: ``logs/reproduce/<budget>`` on mpe2,
+    ``logs/reproduce/<budget>-jaxmarl`` on jaxmarl at :data:`JAXMARL_N_ENVS` copies and
+    ``logs/reproduce/<budget>-jaxmarl-<n>envs`` at ``n`` others, so that runs of two simulators (or copy counts)
+    never share a folder, where a finished run of one would be skipped as the other's."""
+    name = budget
+    if backend == "jaxmarl":
+        copies = JAXMARL_N_ENVS if n_envs is None else n_envs
+        name += "-jaxmarl" if copies == JAXMARL_N_ENVS else f"-jaxmarl-{copies}envs"
+    return Path("logs") / "reproduce" / name
+
+
+def backend_overrides(
+    algo: str,
+    env_id: str,
+    env_kwargs: Mapping[str, Any],
+    overrides: Sequence[str],
+    conf_file: Path | None,
+    n_envs: int,
+) -> tuple[str, ...]:
+    """The ``KEY:VALUE`` overrides that train a run on jaxmarl at ``n_envs`` copies: ``backend:jaxmarl``,
+    ``n_envs`` and the ``train_freq`` and ``gradient_steps`` of :func:`sb3_maddpgk.update_schedule` that keep the
+    run's own transitions per gradient step (the paper's 100: ``train_freq:25 gradient_steps:16`` at 64 copies).
+
+    :raises ValueError: a run whose ``train_freq`` or ``gradient_steps`` is not a count of steps, naming it
+    """
+    from zoo.config import load_hyperparams
+
+    if conf_file is not None and not conf_file.is_file():
+        raise ValueError(f"{conf_file} does not exist: tune {algo} first")
+    loaded = load_hyperparams(algo, env_id, env_kwargs, overrides, conf_file)
+    train_freq, gradient_steps = loaded["train_freq"], loaded["gradient_steps"]
+    if not isinstance(train_freq, int) or isinstance(gradient_steps, bool) or not gradient_steps >= 1:
+        raise ValueError(
+            f"{algo} on {env_id} {kwargs_label(env_kwargs)}: train_freq={train_freq!r}, "
+            f"gradient_steps={gradient_steps!r}: the jaxmarl backend needs a train_freq of steps and "
+            "gradient_steps >= 1 to keep their transitions per gradient step at more copies"
+        )
+    per_step = Fraction(train_freq * int(loaded.get("n_envs", 1)), gradient_steps)
+    # update_schedule(n, T) collects n * train_freq transitions per gradient_steps, T per step: here
+    # n_envs * denominator copies of numerator transitions keep the ratio, whole or not (a tuned 10 / 4).
+    schedule = update_schedule(n_envs * per_step.denominator, per_step.numerator)
+    return (
+        "backend:jaxmarl",
+        f"n_envs:{n_envs}",
+        f"train_freq:{schedule['train_freq']}",
+        f"gradient_steps:{schedule['gradient_steps']}",
+    )
 
 
 TUNED_DIR = Path(__file__).resolve().parent / "hyperparams" / "tuned"
@@ -294,6 +365,8 @@ def plan(
     episodes: int | None = None,
     threads: int = 1,
     prefix: Sequence[str] = sweep.TRAIN_COMMAND,
+    backend: str = "mpe2",
+    n_envs: int | None = None,
 ) -> Plan:
     """The runs a learning figure needs under a budget, checked (nothing is written).
 
@@ -301,7 +374,11 @@ def plan(
     :param seeds: seeds instead of the budget's
     :param observations: ``full`` and/or ``bounded``
     :param episodes: episodes per run instead of the budget's
-    :raises ValueError: an unknown figure, budget, size or observation kind, naming it
+    :param backend: the simulator the runs train on: ``mpe2`` (one copy, the paper's) or ``jaxmarl``
+        (:func:`backend_overrides` on top of each run's overrides); evaluation is on mpe2 either way
+    :param n_envs: jaxmarl's copies per run (None: :data:`JAXMARL_N_ENVS`)
+    :raises ValueError: an unknown figure, budget, size, observation kind or backend, or ``n_envs`` with mpe2,
+        naming it
     """
     if figure not in FIGURES:
         raise ValueError(f"unknown figure {figure!r}; expected one of {list(FIGURES)} (or 'runtime', run by runtime())")
@@ -319,6 +396,15 @@ def plan(
         raise ValueError(f"observations must be a non-empty list from {list(OBSERVATIONS)}, got {observations!r}")
     if episodes is not None:
         check_int("episodes", episodes)
+    if backend not in SIMULATORS:
+        raise ValueError(f"unknown backend {backend!r}; expected one of {list(SIMULATORS)}")
+    if n_envs is not None:
+        check_int("n_envs", n_envs)
+        if backend != "jaxmarl":
+            raise ValueError(
+                f"n_envs={n_envs} is for backend 'jaxmarl'; the mpe2 runs train on one copy, as the paper's"
+            )
+    copies = (n_envs or JAXMARL_N_ENVS) if backend == "jaxmarl" else 1
     if sizes is None and spec.sizes:
         sizes = spec.sizes if spec.variants else chosen.sizes or spec.sizes
     if seeds is None:
@@ -327,41 +413,50 @@ def plan(
     n_timesteps = n_episodes * MAX_CYCLES
     eval_freq = min(chosen.eval_freq, n_timesteps)
     train_args = ["--eval-freq", str(eval_freq), "--eval-episodes", str(chosen.eval_episodes)]
-    folder = Path(log_folder) if log_folder is not None else Path("logs") / "reproduce" / budget
+    folder = Path(log_folder) if log_folder is not None else default_log_folder(budget, backend, n_envs)
     points = spec.points(sizes, list(dict.fromkeys(observations)))
     lines = spec.variants or tuple(Variant("", "", algo) for algo in spec.algos)
     runs, overrides, labels, conf_files = [], {}, {}, {}
     for line in lines:
         hyperparams = (*(() if spec.own_settings else chosen.hyperparams), *line.hyperparams)
         conf = ["--conf-file", str(line.conf_file)] if line.conf_file is not None else []
-        mine = sweep.expand(
-            [line.algo],
-            [spec.env_id],
-            list(seeds),
-            folder / line.name if line.name else folder,
-            points,
-            None,
-            n_timesteps,
-            hyperparams,
-            threads,
-            prefix,
-            [*train_args, *conf],
-        )
-        for run in mine:
-            overrides[run.path] = hyperparams
-            if line.conf_file is not None:
-                conf_files[run.path] = line.conf_file
-            if line.label:
-                labels[run.path] = line.label
-        runs += mine
+        # On jaxmarl each point's schedule follows its own settings (a tuned file's may differ by N).
+        for mine_points in [[point] for point in points] if backend == "jaxmarl" else [points]:
+            mine_hyperparams = hyperparams
+            if backend == "jaxmarl":
+                extra = backend_overrides(line.algo, spec.env_id, mine_points[0], hyperparams, line.conf_file, copies)
+                mine_hyperparams = (*hyperparams, *extra)
+            mine = sweep.expand(
+                [line.algo],
+                [spec.env_id],
+                list(seeds),
+                folder / line.name if line.name else folder,
+                mine_points,
+                None,
+                n_timesteps,
+                mine_hyperparams,
+                threads,
+                prefix,
+                [*train_args, *conf],
+            )
+            for run in mine:
+                overrides[run.path] = mine_hyperparams
+                if line.conf_file is not None:
+                    conf_files[run.path] = line.conf_file
+                if line.label:
+                    labels[run.path] = line.label
+            runs += mine
     bounded_keys = set(spec.bounded or ())
     kinds = {run.path: "bounded" if bounded_keys & set(run.env_kwargs) else "full" for run in runs}
-    return Plan(spec, chosen, n_timesteps, runs, kinds, overrides, labels, conf_files, folder.resolve())
+    return Plan(
+        spec, chosen, n_timesteps, runs, kinds, overrides, labels, conf_files, folder.resolve(), backend, copies
+    )
 
 
 def check_plan(planned: Plan) -> None:
     """Load every distinct run's hyperparameters, its overrides on top, so that a bad one fails before any run
     starts."""
+    from zoo.algos import env_position_fn
     from zoo.config import load_hyperparams, merge_hyperparams
 
     seen = set()
@@ -384,7 +479,13 @@ def check_plan(planned: Plan) -> None:
                     f"{conf} has no entry for {run.env_id} {to_yaml(run.env_kwargs, flow=True)} (or it holds the "
                     "paper's settings): tune it first (docs/reproducing.md, Tuning) and add its best.yml there"
                 )
-        load_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides, conf)
+        hyperparams = load_hyperparams(run.algo, run.env_id, run.env_kwargs, overrides, conf)
+        if planned.backend == "jaxmarl" and env_position_fn(hyperparams) is not None:
+            line = planned.labels.get(run.path, run.algo)
+            raise ValueError(
+                f"{planned.figure.name}: the line {line!r} ranks neighbours by metric: lookahead, which needs the "
+                "velocities only mpe2 reports: use --backend mpe2 for it"
+            )
 
 
 # ------------------------------------------------------------------------------------------------ command line
@@ -413,7 +514,23 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default=None, help="figure files' folder (default: <log folder>/figures)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of each run")
     parser.add_argument("--jobs", type=int, default=None, help="runs at a time (default: CPUs / threads)")
-    parser.add_argument("--backend", choices=sweep.BACKENDS, default="local")
+    parser.add_argument(
+        "--backend",
+        nargs="+",
+        action="extend",
+        choices=(*SIMULATORS, *sweep.BACKENDS),
+        default=None,
+        metavar="BACKEND",
+        help="the simulator the runs train on, mpe2 (the default) or jaxmarl (evaluation stays on mpe2), and/or "
+        "where they run, local (the default) or ray: e.g. --backend jaxmarl ray",
+    )
+    parser.add_argument(
+        "--n-envs",
+        type=int,
+        default=None,
+        help=f"--backend jaxmarl: env copies of each run (default {JAXMARL_N_ENVS}), with the paper's gradient "
+        "steps per transition",
+    )
     parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
     parser.add_argument("--timeout", type=float, default=None, help="seconds after which a run is stopped as failed")
     parser.add_argument(
@@ -455,6 +572,27 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def split_backends(values: Sequence[str] | None) -> tuple[str, str]:
+    """``--backend``'s values as ``(simulator, executor)``: one of :data:`SIMULATORS` (default ``mpe2``) and one
+    of ``zoo.sweep.BACKENDS`` (default ``local``).
+
+    :raises ValueError: two simulators or two executors, naming them
+    """
+    values = list(values or ())
+    simulators = list(dict.fromkeys(value for value in values if value in SIMULATORS))
+    executors = list(dict.fromkeys(value for value in values if value in sweep.BACKENDS))
+    unknown = [value for value in values if value not in SIMULATORS and value not in sweep.BACKENDS]
+    if unknown:
+        raise ValueError(
+            f"--backend {unknown[0]!r}: expected a simulator {list(SIMULATORS)} and/or where the runs run "
+            f"{list(sweep.BACKENDS)}"
+        )
+    for kind, chosen, choices in (("simulators", simulators, SIMULATORS), ("executors", executors, sweep.BACKENDS)):
+        if len(chosen) > 1:
+            raise ValueError(f"--backend {' '.join(values)} names two {kind}, {chosen}: give one of {list(choices)}")
+    return (simulators or ["mpe2"])[0], (executors or ["local"])[0]
+
+
 def _dry_run_main(parser: argparse.ArgumentParser, args: argparse.Namespace, log_folder: Path, out: Path | None) -> int:
     """``--dry-run``: the plans of the figure (or of every one), checked, and their estimate."""
     from zoo.benchmark.runtime import RUNTIME_ALGOS, check_runtime
@@ -462,22 +600,47 @@ def _dry_run_main(parser: argparse.ArgumentParser, args: argparse.Namespace, log
     budget = BUDGETS[args.budget]
     groups = {"all": list(PAPER_FIGURES), "ablations": list(ABLATIONS), "tuning": list(TUNING_CHECKS)}
     figures = groups.get(args.figure, [args.figure])
-    plans = []
-    try:
-        for name in [figure for figure in figures if figure in FIGURES]:
+    learning = [figure for figure in figures if figure in FIGURES]
+
+    def plans_on(backend: str, folder: Path | None) -> list[Plan]:
+        plans = []
+        for name in learning:
             sizes = args.sizes if FIGURES[name].sizes or args.figure not in groups else None
+            n_envs = args.n_envs if backend == "jaxmarl" else None
             planned = plan(
-                name, args.budget, log_folder, sizes, args.seeds, args.observations, args.episodes, args.threads
+                name,
+                args.budget,
+                folder,
+                sizes,
+                args.seeds,
+                args.observations,
+                args.episodes,
+                args.threads,
+                backend=backend,
+                n_envs=n_envs,
             )
             check_plan(planned)
             plans.append(planned)
+        return plans
+
+    try:
+        plans = plans_on(args.simulator, log_folder)
+        # The same figures on the other simulator, for the CPU-hours of each (every run counted, finished or not).
+        compare: dict[str, list[Plan] | str] = {args.simulator: plans}
+        for other in SIMULATORS:
+            if other != args.simulator:
+                try:
+                    compare[other] = plans_on(other, None)
+                except ValueError as error:
+                    compare[other] = str(error)
+        compare = {backend: compare[backend] for backend in SIMULATORS}
         if "runtime" in figures:
             sizes = args.sizes or budget.runtime_sizes
             episodes, repeats = args.episodes or budget.runtime_episodes, args.repeats or budget.runtime_repeats
             check_runtime(sizes, episodes, repeats)
         cpus = args.cpus or os.cpu_count() or 1
         slots = args.jobs or max(1, cpus // args.threads)
-        estimate.dry_run(plans, args.rates, args.calibrate, cpus, slots, args.backend, out)
+        estimate.dry_run(plans, args.rates, args.calibrate, cpus, slots, args.executor, out, compare if plans else None)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
     if "runtime" in figures:
@@ -504,11 +667,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
     if args.cpus is not None and args.cpus < 1:
         parser.error(f"--cpus must be >= 1, got {args.cpus}")
+    if args.n_envs is not None and args.n_envs < 1:
+        parser.error(f"--n-envs must be >= 1, got {args.n_envs}")
+    try:
+        args.simulator, args.executor = split_backends(args.backend)
+    except ValueError as error:
+        parser.error(str(error))
+    if args.n_envs is not None and args.simulator != "jaxmarl":
+        parser.error(
+            f"--n-envs {args.n_envs} is for --backend jaxmarl; the mpe2 runs train on one copy, as the paper's"
+        )
     args.dry_run = args.dry_run or args.calibrate
+    if args.figure == "runtime" and args.simulator == "jaxmarl" and not args.dry_run:
+        parser.error("runtime times training on mpe2 in this process; --backend jaxmarl is for the learning figures")
     if args.figure in ("all", "ablations", "tuning") and not args.dry_run:
         parser.error(f"{args.figure!r} is for --dry-run or --calibrate; reproduce one figure at a time")
     budget = BUDGETS[args.budget]
-    log_folder = Path(args.log_folder) if args.log_folder else Path("logs") / "reproduce" / args.budget
+    log_folder = (
+        Path(args.log_folder) if args.log_folder else default_log_folder(args.budget, args.simulator, args.n_envs)
+    )
     out = Path(args.out) if args.out else log_folder / "figures"
     command = shlex.join(["python", "-m", "zoo.reproduce", *argv])
     # The runtime is measured here, the runs train in their own processes: the machine line shows their threads.
@@ -542,6 +719,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.observations,
             args.episodes,
             args.threads,
+            backend=args.simulator,
+            n_envs=args.n_envs,
         )
         check_plan(planned)
     except (ValueError, TypeError) as error:
@@ -571,7 +750,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             # The sweep stops its runs on Ctrl-C or SIGTERM (each saves a checkpoint) and raises the interrupt.
             with sigterm_as_keyboard_interrupt():
-                if args.backend == "ray":
+                if args.executor == "ray":
                     init_kwargs = {"num_cpus": args.jobs} if args.address is None and args.jobs is not None else {}
                     sweep.run_ray(planned.runs, args.address, args.timeout, report, args.threads, **init_kwargs)
                 else:
