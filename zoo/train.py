@@ -364,6 +364,11 @@ def prepare(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, Any]]:
     hyperparams = load_hyperparams(
         args.algo, args.env, env_kwargs, overrides, hyperparams_path(args.algo, args.conf_file)
     )
+    if (hyperparams.get("backend") or "mpe2") == "jaxmarl" and args.vec != "dummy":
+        raise ValueError(
+            f"--vec {args.vec} with backend jaxmarl: JaxMARL steps every copy in one jitted call in this process, "
+            "with no vec env of its own to choose; leave --vec out, or train on backend mpe2"
+        )
     if args.seed is None:
         args.seed = int(np.random.randint(2**31 - 1))
     args.env_kwargs_parsed = env_kwargs
