@@ -241,3 +241,21 @@ def test_env_state_round_trip_goes_on_exactly(tmp_path):
     assert out_a[3][0]["episode"]["r"] == out_b[3][0]["episode"]["r"]
     with pytest.raises(ValueError, match="copies"):
         make_jaxmarl_env("simple_spread_v4", n_envs=COPIES + 1, seed=0, N=3).set_env_state(a.get_env_state())
+
+
+def test_importing_jaxmarl_keeps_the_callers_streams_and_prints_nothing():
+    import subprocess
+    import sys
+
+    code = (
+        "import io, sys\n"
+        "out, err = io.StringIO(), io.StringIO()\n"
+        "sys.stdout, sys.stderr = out, err\n"
+        "from wrappers.jaxmarl import _import_jax\n"
+        "_import_jax(1)\n"
+        "kept = sys.stdout is out and sys.stderr is err\n"
+        "sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__\n"
+        "print(kept, repr(out.getvalue()))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert result.stdout.strip() == "True ''", result.stdout + result.stderr

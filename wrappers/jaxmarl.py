@@ -101,32 +101,36 @@ _NOT_SUPPORTED = {
 
 @contextlib.contextmanager
 def _quiet_stdout():
-    """Standard output, at the file descriptor, to /dev/null (and ``sys.stdout`` as it was, after): one of the
-    modules JaxMARL imports replaces ``sys.stdout``, so ``contextlib.redirect_stdout`` alone does not hold."""
-    stdout = sys.stdout
+    """Standard output to nowhere, at the process's file descriptor too, and ``sys.stdout`` and ``sys.stderr`` as
+    they were, after: one of the modules JaxMARL imports sets both back to the process's own streams (and prints
+    to them), so ``contextlib.redirect_stdout`` alone does not hold, and a caller's capture of either would be
+    lost."""
+    stdout, stderr = sys.stdout, sys.stderr
+    real = sys.__stdout__
     try:
-        fd = stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # not a real file (a notebook, a test's capture)
+        fd = real.fileno() if real is not None else None
+    except (AttributeError, OSError, ValueError):  # no real file behind it (an embedded interpreter)
+        fd = None
+    saved = None
+    if fd is not None:
+        for stream in (stdout, real):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        saved = os.dup(fd)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, fd)
+        os.close(null)
+    try:
         with contextlib.redirect_stdout(io.StringIO()):
             yield
-        sys.stdout = stdout
-        return
-    stdout.flush()
-    saved = os.dup(fd)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), fd)
-            try:
-                with contextlib.redirect_stdout(io.StringIO()):
-                    yield
-            finally:
-                for stream in {id(sys.stdout): sys.stdout, id(stdout): stdout}.values():
-                    with contextlib.suppress(Exception):
-                        stream.flush()
-                os.dup2(saved, fd)
     finally:
-        os.close(saved)
-        sys.stdout = stdout
+        if saved is not None:
+            for stream in (sys.stdout, real):
+                with contextlib.suppress(Exception):
+                    stream.flush()
+            os.dup2(saved, fd)
+            os.close(saved)
+        sys.stdout, sys.stderr = stdout, stderr
 
 
 def _import_jax(threads: int | None):
