@@ -128,7 +128,22 @@ def wall_clock(run: Path, timesteps: np.ndarray) -> np.ndarray:
 
 
 def _score_on_mpe2(run: Path, algo: str, episodes: int) -> tuple[float, float, dict[str, float], dict[str, Any]]:
-    """The final model of ``run`` and the reference policies, ``episodes`` each on mpe2 itself."""
+    """The final model of ``run`` and the reference policies, ``episodes`` each on mpe2 itself; kept in the run's
+    ``mpe2_final_<episodes>.json`` (at N=48 mpe2 steps a few times a second), read from there the next time."""
+    import json
+
+    cache = run / f"mpe2_final_{episodes}.json"
+    if cache.is_file():
+        saved = json.loads(cache.read_text())
+        return saved["mean"], saved["std"], saved["references"], saved["env_kwargs"]
+    scored = _score_on_mpe2_now(run, algo, episodes)
+    mean, std, references, env_kwargs = scored
+    payload = {"mean": mean, "std": std, "references": references, "env_kwargs": env_kwargs}
+    cache.write_text(json.dumps(payload))
+    return scored
+
+
+def _score_on_mpe2_now(run: Path, algo: str, episodes: int) -> tuple[float, float, dict[str, float], dict[str, Any]]:
     import torch as th
 
     from sb3_maddpgk.common.evaluation import evaluate_policy
@@ -140,7 +155,7 @@ def _score_on_mpe2(run: Path, algo: str, episodes: int) -> tuple[float, float, d
     th.set_num_threads(1)
     config = load_run_config(run)
     env_kwargs = dict(config.get("env_kwargs") or {})
-    env_id = config.get("env_id") or run.name.split("_N")[0]
+    env_id = config.get("env") or run.name.split("_N")[0]
     seed = _seed(run) + EVAL_SEED_OFFSET
     model_file = next(iter(sorted(run.glob("*.zip"))))
 
