@@ -54,8 +54,32 @@ def test_wall_clock_reads_the_monitor(tmp_path):
 
 def test_equal_wall_clock_takes_each_last_evaluation_before_the_first_finish():
     rows = [
-        {"algo": "maddpgk", "N": 48, "seed": 0, "seconds": 100.0, "eval_seconds": "40 100", "eval_returns": "-9 -5"},
-        {"algo": "maddpg", "N": 48, "seed": 0, "seconds": 300.0, "eval_seconds": "90 300", "eval_returns": "-8 -4"},
+        {
+            "algo": "maddpgk",
+            "N": 48,
+            "seed": 0,
+            "seconds": 100.0,
+            "eval_seconds": "40 100",
+            "eval_returns": "-9 -5",
+            "eval_steps": "0 0",
+        },
+        {
+            "algo": "maddpg",
+            "N": 48,
+            "seed": 0,
+            "seconds": 300.0,
+            "eval_seconds": "90 300",
+            "eval_returns": "-8 -4",
+            "eval_steps": "0 0",
+        },
     ]
     (entry,) = backend_study.equal_wall_clock(rows)
-    assert entry == {"N": 48, "seed": 0, "seconds": 100, "maddpgk_return": -5.0, "maddpg_return": -8.0}
+    assert entry == {
+        "N": 48,
+        "seed": 0,
+        "seconds": 100,
+        "maddpgk_steps": 0,
+        "maddpgk_return": -5.0,
+        "maddpg_steps": 0,
+        "maddpg_return": -8.0,
+    }

@@ -176,25 +176,39 @@ def _score_on_mpe2_now(run: Path, algo: str, episodes: int) -> tuple[float, floa
 
 
 def scale(root: Path, episodes: int) -> list[dict[str, Any]]:
+    """A row per run with evaluations: finished ones scored again on mpe2 (see the module doc), unfinished ones
+    with their evaluations along the way only (``finished`` False), for the wall-clock comparison."""
     rows = []
-    for algo, run in _runs(root):
+    finished = set(_runs(root))
+    every = sorted(
+        (path.parent.parent.name, path.parent) for path in root.glob("*/*/evaluations.npz") if path.is_file()
+    )
+    for algo, run in every:
         curve = load_evaluations(run, algo)
         seconds = wall_clock(run, curve.x)
-        mean, std, references, env_kwargs = _score_on_mpe2(run, algo, episodes)
-        gap = (mean - references["no-op"]) / (references["reference"] - references["no-op"])
-        rows.append(
-            {
-                "algo": algo,
-                "N": env_kwargs.get("N"),
-                "seed": _seed(run),
-                "steps": int(curve.x[-1]),
-                "seconds": float(seconds[-1]),
+        done = (algo, run) in finished
+        scored: dict[str, Any] = {}
+        if done:
+            mean, std, references, env_kwargs = _score_on_mpe2(run, algo, episodes)
+            scored = {
                 "mpe2_return": mean,
                 "mpe2_std": std,
                 "mpe2_noop": references["no-op"],
                 "mpe2_random": references["random"],
                 "mpe2_reference": references["reference"],
-                "gap_closed": gap,
+                "gap_closed": (mean - references["no-op"]) / (references["reference"] - references["no-op"]),
+            }
+        else:
+            env_kwargs = dict(load_run_config(run).get("env_kwargs") or {})
+        rows.append(
+            {
+                "algo": algo,
+                "N": env_kwargs.get("N"),
+                "seed": _seed(run),
+                "finished": done,
+                "steps": int(curve.x[-1]),
+                "seconds": float(seconds[-1]),
+                **scored,
                 "jaxmarl_eval_last": float(curve.returns[-1]),
                 "eval_steps": " ".join(str(int(x)) for x in curve.x),
                 "eval_seconds": " ".join(f"{s:.0f}" for s in seconds),
@@ -206,18 +220,20 @@ def scale(root: Path, episodes: int) -> list[dict[str, Any]]:
 
 
 def equal_wall_clock(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per N and seed: each algorithm's last evaluation before the first of them finished."""
+    """Per N and seed: each algorithm's last evaluation at or before the time the first of them made its last
+    (a run still going counts with the evaluations it has made)."""
     out = []
     for key in sorted({(r["N"], r["seed"]) for r in rows}):
         group = [r for r in rows if (r["N"], r["seed"]) == key]
         if len(group) < 2:
             continue
-        cut = min(r["seconds"] for r in group)
+        cut = min(float(r["eval_seconds"].split()[-1]) for r in group)
         entry: dict[str, Any] = {"N": key[0], "seed": key[1], "seconds": round(cut)}
-        for r in group:
+        for r in sorted(group, key=lambda r: r["algo"], reverse=True):
             seconds = np.array([float(s) for s in r["eval_seconds"].split()])
             returns = np.array([float(x) for x in r["eval_returns"].split()])
             before = np.flatnonzero(seconds <= cut + 1e-6)
+            entry[f"{r['algo']}_steps"] = int(r["eval_steps"].split()[before[-1]]) if len(before) else 0
             entry[f"{r['algo']}_return"] = float(returns[before[-1]]) if len(before) else math.nan
         out.append(entry)
     return out
@@ -267,6 +283,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     rows = scale(args.root, args.episodes)
     print(markdown_table([{k: v for k, v in r.items() if not k.startswith("eval_") and k != "run"} for r in rows]))
+    print()
+    print(
+        markdown_table(
+            [{k: r[k] for k in ("algo", "N", "seed", "eval_steps", "eval_seconds", "eval_returns")} for r in rows]
+        )
+    )
     clock = equal_wall_clock(rows)
     print()
     print(markdown_table(clock))
