@@ -254,8 +254,14 @@ def _figure(rows: Sequence[dict[str, Any]], path: Path) -> None:
                 continue
             seconds = [float(s) / 60 for s in r["eval_seconds"].split()]
             returns = [float(x) for x in r["eval_returns"].split()]
-            ax.plot(seconds, returns, color=colours.get(r["algo"], "grey"), label=f"{r['algo']} s{r['seed']}")
-        ax.set_title(f"simple_spread N={n}, bounded observations (JaxMARL evaluations)")
+            ax.plot(
+                seconds, returns, marker="o", color=colours.get(r["algo"], "grey"), label=f"{r['algo']} s{r['seed']}"
+            )
+        scored = [x for x in rows if x["N"] == n and x.get("mpe2_noop") is not None]
+        if scored:
+            ax.axhline(scored[0]["mpe2_noop"], color="grey", linestyle="--", label="no-op (mpe2)")
+            ax.axhline(scored[0]["mpe2_reference"], color="black", linestyle=":", label="reference (mpe2)")
+        ax.set_title(f"simple_spread N={n}, bounded obs.: evaluations on JaxMARL", fontsize=10)
         ax.set_xlabel("wall-clock minutes")
         ax.set_ylabel("team return")
         ax.legend(fontsize=7)
