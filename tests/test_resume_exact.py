@@ -1,8 +1,6 @@
 """A run stopped by SIGTERM and resumed goes on exactly as the same run never stopped."""
 
-import os
 import pickle
-import signal
 from operator import attrgetter
 
 import numpy as np
@@ -13,9 +11,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_maddpgk import MADDPGK
 from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from tests.conftest import random_actions, tiny
-from tests.zoo_fast import tiny_hyperparams
+from tests.zoo_fast import sigterm_fresh_runs_at, tiny_hyperparams
 from wrappers.mpe import make_mpe_env
-from zoo import experiment, train
+from zoo import train
 from zoo.runs import load_monitor, run_dir
 
 # Learning from step 100, an update every 50 steps: the 1,000 steps after the stop hold 20 updates. The buffer
@@ -32,19 +30,6 @@ def argv(log_folder, name, *extra):
     ]  # fmt: skip
 
 
-class SigtermAt(BaseCallback):
-    """Sends this process SIGTERM at one step, as a sweep or a cluster's time limit would."""
-
-    def __init__(self, step: int):
-        super().__init__()
-        self.step = step
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps == self.step:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return True
-
-
 def final_checkpoint(path):
     model = MADDPGK.load(path / "checkpoints" / f"rl_model_{STEPS}_steps.zip")
     buffer = NeighborReplayBuffer.load(path / "checkpoints" / f"rl_model_replay_buffer_{STEPS}_steps.pkl")
@@ -55,12 +40,7 @@ def final_checkpoint(path):
 def test_sigterm_then_resume_continues_exactly(tmp_path, monkeypatch, capsys):
     assert train.main(argv(tmp_path, "whole")) == 0
 
-    create = experiment.ExperimentManager._create_callbacks
-    monkeypatch.setattr(
-        experiment.ExperimentManager,
-        "_create_callbacks",
-        lambda self: [*create(self), SigtermAt(STOP_AT)] if self.checkpoint is None else create(self),
-    )
+    sigterm_fresh_runs_at(monkeypatch, STOP_AT)
     assert train.main(argv(tmp_path, "stopped")) == train.EXIT_INTERRUPTED
     path = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "stopped")
     stopped = MADDPGK.load(path / "checkpoints" / "interrupted.zip")

@@ -3,14 +3,10 @@ backend's checks, zoo.reproduce's plans and dry run, and zoo.references on JaxMA
 
 Every JAX env here is simple_spread N=3 with 4 copies: JAX compiles it once for the whole file."""
 
-import os
-import signal
-
 import numpy as np
 import pytest
-from stable_baselines3.common.callbacks import BaseCallback
 
-from tests.zoo_fast import tiny_hyperparams
+from tests.zoo_fast import sigterm_fresh_runs_at, tiny_hyperparams
 from zoo import estimate, experiment, references, reproduce, sweep, train
 from zoo.config import load_hyperparams
 from zoo.runs import load_monitor, load_run_config, run_dir
@@ -26,19 +22,6 @@ def argv(log_folder, name, *extra):
         "-f", str(log_folder), "--run-name", name, "-n", str(STEPS), "--eval-freq", "200", "--eval-episodes", "2",
         "--backend", "jaxmarl", "--n-envs", "4", "--verbose", "0", *HYPERPARAMS, *extra,
     ]  # fmt: skip
-
-
-class SigtermAt(BaseCallback):
-    """Sends this process SIGTERM at one step, as a sweep or a cluster's time limit would."""
-
-    def __init__(self, step: int):
-        super().__init__()
-        self.step = step
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps == self.step:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return True
 
 
 def test_a_jaxmarl_run_trains_saves_evaluates_on_mpe2_and_resumes_exactly(tmp_path, monkeypatch):
@@ -61,12 +44,7 @@ def test_a_jaxmarl_run_trains_saves_evaluates_on_mpe2_and_resumes_exactly(tmp_pa
         assert evaluations["timesteps"].tolist() == [200, 400]
         assert (evaluations["ep_lengths"] == 25).all()
 
-    create = experiment.ExperimentManager._create_callbacks
-    monkeypatch.setattr(
-        experiment.ExperimentManager,
-        "_create_callbacks",
-        lambda self: [*create(self), SigtermAt(STOP_AT)] if self.checkpoint is None else create(self),
-    )
+    sigterm_fresh_runs_at(monkeypatch, STOP_AT)
     assert train.main(argv(tmp_path, "stopped")) == train.EXIT_INTERRUPTED
     stopped = run_dir(tmp_path, "maddpgk", "simple_spread_v4", "stopped")
     # The JAX state of every copy is in the training state: the resume goes on mid-episode.
