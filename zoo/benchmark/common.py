@@ -7,6 +7,10 @@ import platform
 import statistics
 import time
 from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+PAPER_BUFFER = 100_000
+"""The paper's replay buffer, in transitions."""
 
 
 def set_single_thread(threads: int = 1) -> None:
@@ -119,6 +123,32 @@ def log_log(ax, xs: Sequence[float]) -> None:
     ax.xaxis.set_major_formatter(ScalarFormatter())
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.grid(alpha=0.3, which="both")
+
+
+def collection_models(make_env: Callable[[], Any], k: int, steps: int, seed: int = 0, **model_kwargs) -> dict[str, Any]:
+    """The two collecting models, each on its own ``make_env()`` and warmed up over one round: one before
+    ``learning_starts`` (random actions), one past it with ``gradient_steps=0`` (actor actions, no updates). Each
+    ``learn()`` call collects ``steps`` vec-env steps (``train_freq``: SB3 collects a whole ``train_freq`` per
+    call); the buffer holds the paper's 100k transitions, or two rounds where those are more."""
+    from sb3_maddpgk import MADDPGK
+
+    models = {}
+    for name, learning_starts in (("collect_random", 10**12), ("collect_actor", 0)):
+        env = make_env()
+        model = MADDPGK(
+            "MlpPolicy",
+            env,
+            k=k,
+            learning_starts=learning_starts,
+            gradient_steps=0,
+            train_freq=steps,
+            buffer_size=max(PAPER_BUFFER, 2 * steps * env.num_envs),
+            seed=seed,
+            **model_kwargs,
+        )
+        model.learn(steps * env.num_envs, log_interval=env.num_envs)
+        models[name] = model
+    return models
 
 
 def check_device(parser, device: str) -> None:

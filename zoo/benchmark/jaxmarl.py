@@ -48,8 +48,10 @@ from typing import Any
 
 import numpy as np
 
+from zoo.benchmark import common
 from zoo.benchmark.common import (
     BENCHMARK_DIR,
+    PAPER_BUFFER,
     interleaved,
     log_log,
     loglog_slope,
@@ -72,8 +74,6 @@ LEARN_AGENTS = [3, 12, 48, 100]
 LEARN_ENVS = 64
 RUNTIME_AGENTS = [10, 30, 60, 100, 200, 400]
 RUNTIME_ALGOS = ("maddpgk", "maddpg")
-PAPER_BUFFER = 100_000
-"""The paper's replay buffer, in transitions: what :func:`memory_estimate` counts."""
 MAX_CYCLES = 25
 
 
@@ -141,28 +141,12 @@ def collect_steps_per_second(model, steps: int) -> float:
 
 
 def collection_models(n_agents: int, n_envs: int, k: int, steps: int, seed: int = 0) -> dict[str, Any]:
-    """The two collecting models on the jaxmarl backend, warmed up over one round: one before ``learning_starts``
-    (random actions), one past it with ``gradient_steps=0`` (actor actions); each ``learn()`` call collects
-    ``steps`` vec-env steps (``train_freq``)."""
-    from sb3_maddpgk import MADDPGK
+    """:func:`zoo.benchmark.common.collection_models` on the jaxmarl backend."""
     from wrappers import make_jaxmarl_env
 
-    models = {}
-    for name, learning_starts in (("collect_random", 10**12), ("collect_actor", 0)):
-        env = make_jaxmarl_env(ENV_ID, n_envs=n_envs, seed=seed, **env_kwargs(n_agents))
-        model = MADDPGK(
-            "MlpPolicy",
-            env,
-            k=k,
-            learning_starts=learning_starts,
-            gradient_steps=0,
-            train_freq=steps,
-            buffer_size=max(PAPER_BUFFER, 2 * steps * n_envs),
-            seed=seed,
-        )
-        model.learn(steps * n_envs, log_interval=n_envs)
-        models[name] = model
-    return models
+    return common.collection_models(
+        lambda: make_jaxmarl_env(ENV_ID, n_envs=n_envs, seed=seed, **env_kwargs(n_agents)), k, steps, seed
+    )
 
 
 def collection(
@@ -473,7 +457,7 @@ def runtime(
     episodes timed per round at every n (default :func:`runtime_episodes`)."""
     from sb3_maddpgk.common.memory import format_bytes
     from wrappers import make_jaxmarl_env
-    from zoo.tables import dims_label
+    from zoo.benchmark.runtime import print_row, timed_rows
 
     rows: list[dict] = []
     for n in agents:
@@ -502,34 +486,15 @@ def runtime(
         for model in models.values():
             model.learn(2 * model.learning_starts)
 
-        def timed(model, steps: int = steps) -> float:
-            start = time.perf_counter()
-            model.learn(steps, reset_num_timesteps=False)
-            return time.perf_counter() - start
-
         probe.reset()
         rng = np.random.default_rng(0)
-        candidates = {algo: (lambda model=model: timed(model)) for algo, model in models.items()}
-        candidates["jaxmarl"] = lambda v=probe, s=steps, r=rng: s / jax_steps_per_second(v, s, r)
-        times = interleaved(candidates, repeats)
-        for name, values in times.items():
-            median, low, high = summary([value * 100 / episodes_timed for value in values])
-            estimate = memory_estimate(name, n, *spaces) if name in models else {}
-            rows.append(
-                {
-                    "n_agents": n,
-                    "algo": name,
-                    "seconds_per_100_episodes": median,
-                    "min": low,
-                    "max": high,
-                    "repeats": repeats,
-                    "episodes_timed": episodes_timed,
-                    "critic_input_dims": dims_label(models[name].policy.critic_input_dims) if name in models else "",
-                    "memory_estimate": format_bytes(sum(estimate.values())) if estimate else "",
-                }
-            )
+        alone = {"jaxmarl": lambda v=probe, s=steps, r=rng: s / jax_steps_per_second(v, s, r)}
+
+        for row in timed_rows(n, models, alone, episodes_timed, repeats):
+            estimate = memory_estimate(row["algo"], n, *spaces) if row["algo"] in models else {}
+            rows.append({**row, "memory_estimate": format_bytes(sum(estimate.values())) if estimate else ""})
             if verbose:
-                print(f"n={n:3d} {name:8s} {median:8.2f} s / 100 episodes (min {low:.2f}, max {high:.2f})", flush=True)
+                print_row(row)
         for model in models.values():
             model.env.close()
         probe.close()

@@ -62,6 +62,55 @@ def _runtime_model(algo: str, n: int, seed: int = 0, overrides: Mapping[str, Any
     return create_model(algo, env, hyperparams, seed=seed)
 
 
+def timed_rows(
+    n: int,
+    models: Mapping[str, Any],
+    alone: Mapping[str, Any],
+    episodes: int,
+    repeats: int,
+) -> list[dict[str, Any]]:
+    """Rows of seconds per 100 episodes at ``n``: each warmed-up model's ``learn()`` over ``episodes`` episodes
+    and each ``alone`` callable (the simulator with random actions; it returns seconds) timed ``repeats`` times,
+    interleaved."""
+    from zoo.benchmark.common import interleaved, summary
+
+    steps = episodes * MAX_CYCLES
+
+    def timed(model) -> float:
+        start = time.perf_counter()
+        model.learn(steps, reset_num_timesteps=False)
+        return time.perf_counter() - start
+
+    candidates = {algo: (lambda model=model: timed(model)) for algo, model in models.items()}
+    candidates.update(alone)
+    rows = []
+    for name, values in interleaved(candidates, repeats).items():
+        median, low, high = summary([value * 100 / episodes for value in values])
+        dims = models[name].policy.critic_input_dims if name in models else {}
+        rows.append(
+            {
+                "n_agents": n,
+                "algo": name,
+                "seconds_per_100_episodes": median,
+                "min": low,
+                "max": high,
+                "repeats": repeats,
+                "episodes_timed": episodes,
+                "critic_input_dims": dims_label(dims),
+            }
+        )
+    return rows
+
+
+def print_row(row: Mapping[str, Any]) -> None:
+    """One timed row as a line: n, the name, the median and its range."""
+    print(
+        f"n={row['n_agents']:3d} {row['algo']:8s} {row['seconds_per_100_episodes']:8.2f} s / 100 episodes "
+        f"(min {row['min']:.2f}, max {row['max']:.2f})",
+        flush=True,
+    )
+
+
 def runtime(
     sizes: Sequence[int],
     episodes: int,
@@ -78,7 +127,6 @@ def runtime(
     :param overrides: hyperparameters instead of ``zoo/hyperparams``' (the same for every algorithm)
     """
     from zoo.benchmark.adapter import bare_steps_per_second
-    from zoo.benchmark.common import interleaved, summary
 
     check_runtime(sizes, episodes, repeats)
     steps = episodes * MAX_CYCLES
@@ -88,31 +136,11 @@ def runtime(
         for model in models.values():
             model.learn(model.learning_starts + MAX_CYCLES * 4)
 
-        def timed(model) -> float:
-            start = time.perf_counter()
-            model.learn(steps, reset_num_timesteps=False)
-            return time.perf_counter() - start
-
-        candidates = {algo: (lambda model=model: timed(model)) for algo, model in models.items()}
-        candidates["mpe2"] = lambda n=n: steps / bare_steps_per_second(n, steps)
-        times = interleaved(candidates, repeats)
-        for name, values in times.items():
-            median, low, high = summary([value * 100 / episodes for value in values])
-            dims = models[name].policy.critic_input_dims if name in models else {}
-            rows.append(
-                {
-                    "n_agents": n,
-                    "algo": name,
-                    "seconds_per_100_episodes": median,
-                    "min": low,
-                    "max": high,
-                    "repeats": repeats,
-                    "episodes_timed": episodes,
-                    "critic_input_dims": dims_label(dims),
-                }
-            )
+        alone = {"mpe2": lambda n=n: steps / bare_steps_per_second(n, steps)}
+        for row in timed_rows(n, models, alone, episodes, repeats):
+            rows.append(row)
             if verbose:
-                print(f"n={n:3d} {name:8s} {median:8.2f} s / 100 episodes (min {low:.2f}, max {high:.2f})", flush=True)
+                print_row(row)
         for model in models.values():
             model.env.close()
     return rows

@@ -34,6 +34,7 @@ import time
 
 import numpy as np
 
+from zoo.benchmark import common
 from zoo.benchmark.common import (
     BENCHMARK_DIR,
     check_device,
@@ -101,29 +102,16 @@ def collect_frozen_steps_per_second(model, steps: int) -> float:
 
 
 def collection_models(n_agents: int, n_envs: int, k: int, steps: int, seed: int = 0, device: str = "cpu"):
-    """The two collecting models, warmed up: one before ``learning_starts`` (random actions), one past it with
-    ``gradient_steps=0`` (actor actions, no updates); each ``learn()`` call collects ``steps`` vec-env steps
-    (``train_freq``: SB3 collects a whole ``train_freq`` per call)."""
-    from sb3_maddpgk import MADDPGK
+    """:func:`zoo.benchmark.common.collection_models` on VMAS's simple_spread."""
     from wrappers import make_vmas_env
 
-    models = {}
-    for name, learning_starts in (("collect_random", 10**12), ("collect_actor", 0)):
-        env = make_vmas_env("simple_spread", n_envs=n_envs, N=n_agents, seed=seed, device=device)
-        model = MADDPGK(
-            "MlpPolicy",
-            env,
-            k=k,
-            learning_starts=learning_starts,
-            gradient_steps=0,
-            train_freq=steps,
-            buffer_size=max(100_000, 2 * steps * n_envs),
-            seed=seed,
-            device=device,
-        )
-        model.learn(steps * n_envs, log_interval=n_envs)
-        models[name] = model
-    return models
+    return common.collection_models(
+        lambda: make_vmas_env("simple_spread", n_envs=n_envs, N=n_agents, seed=seed, device=device),
+        k,
+        steps,
+        seed,
+        device=device,
+    )
 
 
 def throughput(args) -> list[dict]:
