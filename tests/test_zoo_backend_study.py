@@ -83,3 +83,31 @@ def test_equal_wall_clock_takes_each_last_evaluation_before_the_first_finish():
         "maddpg_steps": 0,
         "maddpg_return": -8.0,
     }
+
+
+def test_scale_summary_averages_finished_seeds_and_counts_the_seeds_ahead():
+    def row(algo, seed, gap, score, finished=True):
+        return {"algo": algo, "N": 48, "seed": seed, "finished": finished, "gap_closed": gap, "mpe2_return": score}
+
+    rows = [
+        row("maddpgk", 0, 0.6, -7000.0),
+        row("maddpgk", 1, 0.2, -8000.0),
+        row("maddpg", 0, -0.5, -10000.0),
+        row("maddpg", 1, None, None, finished=False),
+    ]
+    clock = [
+        {"N": 48, "seed": 0, "maddpgk_return": -6000.0, "maddpg_return": -9000.0},
+        {"N": 48, "seed": 1, "maddpgk_return": -8000.0, "maddpg_return": -7000.0},
+        {"N": 48, "seed": 2, "maddpgk_return": -8000.0, "maddpg_return": float("nan")},  # no evaluation yet
+    ]
+    mine, theirs = backend_study.scale_summary(rows, clock)
+    assert (mine["algo"], mine["seeds_finished"], mine["seeds_running"]) == ("maddpgk", 2, 0)
+    assert mine["mpe2_return_mean"] == pytest.approx(-7500.0)
+    assert mine["mpe2_return_std"] == pytest.approx(np.std([-7000.0, -8000.0], ddof=1))
+    assert (mine["gap_closed_mean"], mine["gap_closed_min"]) == pytest.approx((0.4, 0.2))
+    assert mine["gap_closed_seeds"] == "s0:0.60 s1:0.20"
+    assert mine["ahead_of_maddpg_at_equal_wall_clock"] == "1/2"
+    assert mine["minus_maddpg_at_equal_wall_clock"] == pytest.approx(1000.0)
+    assert (theirs["algo"], theirs["seeds_finished"], theirs["seeds_running"]) == ("maddpg", 1, 1)
+    assert np.isnan(theirs["mpe2_return_std"])
+    assert theirs["ahead_of_maddpgk_at_equal_wall_clock"] == "1/2"

@@ -15,8 +15,9 @@ two train alike where the intervals hold 0.
 episodes, seeded as zoo.train's evaluations), beside the no-op, random and reference policies on the same
 episodes; the gap closed is ``(score - no-op) / (reference - no-op)``. Wall-clock: a run's elapsed time at each
 evaluation comes from its ``monitor.csv``; for each seed, the algorithms are compared at the wall-clock time the
-first of them finished, each by its last evaluation before then. A figure of the evaluations against wall-clock
-time goes beside the CSV (``.png``).
+first of them finished, each by its last evaluation before then. Beside the CSV go ``_wall_clock.csv`` (that
+comparison), ``_summary.csv`` (per N and algorithm over seeds: the score, the gap closed, the seeds ahead at
+equal wall-clock) and a figure of the evaluations against wall-clock time (``.png``).
 """
 
 from __future__ import annotations
@@ -239,6 +240,41 @@ def equal_wall_clock(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def scale_summary(rows: Sequence[dict[str, Any]], clock: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per N and algorithm, over its finished seeds: the mpe2 score's mean and standard deviation, the gap closed
+    (mean, lowest, each seed's), and against every other algorithm at equal wall-clock (``clock``, from
+    :func:`equal_wall_clock`) the seeds it was ahead in and the mean difference of the returns there."""
+    out = []
+    for n, algo in sorted({(r["N"], r["algo"]) for r in rows}, key=lambda key: (key[0], key[1] != "maddpgk", key[1])):
+        done = sorted((r for r in rows if (r["N"], r["algo"]) == (n, algo) and r["finished"]), key=lambda r: r["seed"])
+        scores = np.array([r["mpe2_return"] for r in done])
+        gaps = np.array([r["gap_closed"] for r in done])
+        entry: dict[str, Any] = {
+            "N": n,
+            "algo": algo,
+            "seeds_finished": len(done),
+            "seeds_running": sum(1 for r in rows if (r["N"], r["algo"]) == (n, algo) and not r["finished"]),
+            "mpe2_return_mean": float(scores.mean()) if len(done) else math.nan,
+            "mpe2_return_std": float(scores.std(ddof=1)) if len(done) > 1 else math.nan,
+            "gap_closed_mean": float(gaps.mean()) if len(done) else math.nan,
+            "gap_closed_min": float(gaps.min()) if len(done) else math.nan,
+            "gap_closed_seeds": " ".join(f"s{r['seed']}:{r['gap_closed']:.2f}" for r in done),
+        }
+        for other in sorted({r["algo"] for r in rows if r["N"] == n} - {algo}):
+            pairs = [
+                (c[f"{algo}_return"], c[f"{other}_return"])
+                for c in clock
+                if c["N"] == n and f"{algo}_return" in c and f"{other}_return" in c
+            ]
+            pairs = [(a, b) for a, b in pairs if not (math.isnan(a) or math.isnan(b))]
+            entry[f"ahead_of_{other}_at_equal_wall_clock"] = f"{sum(a > b for a, b in pairs)}/{len(pairs)}"
+            entry[f"minus_{other}_at_equal_wall_clock"] = (
+                float(np.mean([a - b for a, b in pairs])) if pairs else math.nan
+            )
+        out.append(entry)
+    return out
+
+
 def _figure(rows: Sequence[dict[str, Any]], path: Path) -> None:
     import matplotlib
 
@@ -298,9 +334,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     clock = equal_wall_clock(rows)
     print()
     print(markdown_table(clock))
+    summary = scale_summary(rows, clock)
+    print()
+    print(markdown_table(summary))
     if args.out:
         write_csv(args.out, rows)
         write_csv(args.out.with_name(args.out.stem + "_wall_clock.csv"), clock)
+        write_csv(args.out.with_name(args.out.stem + "_summary.csv"), summary)
         _figure(rows, args.out.with_suffix(".png"))
     return 0
 
