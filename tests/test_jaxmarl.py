@@ -4,6 +4,8 @@ observations, rewards, episode ends and positions; and the vec env's interface."
 import numpy as np
 import pytest
 
+from sb3_maddpgk.common.vec_env import QuietInfos
+
 pytest.importorskip("jaxmarl")
 
 from wrappers import make_jaxmarl_env, make_mpe_parallel_env  # noqa: E402
@@ -205,6 +207,7 @@ def test_quiet_steps_share_one_read_only_info_and_team_reward_still_adds_its_own
     _, _, dones, infos = venv.step(np.zeros((COPIES, 3), dtype=np.int64))
     assert not dones.any()
     assert all(info is infos[0] for info in infos)  # no new dicts for the garbage collector on most steps
+    assert type(infos) is QuietInfos  # and the algorithm skips SB3's pass over them
     with pytest.raises(TypeError):
         infos[0]["mine"] = 1
     team = TeamReward(venv)
@@ -213,6 +216,28 @@ def test_quiet_steps_share_one_read_only_info_and_team_reward_still_adds_its_own
     assert rewards.shape == (COPIES,)
     np.testing.assert_allclose(team_infos[1]["agent_rewards"].sum(), rewards[1], rtol=1e-6)
     assert "agent_rewards" not in infos[0]
+
+
+def test_the_algorithm_records_every_episode_and_reads_infos_only_where_one_ended(monkeypatch):
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+    from sb3_maddpgk import MADDPGK
+    from tests.conftest import tiny
+
+    read = []
+    update = OffPolicyAlgorithm._update_info_buffer
+
+    def reading(self, infos, dones=None):
+        read.append(dones.copy())
+        update(self, infos, dones)
+
+    monkeypatch.setattr(OffPolicyAlgorithm, "_update_info_buffer", reading)
+    venv = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=2, N=3)
+    model = MADDPGK("MlpPolicy", venv, seed=0, **tiny(learning_starts=10**6))
+    model.learn(50 * COPIES)  # two episodes of each copy, all ending at the same steps
+    assert len(read) == 2 and all(dones.all() for dones in read)
+    assert len(model.ep_info_buffer) == 2 * COPIES
+    assert all(info["l"] == 25 and np.isfinite(info["r"]) for info in model.ep_info_buffer)
 
 
 def test_env_state_round_trip_goes_on_exactly(tmp_path):

@@ -40,7 +40,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 
 from sb3_maddpgk.common.agent_groups import AgentGroups
 from sb3_maddpgk.common.checks import check_int
-from sb3_maddpgk.common.vec_env import MultiAgentVecEnv
+from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, QuietInfos
 from wrappers.mpe import check_env_kwargs
 from wrappers.registry import resolve_env
 
@@ -559,7 +559,7 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
         rewards = np.array(reward)
         obs_np = np.array(obs)
         if not dones.any():
-            return obs_np, rewards, dones.copy(), [self._quiet_info] * self.num_envs
+            return obs_np, rewards, dones.copy(), QuietInfos([self._quiet_info] * self.num_envs)
         return obs_np, rewards, dones.copy(), self._ended_infos(dones, last_obs, last_positions, returns, lengths)
 
     def _ended_infos(self, dones, last_obs, last_positions, returns, lengths) -> list[Any]:

@@ -21,6 +21,9 @@ agent reached a terminal state), and ``final_positions`` (the agents' positions 
 (``r``: team return, the sum over agents; ``l``: length; ``t``: seconds since the vec env started;
 ``agent_returns``: ``[n_agents]``; ``group_returns``: group name -> the sum of its agents' returns).
 Truncation (a time limit such as MPE's ``max_cycles``) is reported as truncation, never as termination.
+
+A vec env may return its infos as :class:`QuietInfos` on a step where no episode ended: the algorithm then
+skips SB3's per-copy pass over them for episode statistics.
 """
 
 from __future__ import annotations
@@ -51,6 +54,14 @@ def has_mpe_world(env) -> bool:
     """Whether ``env`` has an mpe2-style simulator world whose agents carry ``state.p_pos``."""
     world = getattr(getattr(env, "unwrapped", env), "world", None)
     return world is not None and hasattr(world, "agents")
+
+
+class QuietInfos(list):
+    """A step's infos, one per copy, none of which holds SB3's ``episode`` or ``is_success`` (no episode ended):
+    what SB3's ``_update_info_buffer`` would read from them is nothing, so the algorithm skips that pass over
+    every copy's info. A plain list otherwise; a wrapper that builds a new list of infos makes it plain again."""
+
+    __slots__ = ()
 
 
 def _no_positions_error(agent: str) -> ValueError:

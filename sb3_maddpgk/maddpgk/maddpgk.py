@@ -40,7 +40,7 @@ from sb3_maddpgk.common.memory import require_memory
 from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
 from sb3_maddpgk.common.persistence import PersistenceMixin
 from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
-from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, as_multi_agent_vec_env
+from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, QuietInfos, as_multi_agent_vec_env
 from sb3_maddpgk.maddpgk.numpy_actors import NumpyActors
 from sb3_maddpgk.maddpgk.numpy_actors import supported as numpy_actors_supported
 from sb3_maddpgk.maddpgk.policies import MADDPGKPolicy
@@ -399,6 +399,13 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
             return copy
         self._actor_copy = NumpyActors(self.policy) if numpy_actors_supported(self.policy) else None
         return self._actor_copy
+
+    def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
+        """SB3's episode statistics from a step's infos, except where the vec env marks them as holding none
+        (:class:`~sb3_maddpgk.common.vec_env.QuietInfos`: no episode ended in any copy)."""
+        if type(infos) is QuietInfos:
+            return
+        super()._update_info_buffer(infos, dones)
 
     def _store_transition(
         self,
