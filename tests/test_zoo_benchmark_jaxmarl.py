@@ -86,3 +86,22 @@ def test_settings_and_update_periods():
     assert bench.timed_steps(3, 1024) == 100 and bench.timed_steps(48, 128) == 25
     assert bench.learn_steps("jaxmarl", 48, 64) == 25 and bench.learn_steps("mpe2", 100, 1) == 100
     assert bench.env_kwargs(3) == {"N": 3} and bench.env_kwargs(12, bounded_from=12)["num_agent_neighbors"] == 2
+
+
+def test_the_figure_has_the_panels_of_the_parts_run(tmp_path, monkeypatch):
+    panels = []
+    save = bench.save_figure
+    monkeypatch.setattr(bench, "save_figure", lambda figure, *a: panels.append(len(figure.axes)) or save(figure, *a))
+    learn = [
+        {"part": "learn", "mode": mode, "n_agents": n, "n_envs": envs, "steps_per_s": 10.0, "min": 9.0, "max": 11.0}
+        for n in (48, 100)
+        for mode, envs in (("learn_jaxmarl", 64), ("learn_mpe2", 1))
+    ]
+    collection = [
+        {"part": "collection", "mode": mode, "n_agents": 3, "n_envs": 2, "steps_per_s": 5.0, "min": 4.0, "max": 6.0}
+        | {"ratio": 1.0, "ratio_min": 0.9, "ratio_max": 1.1}
+        for mode in bench.MODES
+    ]
+    for i, rows in enumerate((learn, collection, collection + learn)):
+        assert _png(bench.plot(rows, str(tmp_path / f"{i}.png"), "machine: test"))
+    assert panels == [1, 2, 3]

@@ -294,10 +294,21 @@ def learn_versus_mpe2(
 
 
 def plot(rows: Sequence[Mapping[str, Any]], path: str, machine: str) -> str:
-    """Collection against the backend alone (env-steps/s and ratio per setting), and ``learn()`` per N."""
-    figure, axes = new_figure(3, width=4.6)
-    styles = {"jax_step": "k", "vec_env": "C0", "collect_random": "C1", "collect_actor": "C2"}
+    """Collection against the backend alone (env-steps/s and ratio per setting), and ``learn()`` per N: the panels
+    of the parts ``rows`` hold."""
     settings = list(dict.fromkeys((r["n_agents"], r["n_envs"]) for r in rows if r["part"] == "collection"))
+    learn = [r for r in rows if r["part"] == "learn"]
+    figure, axes = new_figure(max(1, 2 * bool(settings) + bool(learn)), width=4.6)
+    axes = list(np.atleast_1d(axes))
+    if settings:
+        _plot_collection(axes[:2], rows, settings)
+    if learn:
+        _plot_learn(axes[-1], learn)
+    return save_figure(figure, path, machine)
+
+
+def _plot_collection(axes, rows: Sequence[Mapping[str, Any]], settings: Sequence[tuple[int, int]]) -> None:
+    styles = {"jax_step": "k", "vec_env": "C0", "collect_random": "C1", "collect_actor": "C2"}
     width = 0.8 / max(len(MODES), 1)
     for i, mode in enumerate(MODES):
         line = [
@@ -332,22 +343,22 @@ def plot(rows: Sequence[Mapping[str, Any]], path: str, machine: str) -> str:
     axes[1].set_title("collection / the backend stepping alone", fontsize=9)
     axes[0].legend(fontsize=7)
     axes[1].legend(fontsize=7)
-    learn = [r for r in rows if r["part"] == "learn"]
+
+
+def _plot_learn(ax, learn: Sequence[Mapping[str, Any]]) -> None:
     for name, color, label in (("learn_jaxmarl", "C3", "jaxmarl"), ("learn_mpe2", "C0", "mpe2")):
         mine = sorted((r for r in learn if r["mode"] == name), key=lambda r: r["n_agents"])
         if not mine:
             continue
         n = [r["n_agents"] for r in mine]
-        axes[2].plot(
+        ax.plot(
             n, [r["steps_per_s"] for r in mine], marker="o", color=color, label=f"{label} ({mine[0]['n_envs']} envs)"
         )
-        axes[2].fill_between(n, [r["min"] for r in mine], [r["max"] for r in mine], color=color, alpha=0.2, lw=0)
-    if learn:
-        log_log(axes[2], [r["n_agents"] for r in learn])
-        axes[2].legend(fontsize=7)
-    axes[2].set(xlabel="N agents", ylabel="learn() env-steps / s")
-    axes[2].set_title("learn(), one gradient step per 100 transitions", fontsize=9)
-    return save_figure(figure, path, machine)
+        ax.fill_between(n, [r["min"] for r in mine], [r["max"] for r in mine], color=color, alpha=0.2, lw=0)
+    log_log(ax, [r["n_agents"] for r in learn])
+    ax.legend(fontsize=7)
+    ax.set(xlabel="N agents", ylabel="learn() env-steps / s")
+    ax.set_title("learn(), one gradient step per 100 transitions", fontsize=9)
 
 
 # the runtime figure -------------------------------------------------------------------------------------------
