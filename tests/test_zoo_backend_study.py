@@ -111,3 +111,21 @@ def test_scale_summary_averages_finished_seeds_and_counts_the_seeds_ahead():
     assert (theirs["algo"], theirs["seeds_finished"], theirs["seeds_running"]) == ("maddpg", 1, 1)
     assert np.isnan(theirs["mpe2_return_std"])
     assert theirs["ahead_of_maddpgk_at_equal_wall_clock"] == "1/2"
+
+
+def test_references_are_read_from_the_other_algorithms_run_of_the_same_seed(tmp_path):
+    import json
+
+    name = "simple_spread_v4_N48_s1"
+    kwargs = {"N": 48, "num_agent_neighbors": 2}
+    mine, theirs, other_seed = (tmp_path / a / n for a, n in (("maddpg", name), ("maddpgk", name), ("x", "s2")))
+    for path in (mine, theirs, other_seed):
+        path.mkdir(parents=True)
+    references = {"no-op": -9.0, "random": -10.0, "reference": -6.0}
+    saved = {"mean": -7.0, "std": 1.0, "references": references, "env_kwargs": kwargs}
+    (theirs / "mpe2_final_10.json").write_text(json.dumps(saved))
+    (other_seed / "mpe2_final_10.json").write_text(json.dumps({**saved, "references": {}}))
+    assert backend_study._saved_references(mine, 10, kwargs) == references
+    assert backend_study._saved_references(mine, 20, kwargs) is None  # other episodes
+    assert backend_study._saved_references(mine, 10, {"N": 24}) is None  # other arguments
+    assert backend_study._saved_references(theirs, 10, kwargs) is None  # its own is not another's

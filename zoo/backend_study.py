@@ -144,6 +144,20 @@ def _score_on_mpe2(run: Path, algo: str, episodes: int) -> tuple[float, float, d
     return scored
 
 
+def _saved_references(run: Path, episodes: int, env_kwargs: dict[str, Any]) -> dict[str, float] | None:
+    """The references another algorithm's run of the same seed and environment arguments scored on the same
+    ``episodes`` episodes (its ``mpe2_final_<episodes>.json``), else None."""
+    import json
+
+    for other in sorted(run.parent.parent.glob(f"*/{run.name}/mpe2_final_{episodes}.json")):
+        if other.parent == run:
+            continue
+        saved = json.loads(other.read_text())
+        if saved.get("env_kwargs") == env_kwargs:
+            return saved["references"]
+    return None
+
+
 def _score_on_mpe2_now(run: Path, algo: str, episodes: int) -> tuple[float, float, dict[str, float], dict[str, Any]]:
     import torch as th
 
@@ -165,6 +179,9 @@ def _score_on_mpe2_now(run: Path, algo: str, episodes: int) -> tuple[float, floa
 
     model = ALGO_CLASSES[algo].load(model_file, device="cpu")
     mean, std = evaluate_policy(model, env(), n_eval_episodes=episodes, deterministic=True)
+    references = _saved_references(run, episodes, env_kwargs)
+    if references is not None:
+        return float(mean), float(std), references, env_kwargs
     references = {}
     for name, make in (
         ("no-op", lambda e: NoOpPolicy(e)),
