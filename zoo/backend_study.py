@@ -23,7 +23,6 @@ equal wall-clock) and a figure of the evaluations against wall-clock time (``.pn
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import sys
 from collections.abc import Sequence
@@ -35,7 +34,7 @@ from scipy import stats
 
 from zoo.plots.load import load_evaluations
 from zoo.plots.statistics import difference_interval
-from zoo.runs import load_run_config
+from zoo.runs import load_monitor, load_run_config
 from zoo.tables import markdown_table, write_csv
 
 CONFIDENCE = 0.95
@@ -118,14 +117,10 @@ def equivalence(root: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]
 def wall_clock(run: Path, timesteps: np.ndarray) -> np.ndarray:
     """Elapsed seconds of ``run`` when it reached each of ``timesteps``, from its ``monitor.csv`` (one row per
     finished episode of one copy, ``t`` its end since the start)."""
-    with open(run / "monitor.csv") as f:
-        rows = list(csv.reader(line for line in f if not line.startswith("#")))
-    header, data = rows[0], rows[1:]
-    t = np.array([float(r[header.index("t")]) for r in data])
-    lengths = np.array([int(r[header.index("l")]) for r in data])
-    steps = np.cumsum(lengths)
-    index = np.searchsorted(steps, timesteps, side="left").clip(0, len(t) - 1)
-    return t[index]
+    episodes = load_monitor(run / "monitor.csv")
+    steps = np.cumsum(episodes["l"])
+    index = np.searchsorted(steps, timesteps, side="left").clip(0, len(episodes["t"]) - 1)
+    return episodes["t"][index]
 
 
 def _score_on_mpe2(run: Path, algo: str, episodes: int) -> tuple[float, float, dict[str, float], dict[str, Any]]:
