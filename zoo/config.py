@@ -131,6 +131,13 @@ BACKENDS = ("mpe2", "jaxmarl")
 """Values of ``backend``: the simulator the training env runs on (:func:`zoo.experiment.make_train_env`);
 evaluation is on mpe2 either way."""
 
+
+def check_backend_name(backend: str) -> None:
+    """Raise ValueError unless ``backend`` is one of :data:`BACKENDS`, naming the value and the choices."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; expected one of {list(BACKENDS)}")
+
+
 ACTIVATIONS: dict[str, type[th.nn.Module]] = {
     "ReLU": th.nn.ReLU,
     "Tanh": th.nn.Tanh,

@@ -65,7 +65,7 @@ from sb3_maddpgk.common.evaluation import evaluate_policy
 from sb3_maddpgk.common.vec_env import MultiAgentVecEnv
 from wrappers.mpe import make_mpe_env
 from wrappers.task_metrics import BenchmarkRecorder, has_benchmark
-from zoo.config import BACKENDS, env_arg
+from zoo.config import BACKENDS, check_backend_name, env_arg
 from zoo.runs import kwargs_label
 from zoo.sweep import parse_grid
 from zoo.tables import markdown_table, write_csv
@@ -345,8 +345,7 @@ def check_backend(backend: str, env_id: str, env_kwargs: Mapping[str, Any]) -> N
 
     :raises ValueError: an unknown backend, or arguments it does not take, naming them
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; expected one of {list(BACKENDS)}")
+    check_backend_name(backend)
     if backend == "jaxmarl":
         from wrappers.jaxmarl import task_arguments
 

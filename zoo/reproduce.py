@@ -117,6 +117,7 @@ from sb3_maddpgk.common.schedule import update_schedule
 from zoo import estimate, sweep
 from zoo.checks import check_ints
 from zoo.config import BACKENDS as SIMULATORS
+from zoo.config import check_backend_name
 from zoo.figure_plan import MAX_CYCLES, Budget, FigureSpec, Plan, Variant, check_sizes
 from zoo.references import load_references
 from zoo.report import REFERENCES_CSV, THRESHOLD_GAP, write_figure
@@ -396,8 +397,7 @@ def plan(
         raise ValueError(f"observations must be a non-empty list from {list(OBSERVATIONS)}, got {observations!r}")
     if episodes is not None:
         check_int("episodes", episodes)
-    if backend not in SIMULATORS:
-        raise ValueError(f"unknown backend {backend!r}; expected one of {list(SIMULATORS)}")
+    check_backend_name(backend)
     if n_envs is not None:
         check_int("n_envs", n_envs)
         if backend != "jaxmarl":
