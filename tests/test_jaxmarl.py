@@ -284,3 +284,101 @@ def test_importing_jaxmarl_keeps_the_callers_streams_and_prints_nothing():
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert result.stdout.strip() == "True ''", result.stdout + result.stderr
+
+
+def _buffer_rows(model):
+    return model.replay_buffer.size(), model.replay_buffer.pos
+
+
+def test_stores_run_while_the_next_step_computes_and_fill_the_buffer_as_writing_at_once(monkeypatch):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_maddpgk import MADDPGK
+    from sb3_maddpgk.maddpgk.maddpgk import MADDPGK as Algorithm
+    from tests.conftest import tiny
+    from wrappers.jaxmarl import JaxMarlVecEnv
+
+    class Rows(BaseCallback):
+        """The buffer's rows at every step, and what the step returned."""
+
+        def _init_callback(self):
+            self.seen, self.steps = [], []
+
+        def _on_step(self):
+            self.seen.append(_buffer_rows(self.model))
+            step = {name: self.locals[name].copy() for name in ("new_obs", "rewards", "dones")}
+            self.steps.append({**step, "positions": self.model.env.positions()})
+            return True
+
+    during_step = []
+    write = Algorithm._write_pending_transition
+
+    def recording(self):
+        if self._pending_transition is not None:
+            during_step.append(self.env._in_flight is not None)  # a step dispatched and not yet waited for
+        write(self)
+
+    monkeypatch.setattr(Algorithm, "_write_pending_transition", recording)
+    models, rows = [], []
+    for asynchronous in (True, False):
+        venv = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=5, N=3)
+        model = MADDPGK("MlpPolicy", venv, k=1, seed=0, **tiny(learning_starts=30, train_freq=10))
+        callback = Rows()
+        with monkeypatch.context() as patch:
+            # a synchronous backend: each step is written when it is stored
+            patch.setattr(JaxMarlVecEnv, "steps_asynchronously", asynchronous)
+            model.learn(70 * COPIES, callback=callback)  # random steps, the actors' steps, updates, episode ends
+        models.append(model)
+        rows.append(callback.seen)
+        steps = callback.steps
+    # 7 rollouts of 10 steps: each rollout's last step is written as it returns, the others during the next step
+    assert during_step.count(True) == 63 and during_step.count(False) == 7
+    overlapped, immediate = models
+    assert rows[0] == rows[1]  # each callback saw the same transitions stored
+    assert _buffer_rows(overlapped) == _buffer_rows(immediate) == (70, 70)
+    stored = overlapped.replay_buffer.storage
+    for t, step in enumerate(steps):  # each row holds its own step, from what the env returned
+        np.testing.assert_array_equal(stored["rewards"][t], step["rewards"])
+        if t + 1 < len(steps):
+            np.testing.assert_array_equal(stored["observations"][t + 1], step["new_obs"])
+            np.testing.assert_array_equal(stored["neighbors"][t + 1], overlapped.search(step["positions"]))
+        if not step["dones"].any():
+            np.testing.assert_array_equal(stored["next_observations"][t], step["new_obs"])
+            np.testing.assert_array_equal(stored["next_neighbors"][t], overlapped.search(step["positions"]))
+    for name, stored in immediate.replay_buffer.storage.items():
+        np.testing.assert_array_equal(overlapped.replay_buffer.storage[name], stored, err_msg=name)
+    np.testing.assert_array_equal(overlapped._last_neighbors, immediate._last_neighbors)
+    for a, b in zip(overlapped.policy.parameters(), immediate.policy.parameters(), strict=True):
+        np.testing.assert_array_equal(a.detach().numpy(), b.detach().numpy())
+    assert overlapped._pending_transition is None and overlapped.env._while_stepping is None
+
+
+def test_work_while_stepping_runs_once_and_a_failure_leaves_the_env_at_its_last_step():
+    venv = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=6, N=3)
+    twin = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=6, N=3)
+    venv.reset()
+    twin.reset()
+    ran = []
+    venv.while_stepping(lambda: ran.append(venv._in_flight is not None))
+    actions = np.ones((COPIES, 3), dtype=np.int64)
+    venv.step(actions)
+    venv.step(actions)
+    assert ran == [True]  # once, while the step was computing
+
+    def fail():
+        raise OSError("disk full")
+
+    venv.while_stepping(fail)
+    with pytest.raises(OSError, match="disk full"):
+        venv.step(actions)
+    twin.step(actions)
+    twin.step(actions)
+    for x, y in zip(venv.step(actions)[:3], twin.step(actions)[:3]):  # the failed step left no trace
+        np.testing.assert_array_equal(x, y)
+    venv.while_stepping(fail)
+    venv.while_stepping(None)  # cancelled
+    venv.step(actions)
+    with pytest.raises(TypeError, match="callable or None, got int"):
+        venv.while_stepping(3)
+    with pytest.raises(RuntimeError, match="step_wait"):
+        venv.step_wait()

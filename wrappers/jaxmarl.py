@@ -478,6 +478,8 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
     """All copies of one task on JaxMARL as a :class:`MultiAgentVecEnv` (see the module doc and
     :func:`make_jaxmarl_env`)."""
 
+    steps_asynchronously = True  # step_async dispatches the jitted step; step_wait waits for its outputs
+
     def __init__(self, model: _Model, n_envs: int, device=None, group_of: Mapping[str, str] | None = None):
         self.model = model
         jax = model.jax
@@ -504,7 +506,7 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
         self._carry = None
         self._obs = None
         self._current_positions = None
-        self._actions = None
+        self._in_flight = None
         self._entropy = int(np.random.SeedSequence().entropy % (2**63))
 
     # randomness ------------------------------------------------------------------------------------------
@@ -533,6 +535,7 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
         t = jax.device_put(jnp.zeros(self.num_envs, dtype=jnp.int32), self.device)
         returns = jax.device_put(jnp.zeros((self.num_envs, self.n_agents), dtype=jnp.float32), self.device)
         self._carry = (keys, state, t, returns)
+        self._in_flight = None
         self._obs = obs
         self._current_positions = None
         self._reset_seeds()
@@ -547,10 +550,18 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
         dtype = np.float32 if self.continuous_actions else np.int32
         if self.continuous_actions and actions.ndim == 3 and actions.shape[2] != 5:
             actions = actions[:, :, :5]
-        self._actions = np.ascontiguousarray(actions, dtype=dtype)
+        # JAX dispatches the jitted step and returns at once: it computes until step_wait reads its outputs
+        self._in_flight = self.model.step_batch(*self._carry, np.ascontiguousarray(actions, dtype=dtype))
 
     def step_wait(self):
-        carry, out = self.model.step_batch(*self._carry, self._actions)
+        if self._in_flight is None:
+            raise RuntimeError("step_wait() without a step_async() before it")
+        try:
+            self._run_while_stepping()
+        except BaseException:
+            self._in_flight = None  # the step is dropped: the env stays at the state of its last step
+            raise
+        (carry, out), self._in_flight = self._in_flight, None
         self._carry = carry
         obs, reward, done, last_obs, last_positions, returns, lengths, positions = out
         self._obs = obs
@@ -647,6 +658,7 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
         t = jnp.asarray(np.array([r["t"] for r in rows], dtype=np.int32))
         returns = jnp.asarray(np.stack([r["returns"] for r in rows]).astype(np.float32))
         self._carry = jax.device_put((keys, state, t, returns), self.device)
+        self._in_flight = None
         self._obs = self.model.obs_batch(state)
         self._current_positions = None
 
@@ -658,6 +670,7 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
 
     def close(self) -> None:
         self._carry = None
+        self._in_flight = None
         self._current_positions = None
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:

@@ -233,6 +233,7 @@ class VmasVecEnv(MultiAgentVecEnv):
         return [actions[:, i, :width] for i, width in enumerate(self._act_widths)]
 
     def step_wait(self):
+        self._run_while_stepping()
         with self._own_random_state():
             obs, rewards, terminated, truncated, agent_infos = self.env.step(self._agent_actions(self._actions))
         obs_t = self._stack_obs(obs)

@@ -23,7 +23,10 @@ agent reached a terminal state), and ``final_positions`` (the agents' positions 
 Truncation (a time limit such as MPE's ``max_cycles``) is reported as truncation, never as termination.
 
 A vec env may return its infos as :class:`QuietInfos` on a step where no episode ended: the algorithm then
-skips SB3's per-copy pass over them for episode statistics.
+skips SB3's per-copy pass over them for episode statistics. One whose step computes between ``step_async`` and
+``step_wait`` (:attr:`MultiAgentVecEnv.steps_asynchronously`: worker processes, a jitted step JAX dispatches)
+runs the work given to :meth:`MultiAgentVecEnv.while_stepping` meanwhile: the algorithm writes each step to its
+replay buffer during the next.
 """
 
 from __future__ import annotations
@@ -203,11 +206,34 @@ class MultiAgentVecEnv(VecEnv):
 
     agent_groups: AgentGroups
 
+    steps_asynchronously = False
+    """Whether the step started by ``step_async`` computes while the caller goes on, until ``step_wait`` (copies
+    in worker processes, a jitted step dispatched to JAX): work given to :meth:`while_stepping` then overlaps it."""
+
     def __init__(self, num_envs: int, agent_groups: AgentGroups):
         self.agent_groups = agent_groups
         observation_space, action_space = stacked_spaces(agent_groups)
         super().__init__(num_envs, observation_space, action_space)
         self.has_positions = False
+        self._while_stepping: Callable[[], None] | None = None
+
+    def while_stepping(self, work: Callable[[], None] | None) -> None:
+        """Run ``work()`` once, during the next step: after ``step_async`` has started it, before ``step_wait``
+        waits for it (where :attr:`steps_asynchronously`, the two overlap). ``None`` cancels work not yet run.
+
+        If ``work`` raises, the step's ``step_wait`` raises that error; the env stays usable.
+        """
+        if work is not None and not callable(work):
+            raise TypeError(f"while_stepping takes a callable or None, got {type(work).__name__}")
+        self._while_stepping = work
+
+    def _run_while_stepping(self) -> None:
+        """Run (and forget) the work given to :meth:`while_stepping`, if any: each backend's ``step_wait`` calls
+        this before it waits for the step."""
+        work = getattr(self, "_while_stepping", None)
+        if work is not None:
+            self._while_stepping = None
+            work()
 
     @property
     def possible_agents(self) -> list[str]:
@@ -244,6 +270,7 @@ class MultiAgentVecEnv(VecEnv):
 
     def step(self, actions: np.ndarray):
         self.step_async(actions)
+        self._run_while_stepping()  # for a subclass whose step_wait does not
         return self.step_wait()
 
     _VEC_STATE = ("_seeds", "_options", "has_positions", "reset_infos")
@@ -353,6 +380,7 @@ class PettingZooVecEnv(MultiAgentVecEnv):
         self._actions = self.check_actions(actions)
 
     def step_wait(self):
+        self._run_while_stepping()
         results = [adapter.step(a) for adapter, a in zip(self.adapters, self._actions)]
         return _stack_step(results)
 
@@ -571,6 +599,8 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
         modules and makes the env, always waits as long as the workers live.
     """
 
+    steps_asynchronously = True  # the workers step between step_async and step_wait
+
     def __init__(
         self,
         env_fns: Sequence[Callable[[], Any]],
@@ -782,9 +812,12 @@ class SubprocPettingZooVecEnv(MultiAgentVecEnv):
 
     def step_wait(self):
         self._check_usable()
-        self.waiting = False
-        results = self._receive("step", range(self.num_envs))
-        self._positions_cache = [positions for _, positions in results]
+        try:
+            self._run_while_stepping()  # while the workers step
+        finally:
+            self.waiting = False
+            results = self._receive("step", range(self.num_envs))
+            self._positions_cache = [positions for _, positions in results]
         return _stack_step([step for step, _ in results])
 
     def _positions(self) -> np.ndarray | None:

@@ -209,6 +209,7 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         self.sb3_maddpgk_save_format = self.SAVE_FORMAT
         self.agent_groups: AgentGroups | None = env.agent_groups if env is not None else None
         self._last_neighbors: np.ndarray | None = None
+        self._pending_transition: tuple | None = None
         self.numpy_actors = bool(numpy_actors)
         self.check_finite = bool(check_finite)
         self._actor_copy: NumpyActors | None = None
@@ -297,6 +298,7 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
             "search",
             "_static_neighbors",
             "_last_neighbors",
+            "_pending_transition",
             "_actor_copy",
             "_gather_workspace",
             "_stop_requested",
@@ -418,7 +420,13 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
     ) -> None:
         """Store the step with the neighbour sets of the current and the next state; where an episode ended,
         the next state is its true last one (``terminal_observation``, ``final_positions``), not the reset one,
-        and only termination (not truncation) is stored as done."""
+        and only termination (not truncation) is stored as done.
+
+        On an env that :attr:`~sb3_maddpgk.common.vec_env.MultiAgentVecEnv.steps_asynchronously`, the neighbour
+        search and the buffer write run during the next step, while the env computes it
+        (:meth:`~sb3_maddpgk.common.vec_env.MultiAgentVecEnv.while_stepping`); the buffer then holds the same
+        transitions in the same order at every callback's ``on_step`` and whenever ``collect_rollouts`` returns.
+        """
         n_envs, n_agents = self.n_envs, self.agent_groups.n_agents
         if self.check_finite:
             self._check_step_finite(new_obs, reward, dones, infos)
@@ -438,13 +446,44 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
                     next_positions[e] = infos[e]["final_positions"]
                 terminated[e] = infos[e]["terminated"]
                 truncated[e] = infos[e]["truncated"]
-        next_neighbors = self._neighbors(next_positions)
-        replay_buffer.add(  # type: ignore[call-arg]
-            self._last_obs, next_obs, buffer_action, reward, terminated, truncated, self._last_neighbors, next_neighbors
-        )
+        transition = (replay_buffer, self._last_obs, next_obs, buffer_action, reward, terminated, truncated)
+        reset_positions = positions if len(done_envs) else None
         self._last_obs = new_obs
+        self._write_pending_transition()  # one the env's step did not run (a vec env that never calls it)
+        if getattr(type(self.env), "steps_asynchronously", False):
+            self._pending_transition = (transition, next_positions, reset_positions)
+            self.env.while_stepping(self._write_pending_transition)
+        else:
+            self._write_transition(transition, next_positions, reset_positions)
+
+    def _write_transition(self, transition: tuple, next_positions, reset_positions) -> None:
+        """Add one step to the buffer with the neighbour sets of its state and next state, and keep those of
+        the state the agents act from next (``reset_positions`` where some episode ended and was reset)."""
+        replay_buffer, *arrays = transition
+        next_neighbors = self._neighbors(next_positions)
+        replay_buffer.add(*arrays, self._last_neighbors, next_neighbors)  # type: ignore[call-arg]
         if self._dynamic_neighbors:
-            self._last_neighbors = next_neighbors if not len(done_envs) else self._neighbors(positions)
+            self._last_neighbors = next_neighbors if reset_positions is None else self._neighbors(reset_positions)
+
+    def _write_pending_transition(self) -> None:
+        """Write the step :meth:`_store_transition` left to run during the next env step, if it has not run."""
+        pending, self._pending_transition = self._pending_transition, None
+        if pending is not None:
+            self._write_transition(*pending)
+
+    def collect_rollouts(
+        self, env, callback, train_freq, replay_buffer, action_noise=None, learning_starts=0, log_interval=None
+    ):
+        """SB3's (see :meth:`PersistenceMixin.collect_rollouts`); every step it collected is in the replay buffer
+        when it returns, or raises."""
+        try:
+            return super().collect_rollouts(
+                env, callback, train_freq, replay_buffer, action_noise, learning_starts, log_interval
+            )
+        finally:
+            if self._pending_transition is not None:
+                env.while_stepping(None)
+                self._write_pending_transition()
 
     def _check_step_finite(self, new_obs, reward, dones, infos) -> None:
         """``check_finite``: the first NaN or inf of what the env returned."""
