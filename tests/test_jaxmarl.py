@@ -235,9 +235,54 @@ def test_the_algorithm_records_every_episode_and_reads_infos_only_where_one_ende
     venv = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=2, N=3)
     model = MADDPGK("MlpPolicy", venv, seed=0, **tiny(learning_starts=10**6))
     model.learn(50 * COPIES)  # two episodes of each copy, all ending at the same steps
-    assert len(read) == 2 and all(dones.all() for dones in read)
+    assert read == []  # the vec env's infos say which copies ended: SB3's pass over every copy never runs
     assert len(model.ep_info_buffer) == 2 * COPIES
     assert all(info["l"] == 25 and np.isfinite(info["r"]) for info in model.ep_info_buffer)
+
+
+def test_stacked_episode_ends_store_and_record_as_each_copys_info_does(monkeypatch):
+    from sb3_maddpgk import MADDPGK
+    from sb3_maddpgk.common.vec_env import EndedInfos
+    from tests.conftest import tiny
+    from wrappers.jaxmarl import JaxMarlVecEnv
+
+    ended = JaxMarlVecEnv._ended_infos
+    kinds = []
+
+    def ended_infos(plain):
+        def make(self, *args):
+            infos = ended(self, *args)
+            kinds.append(type(infos))
+            return list(infos) if plain else infos
+
+        return make
+
+    models = []
+    for plain in (False, True):
+        with monkeypatch.context() as patch:
+            patch.setattr(JaxMarlVecEnv, "_ended_infos", ended_infos(plain))
+            venv = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=8, N=3)
+            model = MADDPGK("MlpPolicy", venv, k=1, seed=0, stats_window_size=3, **tiny(learning_starts=40))
+            model.learn(75 * COPIES)  # three episode ends of both copies: the window keeps the last 3 episodes
+        models.append(model)
+    assert kinds == [EndedInfos] * 6
+    stacked, plain = models
+    assert len(stacked.ep_info_buffer) == len(plain.ep_info_buffer) == 3
+    for ours, theirs in zip(stacked.ep_info_buffer, plain.ep_info_buffer):  # the same episodes ("t" is the clock's)
+        assert ours.keys() == theirs.keys() and (ours["r"], ours["l"]) == (theirs["r"], theirs["l"])
+        np.testing.assert_array_equal(ours["agent_returns"], theirs["agent_returns"])
+        assert ours["group_returns"] == theirs["group_returns"]
+    for name, rows in plain.replay_buffer.storage.items():
+        np.testing.assert_array_equal(stacked.replay_buffer.storage[name], rows, err_msg=name)
+    venv = make_jaxmarl_env("simple_spread_v4", n_envs=COPIES, seed=8, N=3)
+    venv.reset()
+    for _ in range(25):
+        *_, infos = venv.step(np.zeros((COPIES, 3), dtype=np.int64))
+    np.testing.assert_array_equal(infos.finished, np.arange(COPIES))
+    for row, e in enumerate(infos.finished):
+        np.testing.assert_array_equal(infos.terminal_observations[row], infos[e]["terminal_observation"])
+        np.testing.assert_array_equal(infos.final_positions[row], infos[e]["final_positions"])
+        assert infos.truncated[row].all() and not infos.terminated[row].any() and "is_success" not in infos[e]
 
 
 def test_env_state_round_trip_goes_on_exactly(tmp_path):

@@ -40,7 +40,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 
 from sb3_maddpgk.common.agent_groups import AgentGroups
 from sb3_maddpgk.common.checks import check_int
-from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, QuietInfos
+from sb3_maddpgk.common.vec_env import EndedInfos, MultiAgentVecEnv, QuietInfos
 from wrappers.mpe import check_env_kwargs
 from wrappers.registry import resolve_env
 
@@ -573,10 +573,11 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
             return obs_np, rewards, dones.copy(), QuietInfos([self._quiet_info] * self.num_envs)
         return obs_np, rewards, dones.copy(), self._ended_infos(dones, last_obs, last_positions, returns, lengths)
 
-    def _ended_infos(self, dones, last_obs, last_positions, returns, lengths) -> list[Any]:
+    def _ended_infos(self, dones, last_obs, last_positions, returns, lengths) -> EndedInfos:
         """The infos of a step where some episodes ended: SB3's per-copy dict for each of those, the shared quiet
-        one for the others. Every array is converted once for all the ended copies, each dict holding its own rows
-        (at a thousand copies a Python loop of per-copy conversions cost more than the simulation's step)."""
+        one for the others, and the ended copies' arrays stacked (:class:`EndedInfos`). Every array is converted
+        once for all the ended copies, each dict holding its own rows (at a thousand copies a Python loop of
+        per-copy conversions cost more than the simulation's step)."""
         finished = np.flatnonzero(dones)
         last_obs = np.array(np.asarray(last_obs)[finished])
         final_positions = np.asarray(last_positions)[finished].astype(np.float64)
@@ -606,7 +607,7 @@ class JaxMarlVecEnv(MultiAgentVecEnv):
                     "group_returns": {name: values[row] for name, values in group_totals},
                 },
             }
-        return infos
+        return EndedInfos(infos, finished, last_obs, final_positions, terminated, truncated)
 
     def _positions(self) -> np.ndarray | None:
         if self._carry is None:

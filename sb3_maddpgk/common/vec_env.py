@@ -23,7 +23,8 @@ agent reached a terminal state), and ``final_positions`` (the agents' positions 
 Truncation (a time limit such as MPE's ``max_cycles``) is reported as truncation, never as termination.
 
 A vec env may return its infos as :class:`QuietInfos` on a step where no episode ended: the algorithm then
-skips SB3's per-copy pass over them for episode statistics. One whose step computes between ``step_async`` and
+skips SB3's per-copy pass over them for episode statistics; on a step where some ended, as :class:`EndedInfos`,
+which also holds the ended copies' arrays stacked. One whose step computes between ``step_async`` and
 ``step_wait`` (:attr:`MultiAgentVecEnv.steps_asynchronously`: worker processes, a jitted step JAX dispatches)
 runs the work given to :meth:`MultiAgentVecEnv.while_stepping` meanwhile: the algorithm writes each step to its
 replay buffer during the next.
@@ -65,6 +66,29 @@ class QuietInfos(list):
     every copy's info. A plain list otherwise; a wrapper that builds a new list of infos makes it plain again."""
 
     __slots__ = ()
+
+
+class EndedInfos(list):
+    """A step's infos, one per copy, where the episodes of the copies ``finished`` ended: their infos hold SB3's
+    ``episode`` and ``terminal_observation`` (and ``final_positions``), the others none; none holds ``is_success``.
+    The ended copies' arrays come stacked too, in the order of ``finished``, so the algorithm reads them at once
+    instead of passing over every copy's dict:
+
+    - ``finished``: ``[F]`` copy indices, ascending;
+    - ``terminal_observations``: ``[F, n_agents, obs_max]``; ``final_positions``: ``[F, n_agents, d]`` or None;
+    - ``terminated``, ``truncated``: ``[F, n_agents]`` bools.
+
+    A plain list otherwise; a wrapper that builds a new list of infos makes it plain again."""
+
+    __slots__ = ("finished", "terminal_observations", "final_positions", "terminated", "truncated")
+
+    def __init__(self, infos, finished, terminal_observations, final_positions, terminated, truncated):
+        super().__init__(infos)
+        self.finished = finished
+        self.terminal_observations = terminal_observations
+        self.final_positions = final_positions
+        self.terminated = terminated
+        self.truncated = truncated
 
 
 def _no_positions_error(agent: str) -> ValueError:

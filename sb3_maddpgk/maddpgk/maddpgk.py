@@ -40,7 +40,7 @@ from sb3_maddpgk.common.memory import require_memory
 from sb3_maddpgk.common.neighbors import NeighborSearch, validate_k
 from sb3_maddpgk.common.persistence import PersistenceMixin
 from sb3_maddpgk.common.torch_layers import clip_grad_norm_per_member
-from sb3_maddpgk.common.vec_env import MultiAgentVecEnv, QuietInfos, as_multi_agent_vec_env
+from sb3_maddpgk.common.vec_env import EndedInfos, MultiAgentVecEnv, QuietInfos, as_multi_agent_vec_env
 from sb3_maddpgk.maddpgk.numpy_actors import NumpyActors
 from sb3_maddpgk.maddpgk.numpy_actors import supported as numpy_actors_supported
 from sb3_maddpgk.maddpgk.policies import MADDPGKPolicy
@@ -404,8 +404,14 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
 
     def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
         """SB3's episode statistics from a step's infos, except where the vec env marks them as holding none
-        (:class:`~sb3_maddpgk.common.vec_env.QuietInfos`: no episode ended in any copy)."""
+        (:class:`~sb3_maddpgk.common.vec_env.QuietInfos`: no episode ended in any copy) or says which do
+        (:class:`~sb3_maddpgk.common.vec_env.EndedInfos`: only those are read)."""
         if type(infos) is QuietInfos:
+            return
+        if type(infos) is EndedInfos:  # what SB3's pass would keep: the last episodes, as many as its window holds
+            window = self.ep_info_buffer.maxlen
+            finished = infos.finished if window is None else infos.finished[-window:]
+            self.ep_info_buffer.extend(infos[e]["episode"] for e in finished.tolist())
             return
         super()._update_info_buffer(infos, dones)
 
@@ -440,12 +446,19 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
             next_obs = new_obs.copy()
             if positions is not None:
                 next_positions = positions.copy()
-            for e in done_envs:
-                next_obs[e] = infos[e]["terminal_observation"]
+            if type(infos) is EndedInfos and np.array_equal(infos.finished, done_envs):  # stacked: no per-copy pass
+                next_obs[done_envs] = infos.terminal_observations
                 if positions is not None:
-                    next_positions[e] = infos[e]["final_positions"]
-                terminated[e] = infos[e]["terminated"]
-                truncated[e] = infos[e]["truncated"]
+                    next_positions[done_envs] = infos.final_positions
+                terminated[done_envs] = infos.terminated
+                truncated[done_envs] = infos.truncated
+            else:
+                for e in done_envs:
+                    next_obs[e] = infos[e]["terminal_observation"]
+                    if positions is not None:
+                        next_positions[e] = infos[e]["final_positions"]
+                    terminated[e] = infos[e]["terminated"]
+                    truncated[e] = infos[e]["truncated"]
         transition = (replay_buffer, self._last_obs, next_obs, buffer_action, reward, terminated, truncated)
         reset_positions = positions if len(done_envs) else None
         self._last_obs = new_obs
