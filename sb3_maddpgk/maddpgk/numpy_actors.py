@@ -119,13 +119,10 @@ class NumpyActors:
             )
         # every group samples one-hots (hard Gumbel): the env's integers are the sampled indices themselves
         self.all_hard = all(isinstance(g.head, GumbelSoftmaxHead) and g.head.hard for g in self.groups)
-        # for one_hots: each agent's one-hot rows (padded to action_max), the number its actions start from
-        self._agents = np.arange(self.n_agents)
-        self._one_hot_rows = np.zeros((self.n_agents, self.action_max, self.action_max), dtype=np.float32)
+        # for one_hots: the number each agent's actions start from, and how many it has
         self._start = np.zeros(self.n_agents, dtype=np.int64)
         self._width = np.zeros(self.n_agents, dtype=np.int64)
         for group in self.groups:
-            self._one_hot_rows[group.indices, : group.action_dim, : group.action_dim] = group.one_hot
             self._start[group.indices] = group.head.start if isinstance(group.head, GumbelSoftmaxHead) else 0
             self._width[group.indices] = group.action_dim
 
@@ -197,7 +194,10 @@ class NumpyActors:
             raise ValueError(
                 f"Expected [B, {self.n_agents}] integer actions within each agent's Discrete space, got {env_actions!r}"
             )
-        return self._one_hot_rows[self._agents, choice]
+        # a 1 at each action, scattered into zeros (a tenth of the cost of gathering rows of an identity)
+        out = np.zeros((choice.shape[0] * self.n_agents, self.action_max), dtype=np.float32)
+        out[np.arange(out.shape[0]), choice.reshape(-1)] = 1.0
+        return out.reshape(choice.shape[0], self.n_agents, self.action_max)
 
     def env_actions(self, critic_actions: np.ndarray) -> np.ndarray:
         """As :meth:`MADDPGKPolicy.to_env_form`: ``[B, n]`` int64 when every group is ``Discrete``, else
