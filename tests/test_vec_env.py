@@ -208,3 +208,25 @@ def test_wrong_action_shape_is_rejected():
 def test_not_a_parallel_env_is_rejected():
     with pytest.raises(TypeError, match="ParallelEnv"):
         PettingZooVecEnv([lambda: object()])
+
+
+def test_learning_on_subprocess_copies_writes_the_buffer_during_steps_and_as_in_process():
+    from sb3_maddpgk import MADDPGK
+    from tests.conftest import tiny
+
+    assert SubprocPettingZooVecEnv.steps_asynchronously and not PettingZooVecEnv.steps_asynchronously
+    models = []
+    for vec in ("subproc", "dummy"):
+        env = make_mpe_env("simple_spread_v4", N=3, n_envs=2, vec=vec, seed=3, max_cycles=10)
+        try:
+            model = MADDPGK("MlpPolicy", env, k=1, seed=0, **tiny(learning_starts=20, train_freq=8))
+            model.learn(2 * 40)  # rollouts of 8 steps: random ones, the actors', updates, episode ends
+        finally:
+            env.close()
+        models.append(model)
+    subproc, dummy = models
+    assert subproc.replay_buffer.size() == dummy.replay_buffer.size() == 40 and subproc._pending_transition is None
+    for name, rows in dummy.replay_buffer.storage.items():
+        np.testing.assert_array_equal(subproc.replay_buffer.storage[name], rows, err_msg=name)
+    for a, b in zip(subproc.policy.parameters(), dummy.policy.parameters(), strict=True):
+        np.testing.assert_array_equal(a.detach().numpy(), b.detach().numpy())
