@@ -495,7 +495,7 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
             )
         finally:
             if self._pending_transition is not None:
-                env.while_stepping(None)
+                self.env.while_stepping(None)  # the env it was given to
                 self._write_pending_transition()
 
     def _check_step_finite(self, new_obs, reward, dones, infos) -> None:
