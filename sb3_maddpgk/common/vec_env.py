@@ -294,7 +294,6 @@ class MultiAgentVecEnv(VecEnv):
 
     def step(self, actions: np.ndarray):
         self.step_async(actions)
-        self._run_while_stepping()  # for a subclass whose step_wait does not
         return self.step_wait()
 
     _VEC_STATE = ("_seeds", "_options", "has_positions", "reset_infos")
