@@ -134,6 +134,10 @@ def load_parameters(module, parameters):
 # A scenario: two copies of TeamLineWorld, one that ends its episodes by termination (of some teams,
 # the others truncated at the same step), one by truncation only; random actions fill the buffer.
 
+COMPILED = {"backend": "aot_eager"}
+"""``compile`` for the core tests' compiled path: dynamo's whole graphs and AOT autograd's backward, run by torch's
+own kernels (inductor's code generation would add tens of seconds per model; ``tests/test_compile.py`` runs it)."""
+
 ROWS = 12  # steps of each copy
 GAMMA = 0.9
 LR = 0.05

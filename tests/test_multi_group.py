@@ -11,7 +11,15 @@ import torch as th
 
 from sb3_maddpgk import MADDPGK
 from sb3_maddpgk.common.critic_inputs import SlotBlock, critic_layout
-from tests.by_hand import check_one_train_step, collect, critic_inputs, neighbor_rows, perturb_targets, whole_buffer
+from tests.by_hand import (
+    COMPILED,
+    check_one_train_step,
+    collect,
+    critic_inputs,
+    neighbor_rows,
+    perturb_targets,
+    whole_buffer,
+)
 from wrappers import make_mpe_env
 
 TWO_TEAMS = (("red", 2, 3, 1), ("blue", 2, 2, 2))
@@ -43,8 +51,9 @@ def _check_rows_differ_by_group(model, terminating):
         (None, None, False),
     ],
 )
-def test_two_groups_train_step_equals_the_step_by_hand(k, k_hand, padded):
-    model = collect(TWO_TEAMS, k, terminating=("red",))
+@pytest.mark.parametrize("compile", [False, COMPILED], ids=["eager", "compiled"])
+def test_two_groups_train_step_equals_the_step_by_hand(k, k_hand, padded, compile):
+    model = collect(TWO_TEAMS, k, terminating=("red",), compile=compile)
     _check_rows_differ_by_group(model, "red")
     perturb_targets(model)
     check_one_train_step(model, TWO_TEAMS, k_hand, padded, terminating=("red",))
@@ -74,8 +83,9 @@ def test_three_group_layout_is_own_group_first_then_env_order():
         (3, 3, True),
     ],
 )
-def test_three_groups_train_step_equals_the_step_by_hand(k, k_hand, padded):
-    model = collect(THREE_TEAMS, k, terminating=("chaser",))
+@pytest.mark.parametrize("compile", [False, COMPILED], ids=["eager", "compiled"])
+def test_three_groups_train_step_equals_the_step_by_hand(k, k_hand, padded, compile):
+    model = collect(THREE_TEAMS, k, terminating=("chaser",), compile=compile)
     _check_rows_differ_by_group(model, "chaser")
     perturb_targets(model)
     check_one_train_step(model, THREE_TEAMS, k_hand, padded, terminating=("chaser",))

@@ -15,16 +15,20 @@ import torch as th
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_maddpgk import MADDPGK
-from tests.by_hand import LR, check_one_train_step, collect, perturb_targets, two_copies
+from tests.by_hand import COMPILED, LR, check_one_train_step, collect, perturb_targets, two_copies
 from wrappers import make_mpe_env
 
 ONE_TEAM = (("agent", 4, 2, 1),)
 TWO_TEAMS = (("red", 2, 3, 1), ("blue", 2, 2, 2))
 
 
+EAGER_AND_COMPILED = pytest.mark.parametrize("compile", [False, COMPILED], ids=["eager", "compiled"])
+
+
+@EAGER_AND_COMPILED
 @pytest.mark.parametrize("k", [2, 1, 0, None])
-def test_one_train_step_equals_the_step_by_hand(k):
-    model = collect(ONE_TEAM, k)
+def test_one_train_step_equals_the_step_by_hand(k, compile):
+    model = collect(ONE_TEAM, k, compile=compile)
     perturb_targets(model)
     check_one_train_step(model, ONE_TEAM, k)
 
@@ -33,9 +37,10 @@ def _parameters(module):
     return [p.detach().clone() for p in module.parameters()]
 
 
+@EAGER_AND_COMPILED
 @pytest.mark.parametrize("tau", [0.3, 1.0])
-def test_targets_follow_the_online_networks_by_polyak_averaging(tau):
-    model = collect(TWO_TEAMS, {"red": 1, "blue": 1}, tau=tau)
+def test_targets_follow_the_online_networks_by_polyak_averaging(tau, compile):
+    model = collect(TWO_TEAMS, {"red": 1, "blue": 1}, tau=tau, compile=compile)
     perturb_targets(model)
     policy = model.policy
     old = {kind: _parameters(getattr(policy, kind)) for kind in ("actor_targets", "critic_targets")}
@@ -49,8 +54,9 @@ def test_targets_follow_the_online_networks_by_polyak_averaging(tau):
             assert not th.equal(target, before)
 
 
-def test_gradient_steps_are_that_many_single_steps():
-    models = [collect(ONE_TEAM, 2) for _ in range(3)]
+@EAGER_AND_COMPILED
+def test_gradient_steps_are_that_many_single_steps(compile):
+    models = [collect(ONE_TEAM, 2, compile=compile) for _ in range(3)]
     for model in models:
         assert model._n_updates == 0
     np.random.seed(5)
@@ -224,10 +230,11 @@ def test_learn_on_the_subprocess_env_equals_learn_in_process():
         th.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-def test_each_agents_gradient_is_clipped_to_max_grad_norm_before_its_step():
+@EAGER_AND_COMPILED
+def test_each_agents_gradient_is_clipped_to_max_grad_norm_before_its_step(compile):
     # plain SGD: a member's step is -lr times its clipped gradient, so its norm is lr * min(|g|, max_grad_norm)
     max_grad_norm = 1e-3
-    model = collect(ONE_TEAM, 2, max_grad_norm=max_grad_norm)
+    model = collect(ONE_TEAM, 2, max_grad_norm=max_grad_norm, compile=compile)
     modules = [*model.policy.critics.values(), *model.policy.actors.values()]
     before = [_parameters(module) for module in modules]
     model.train(1, model.batch_size)

@@ -30,6 +30,12 @@ from gymnasium import spaces
 ACTION_MODES = ("gumbel", "tanh", "softmax")
 
 
+def _one_hot_of_max(x: th.Tensor) -> th.Tensor:
+    """One-hot of the argmax over the last axis, in ``x``'s dtype (``F.one_hot`` without its index check, which
+    reads the indices back and so cannot be compiled)."""
+    return th.zeros_like(x).scatter_(-1, x.argmax(dim=-1, keepdim=True), 1.0)
+
+
 def _gumbel_noise_like(x: th.Tensor) -> th.Tensor:
     # -log(E), E ~ Exp(1), is a standard Gumbel sample; this is how torch's own gumbel_softmax draws it.
     return -th.empty_like(x).exponential_().log()
@@ -120,14 +126,13 @@ class GumbelSoftmaxHead(ActionHead):
         if explore and self.hard and not (th.is_grad_enabled() and raw.requires_grad):
             # Without a gradient the straight-through sample is just the one-hot of a Gumbel-max draw
             # (the same distribution as F.gumbel_softmax's forward value), at a fraction of the cost.
-            return F.one_hot((raw + _gumbel_noise_like(raw)).argmax(dim=-1), self.action_dim).to(raw.dtype)
+            return _one_hot_of_max(raw + _gumbel_noise_like(raw))
         if explore:
             return F.gumbel_softmax(raw, tau=self.temperature, hard=self.hard, dim=-1)
         soft = F.softmax(raw / self.temperature, dim=-1)
         if not self.hard:
             return soft
-        hard = F.one_hot(raw.argmax(dim=-1), self.action_dim).to(soft.dtype)
-        return hard - soft.detach() + soft
+        return _one_hot_of_max(soft) - soft.detach() + soft
 
     def env_action(self, raw: th.Tensor, deterministic: bool = False) -> th.Tensor:
         """:return: ``[...]`` int64 actions (shifted by the space's ``start``)"""

@@ -167,7 +167,7 @@ def gather_critic_input(
         features, 0, flat, out=_scratch(workspace, "slots", (flat.shape[0], width), observations)
     ).reshape(*rows.shape, width)
     if own_actions is not None:
-        own = th.tensor(group.indices, device=device)[:, None]
+        own = th.tensor(group.indices.tolist(), device=device)[:, None]
         own_cols = slice(obs_max, obs_max + group.action_dim)
         if bool((rows[:, :, 0] == own).all()):
             # Neighbour search puts the agent itself in slot 0: write its action there (autograd
@@ -181,7 +181,7 @@ def gather_critic_input(
             columns[own_cols] = True
             is_self = (rows == own[:, :, None]).unsqueeze(-1)
             slots = th.where(is_self & columns, mine.unsqueeze(2), slots)
-    group_index = th.tensor(groups.group_index, device=device)
+    group_index = th.tensor(groups.group_index.tolist(), device=device)
     parts = []
     start = 0
     for block in layout:
@@ -229,7 +229,7 @@ def own_action_columns(
         between samples; build the input with ``own_actions`` instead)
     """
     device = neighbors.device if neighbors is not None else None
-    own = th.tensor(group.indices, device=device)
+    own = th.tensor(group.indices.tolist(), device=device)
     if neighbors is None:
         starts = th.cat(_action_starts(groups, layout))[own]
     else:
@@ -273,7 +273,7 @@ def _gather_fixed_order(observations, actions, group, groups, layout, own_action
         obs_w, act_w = _slot_widths(groups, block)
         pieces = [observations[:, agents, :obs_w], actions[:, agents, :act_w].to(observations.dtype)]
         if block.group is None:
-            ids = th.tensor(groups.group_index[agents], device=device)
+            ids = th.tensor(groups.group_index[agents].tolist(), device=device)
             pieces.append(th.nn.functional.one_hot(ids, len(groups)).to(observations.dtype).expand(batch, -1, -1))
         parts.append(th.cat(pieces, dim=-1).reshape(batch, -1))
         slot += block.count
@@ -281,6 +281,6 @@ def _gather_fixed_order(observations, actions, group, groups, layout, own_action
     m = group.size
     if own_actions is None:
         return base.expand(m, batch, base.shape[-1])
-    starts = th.cat(_action_starts(groups, layout, device))[th.tensor(group.indices, device=device)]
+    starts = th.cat(_action_starts(groups, layout, device))[th.tensor(group.indices.tolist(), device=device)]
     cols = (starts[:, None] + th.arange(group.action_dim, device=device)).unsqueeze(1).expand(m, batch, -1)
     return base.expand(m, batch, base.shape[-1]).scatter(2, cols, own_actions.to(base.dtype))

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
+import types
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -17,10 +18,10 @@ from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
-from stable_baselines3.common.utils import check_for_correct_spaces, polyak_update, safe_mean
+from stable_baselines3.common.utils import check_for_correct_spaces, safe_mean
 
-from sb3_maddpgk.common.agent_groups import AgentGroup, AgentGroups, sample_actions
-from sb3_maddpgk.common.buffers import NeighborReplayBuffer, NeighborReplayBufferSamples
+from sb3_maddpgk.common.agent_groups import AgentGroups, sample_actions
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer
 from sb3_maddpgk.common.checks import (
     check_flag,
     check_fraction,
@@ -47,6 +48,43 @@ from sb3_maddpgk.maddpgk.policies import MADDPGKPolicy
 from sb3_maddpgk.version import __version__
 
 SelfMADDPGK = TypeVar("SelfMADDPGK", bound="MADDPGK")
+
+COMPILE_KEYS = ("backend", "mode", "options")
+"""The ``torch.compile`` arguments ``compile`` may set (it always compiles whole graphs of fixed shapes)."""
+
+
+def own_code(function: Callable) -> Callable:
+    """``function`` (a function or a bound method) running a copy of its code object: the same behaviour, and a
+    torch.compile cache of its own (dynamo keeps compiled graphs on the code object)."""
+    bound = getattr(function, "__self__", None)
+    plain = getattr(function, "__func__", function)
+    copy = types.FunctionType(
+        plain.__code__.replace(), plain.__globals__, plain.__name__, plain.__defaults__, plain.__closure__
+    )
+    copy.__kwdefaults__ = plain.__kwdefaults__
+    copy.__qualname__ = plain.__qualname__
+    return copy if bound is None else types.MethodType(copy, bound)
+
+
+def compile_settings(compile: bool | Mapping[str, Any]) -> dict[str, Any]:
+    """``torch.compile``'s keyword arguments for the ``compile`` option: none for True, the given ones for a dict.
+
+    :raises TypeError: if ``compile`` is neither a bool nor a dict
+    :raises ValueError: if the dict has a key other than those of :data:`COMPILE_KEYS`
+    """
+    if isinstance(compile, bool):
+        return {}
+    if not isinstance(compile, Mapping):
+        raise TypeError(
+            f"compile must be a bool or a dict of torch.compile arguments {list(COMPILE_KEYS)}, got {compile!r}"
+        )
+    unknown = sorted(set(compile) - set(COMPILE_KEYS))
+    if unknown:
+        raise ValueError(
+            f"compile={dict(compile)!r}: {unknown} are not torch.compile arguments it takes; use {list(COMPILE_KEYS)} "
+            "(fullgraph and dynamic are fixed: whole graphs, fixed shapes)"
+        )
+    return dict(compile)
 
 
 class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
@@ -111,6 +149,10 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         and inf, as SB3's ``VecCheckNan`` does for a single-agent env, and raise ``FloatingPointError`` naming
         the step, the env copy and the agent at the first one (a few ``np.isfinite`` calls a step). The losses
         are always checked.
+    :param compile: compile the update's tensor work with ``torch.compile`` into whole graphs (inductor's fused
+        kernels; made at the first update, tens of seconds on a CPU): True, False, or a dict of ``torch.compile``'s
+        ``backend``, ``mode`` (``"reduce-overhead"``: CUDA graphs) and ``options``. The same computation either way;
+        random draws differ (inductor has its own generator unless ``options={"fallback_random": True}``)
     :param _init_setup_model: whether or not to build the networks at the creation of the instance
     """
 
@@ -147,6 +189,7 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         stats_window_size: int = 100,
         numpy_actors: bool = True,
         check_finite: bool = False,
+        compile: bool | Mapping[str, Any] = False,
         _init_setup_model: bool = True,
     ):
         if env is not None:
@@ -166,6 +209,7 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         check_number("max_grad_norm", max_grad_norm, positive=True, allow_none=True)
         check_number("actor_regularization", actor_regularization)
         check_flag("check_finite", check_finite)
+        compile_settings(compile)
         if action_noise is not None and not isinstance(action_noise, ActionNoise):
             raise TypeError(f"action_noise must be an SB3 ActionNoise or None, got {type(action_noise).__name__}")
         if replay_buffer_class is not None and not (
@@ -212,6 +256,10 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         self._pending_transition: tuple | None = None
         self.numpy_actors = bool(numpy_actors)
         self.check_finite = bool(check_finite)
+        self.compile = dict(compile) if isinstance(compile, Mapping) else bool(compile)
+        self._compiled_for: MADDPGKPolicy | None = None
+        self._update_fns: dict[Any, Any] | None = None
+        self._target_pairs: tuple[list, list] | None = None
         self._actor_copy: NumpyActors | None = None
         self._stop_requested = False
         if self.agent_groups is not None:
@@ -302,6 +350,9 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
             "_actor_copy",
             "_gather_workspace",
             "_stop_requested",
+            "_compiled_for",
+            "_update_fns",
+            "_target_pairs",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -545,106 +596,161 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
             )
         return value
 
-    def _clipped_step(self, module: th.nn.Module, loss: th.Tensor) -> None:
+    def _clipped_step(self, module: th.nn.Module, loss: th.Tensor, clip) -> None:
         module.optimizer.zero_grad()
         loss.backward(inputs=list(module.parameters()))
         if self.max_grad_norm is not None:
-            clip_grad_norm_per_member(module, self.max_grad_norm)
+            clip(module, self.max_grad_norm)
         module.optimizer.step()
+
+    def _update_functions(self) -> dict[str, Any]:
+        """The tensor work of an update, as plain methods or, with ``compile``, compiled by ``torch.compile`` into
+        whole graphs (made at the first update after a policy is built, not saved): ``"next_actions"``, and per
+        group ``("critic_loss", name)``, ``("actor_loss", name)``, ``("clip_critic", name)``, ``("clip_actor", name)``.
+
+        torch.compile keeps its graphs per code object, at most ``torch._dynamo.config.recompile_limit`` of them
+        (8), and a graph of one model or group does not serve another: so each compiled function runs a copy of
+        its code of its own, one graph each, however many models a process makes."""
+        if self._compiled_for is not self.policy:
+            plain: dict[Any, Any] = {"next_actions": self._next_actions}
+            for name in self.agent_groups.names:
+                plain[("critic_loss", name)] = self._critic_loss
+                plain[("actor_loss", name)] = self._actor_loss
+                plain[("clip_critic", name)] = plain[("clip_actor", name)] = clip_grad_norm_per_member
+            functions = dict(plain)
+            if self.compile:
+                settings = {"fullgraph": True, "dynamic": False, **compile_settings(self.compile)}
+                functions = {key: th.compile(own_code(function), **settings) for key, function in plain.items()}
+            functions["eager_actor_loss"] = self._actor_loss
+            self._update_fns, self._compiled_for = functions, self.policy
+            self._target_pairs = (
+                [*self.policy.critic_targets.parameters(), *self.policy.actor_targets.parameters()],
+                [*self.policy.critics.parameters(), *self.policy.actors.parameters()],
+            )
+        return self._update_fns
 
     def train(self, gradient_steps: int, batch_size: int) -> None:
         """Sample, compute targets through the next neighbour sets, update critics then actors, soft-update targets."""
         policy = self.policy
         policy.set_training_mode(True)
         self._update_learning_rate(policy.optimizers)
+        functions = self._update_functions()
+        targets, sources = self._target_pairs
         critic_losses: dict[str, list[float]] = {name: [] for name in self.agent_groups.names}
         actor_losses: dict[str, list[float]] = {name: [] for name in self.agent_groups.names}
         for _ in range(gradient_steps):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size)
             with th.no_grad():
-                next_actions = policy.critic_actions(data.next_observations, target=True, explore=True)
+                next_actions = functions["next_actions"](data.next_observations)
             for group in self.agent_groups:
+                name = group.name
                 neighbors = self._group_neighbors(data.neighbors, group, batch_size)
-                critic_loss, critic_input = self._critic_update(group, data, next_actions, neighbors)
-                actor_loss = self._actor_update(group, data, critic_input, neighbors)
-                critic_losses[group.name].append(critic_loss / group.size)
-                actor_losses[group.name].append(actor_loss / group.size)
+                next_neighbors = self._group_neighbors(data.next_neighbors, group, batch_size)
+                loss, critic_input = functions[("critic_loss", name)](
+                    name,
+                    data.observations,
+                    data.actions,
+                    data.next_observations,
+                    next_actions,
+                    data.rewards,
+                    data.dones,
+                    neighbors,
+                    next_neighbors,
+                )
+                critic_losses[name].append(self._finite_loss(loss, "critic", name, data.rewards) / group.size)
+                self._clipped_step(policy.critics[name], loss, functions[("clip_critic", name)])
 
-            polyak_update(policy.critics.parameters(), policy.critic_targets.parameters(), self.tau)
-            polyak_update(policy.actors.parameters(), policy.actor_targets.parameters(), self.tau)
+                columns = own_action_columns(neighbors, group, self.agent_groups, self.critic_layouts[name])
+                # Rows that do not put each agent first make the own-action columns differ between samples:
+                # that rare case gathers the input again, eagerly.
+                actor_loss = functions[("actor_loss", name) if columns is not None else "eager_actor_loss"]
+                loss = actor_loss(name, data.observations, data.actions, critic_input, neighbors, columns)
+                actor_losses[name].append(self._finite_loss(loss, "actor", name, data.rewards) / group.size)
+                self._clipped_step(policy.actors[name], loss, functions[("clip_actor", name)])
+            with th.no_grad():
+                th._foreach_lerp_(targets, sources, self.tau)  # polyak_update of every target network at once
+        if gradient_steps > 0:
+            self._actor_copy = (
+                None  # a fused optimiser's step leaves the version counters the copy compares as they were
+            )
         self._record_losses(critic_losses, actor_losses)
 
-    def _critic_update(
-        self, group: AgentGroup, data: NeighborReplayBufferSamples, next_actions: th.Tensor, neighbors: th.Tensor | None
-    ) -> tuple[float, th.Tensor]:
-        """One optimiser step of the group's critics towards ``r + gamma (1 - done) Q'(x', a')``, the target
-        critics' input gathered through the next neighbour sets.
+    def _next_actions(self, next_observations: th.Tensor) -> th.Tensor:
+        """Every agent's next action from the target actors, as critics consume them."""
+        return self.policy.critic_actions(next_observations, target=True, explore=True)
 
-        :return: the loss (summed over the group's agents) and the critic input, which the actor update reuses
+    def _workspace(self, when: str, name: str) -> dict | None:
+        # A compiled graph plans its own memory: the workspace is for eager updates.
+        return None if th.compiler.is_compiling() else self._gather_workspace[(when, name)]
+
+    def _critic_loss(
+        self,
+        name: str,
+        observations: th.Tensor,
+        actions: th.Tensor,
+        next_observations: th.Tensor,
+        next_actions: th.Tensor,
+        rewards: th.Tensor,
+        dones: th.Tensor,
+        neighbors: th.Tensor | None,
+        next_neighbors: th.Tensor | None,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """The group's critic loss towards ``r + gamma (1 - done) Q'(x', a')``, the target critics' input gathered
+        through the next neighbour sets.
+
+        :return: the loss (summed over the group's agents) and the critic input, which the actor loss reuses
         """
-        policy, name, layout = self.policy, group.name, self.critic_layouts[group.name]
+        policy, group, layout = self.policy, self.agent_groups[name], self.critic_layouts[name]
         rows = policy.group_indices(name)
-        next_neighbors = self._group_neighbors(data.next_neighbors, group, len(data.observations))
         with th.no_grad():
             next_input = gather_critic_input(
-                data.next_observations,
+                next_observations,
                 next_actions,
                 next_neighbors,
                 group,
                 self.agent_groups,
                 layout,
-                workspace=self._gather_workspace[("next", name)],
+                workspace=self._workspace("next", name),
             )
             next_q = policy.critic_targets[name](next_input)  # [m, B]
-            rewards = data.rewards.index_select(1, rows).T
-            dones = data.dones.index_select(1, rows).T
-            target_q = rewards + self.gamma * (1.0 - dones) * next_q
-
+            target_q = rewards.index_select(1, rows).T + self.gamma * (1.0 - dones.index_select(1, rows).T) * next_q
         critic_input = gather_critic_input(
-            data.observations,
-            data.actions,
-            neighbors,
-            group,
-            self.agent_groups,
-            layout,
-            workspace=self._gather_workspace[("now", name)],
+            observations, actions, neighbors, group, self.agent_groups, layout, workspace=self._workspace("now", name)
         )
         q = policy.critics[name](critic_input)
         # Each agent's loss is its own mean; summing keeps per-agent gradients (and their clipping) separate.
-        loss = F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum()
-        value = self._finite_loss(loss, "critic", name, data.rewards)
-        self._clipped_step(policy.critics[name], loss)
-        return value, critic_input
+        return F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum(), critic_input
 
-    def _actor_update(
-        self, group: AgentGroup, data: NeighborReplayBufferSamples, critic_input: th.Tensor, neighbors: th.Tensor | None
-    ) -> float:
-        """One optimiser step of the group's actors up the gradient of their critics, where only each agent's own
-        action is replaced by its actor's; the neighbours' come from the buffer.
+    def _actor_loss(
+        self,
+        name: str,
+        observations: th.Tensor,
+        actions: th.Tensor,
+        critic_input: th.Tensor,
+        neighbors: th.Tensor | None,
+        columns: th.Tensor | None,
+    ) -> th.Tensor:
+        """The group's actor loss, up the gradient of their (updated) critics, where only each agent's own action is
+        replaced by its actor's; the neighbours' come from the buffer.
 
+        :param columns: where each agent's own action lies in its input (:func:`own_action_columns`), or None
         :return: the loss (summed over the group's agents)
         """
-        policy, name, layout = self.policy, group.name, self.critic_layouts[group.name]
+        policy, group, layout = self.policy, self.agent_groups[name], self.critic_layouts[name]
         actor = policy.actors[name]
-        raw = actor(policy.group_observations(data.observations, name))
+        raw = actor(policy.group_observations(observations, name))
         own_actions = actor.action_head.critic_action(raw, explore=True)
-        columns = own_action_columns(neighbors, group, self.agent_groups, layout)
         if columns is None:
             q_pi = policy.critics[name](
-                gather_critic_input(
-                    data.observations, data.actions, neighbors, group, self.agent_groups, layout, own_actions
-                )
+                gather_critic_input(observations, actions, neighbors, group, self.agent_groups, layout, own_actions)
             )
         else:
             # The same input, its own-action columns changed through the first layer alone: no second
             # gather, and the gradient reaches the actor through action_dim columns, not the whole input.
-            stored = critic_input.gather(2, columns.unsqueeze(1).expand(-1, len(data.observations), -1))
+            stored = critic_input.gather(2, columns.unsqueeze(1).expand(-1, critic_input.shape[1], -1))
             q_pi = policy.critics[name](critic_input, own_actions - stored, columns)
-        loss = (-q_pi.mean(dim=1) + self.actor_regularization * actor.action_head.regularizer(raw)).sum()
-        value = self._finite_loss(loss, "actor", name, data.rewards)
-        self._clipped_step(actor, loss)
-        return value
+        return (-q_pi.mean(dim=1) + self.actor_regularization * actor.action_head.regularizer(raw)).sum()
 
     def _record_losses(self, critic_losses: Mapping[str, list[float]], actor_losses: Mapping[str, list[float]]) -> None:
         """The per-agent mean losses of the update, over all agents and (with several groups) per group."""

@@ -131,8 +131,8 @@ class NumpyActors:
 
     def stale(self, policy) -> bool:
         """Whether ``policy`` is another policy, its actors left the CPU, or their weights changed since this copy
-        was made (updates, ``load_state_dict`` and SB3's ``set_parameters`` write in place, which raises the
-        version counters)."""
+        was made (``load_state_dict``, SB3's ``set_parameters`` and unfused optimisers write in place, which raises
+        the version counters; a fused optimiser's step does not, so the algorithm drops its copy after an update)."""
         return (
             policy is not self._policy
             or self._current_versions() != self._versions

@@ -258,6 +258,13 @@ class MADDPGKPolicy(BasePolicy):
         # Non-persistent buffers follow the policy across devices without entering its state_dict.
         for group in agent_groups:
             self.register_buffer(f"_indices_{group.name}", th.tensor(group.indices, dtype=th.int64), persistent=False)
+        # Where a group's agents are consecutive, its first agent (None otherwise): plain ints, decided once.
+        self._group_starts: dict[str, int | None] = {
+            group.name: int(group.indices[0])
+            if np.array_equal(group.indices, np.arange(group.indices[0], group.indices[0] + group.size))
+            else None
+            for group in agent_groups
+        }
         order = np.concatenate([group.indices for group in agent_groups])
         self._grouped_order = not np.array_equal(order, np.arange(agent_groups.n_agents))
         self.register_buffer("_ungroup", th.as_tensor(np.argsort(order)), persistent=False)
@@ -307,24 +314,33 @@ class MADDPGKPolicy(BasePolicy):
             agent_id=self.agent_id and share,
         )
 
+    def _optimizer_settings(self) -> dict[str, Any]:
+        """``optimizer_kwargs``, with Adam and AdamW made fused (one kernel for all of a network's tensors) unless
+        the kwargs choose an implementation (``fused`` or ``foreach``)."""
+        settings = dict(self.optimizer_kwargs)
+        if self.optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & set(settings):
+            settings["fused"] = True
+        return settings
+
     def _build(self, lr_schedule: Schedule) -> None:
         self.actors = nn.ModuleDict()
         self.actor_targets = nn.ModuleDict()
         self.critics = nn.ModuleDict()
         self.critic_targets = nn.ModuleDict()
+        settings = self._optimizer_settings()
         for group in self.agent_groups:
             name = group.name
             self.actors[name] = self.make_actor(group)
             self.actor_targets[name] = self.make_actor(group)
             self.actor_targets[name].load_state_dict(self.actors[name].state_dict())
             self.actors[name].optimizer = self.optimizer_class(
-                self.actors[name].parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+                self.actors[name].parameters(), lr=lr_schedule(1), **settings
             )
             self.critics[name] = self.make_critic(group)
             self.critic_targets[name] = self.make_critic(group)
             self.critic_targets[name].load_state_dict(self.critics[name].state_dict())
             self.critics[name].optimizer = self.optimizer_class(
-                self.critics[name].parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+                self.critics[name].parameters(), lr=lr_schedule(1), **settings
             )
         # Targets only ever evaluate; they follow the online networks through polyak updates.
         self.actor_targets.train(False)
@@ -380,9 +396,8 @@ class MADDPGKPolicy(BasePolicy):
         :return: ``[m, B, obs_dim]``, the layout of the group's batched networks
         """
         group = self.agent_groups[name]
-        start = int(group.indices[0])
-        if np.array_equal(group.indices, np.arange(start, start + group.size)):
-            # A run of consecutive agents is a view, not a copy.
+        start = self._group_starts[name]
+        if start is not None:  # a run of consecutive agents is a view, not a copy
             mine = observations.narrow(1, start, group.size)
         else:
             mine = observations.index_select(1, self.group_indices(name))
