@@ -286,8 +286,25 @@ def test_measure_times_both_methods_and_their_bounds():
         assert row["min"] <= row["seconds"] <= row["max"]
 
 
-def _row(obs, n, algo, seconds, gmacs, over=1.0):
-    return {"obs": obs, "n_agents": n, "algo": algo, "seconds": seconds, "gmacs": gmacs, "measured_over_bound": over}
+@pytest.mark.slow
+def test_measure_times_the_compiled_update_beside_the_eager_one():
+    rows = list(update.measure("bounded", [2], repeats=1, batch=16, algos=["maddpgk"], compile_modes=(False, True)))
+    assert [row["compiled"] for row in rows] == [False, True]
+    eager, compiled = rows
+    assert compiled["first_update_seconds"] > 10 * eager["first_update_seconds"]  # the compilation
+    assert compiled["seconds"] > 0 and compiled["gmacs"] == eager["gmacs"]
+
+
+def _row(obs, n, algo, seconds, gmacs, over=1.0, compiled=False):
+    return {
+        "obs": obs,
+        "n_agents": n,
+        "algo": algo,
+        "seconds": seconds,
+        "gmacs": gmacs,
+        "measured_over_bound": over,
+        "compiled": compiled,
+    }
 
 
 def test_comparisons_judge_the_goals():
@@ -299,9 +316,16 @@ def test_comparisons_judge_the_goals():
         _row("bounded", 6, "maddpgk", 2.0, 1.0),
         _row("bounded", 6, "maddpg", 3.0, 4.0),
     ]
+    rows += [_row("full", 3, "maddpgk", 1.0, 1.0, 2.5), _row("full", 3, "maddpgk", 0.5, 1.0, 1.5, compiled=True)]
     lines = update.comparisons(rows)
     n48 = next(line for line in lines if "n= 48" in line)
+    assert n48.startswith("eager full:")
     assert "time 12.00x" in n48 and "goal >= 10.0x: PASS" in n48 and "goal <= 1.5: PASS" in n48
+    n3 = [line for line in lines if "n=  3 MADDPG-K measured/bound" in line]
+    assert n3 == [
+        "eager full: n=  3 MADDPG-K measured/bound 2.50, goal <= 2.0: FAIL",
+        "compiled full: n=  3 MADDPG-K measured/bound 1.50, goal <= 2.0: PASS",
+    ]
     assert any("bounded: MADDPG-K (k=2) log-log slope 1.00" in line and "FAIL" not in line for line in lines)
     # 1.5x faster where the arithmetic allows 4x: outside 1.3x of the FLOP ratio.
     assert any("bounded: n=  6" in line and "FLOP ratio: FAIL" in line for line in lines)
@@ -321,10 +345,12 @@ def test_runtime_ratio_and_slope():
 
 def test_update_writes_its_csv_and_png(tmp_path, capsys):
     out = tmp_path / "update"
-    update.main(["--obs", "bounded", "--agents", "2", "3", "--repeats", "1", "--batch-size", "16", "--out", str(out)])
+    argv = ["--obs", "bounded", "--agents", "2", "3", "--repeats", "1", "--batch-size", "16", "--compile", "off"]
+    update.main([*argv, "--out", str(out)])
     with open(f"{out}.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 4 and {row["algo"] for row in rows} == {"maddpgk", "maddpg"}
+    assert {row["compiled"] for row in rows} == {"False"}
     assert (tmp_path / "update.png").read_bytes()[:4] == b"\x89PNG"
     assert "machine:" in capsys.readouterr().out
 

@@ -48,11 +48,13 @@ from zoo.benchmark.common import (
 from zoo.tables import write_csv
 
 ALGOS = {"maddpgk": 2, "maddpg": None}
+COMPILE_MODES = {"off": (False,), "on": (True,), "both": (False, True)}
 LABELS = {"maddpgk": "MADDPG-K (k=2)", "maddpg": "MADDPG"}
 OBS_KWARGS = {"full": {}, "bounded": {"num_agent_neighbors": 4, "num_landmark_neighbors": 4}}
 # MADDPG's critic input at n=96 with full observations is 55,776 wide: one update needs tens of GB.
 MADDPG_FULL_MAX = 48
 GOALS = {
+    "full_bound_n3": 2.0,  # MADDPG-K measured / bound at n=3 (the paper's settings), full observations
     "full_speedup_n48": 10.0,  # MADDPG / MADDPG-K time at n=48, full observations
     "full_bound_n48": 1.5,  # MADDPG-K measured / bound at n=48, full observations
     "bounded_slope": 1.15,  # log-log slope of MADDPG-K's time against n, bounded observations
@@ -164,7 +166,7 @@ def flop_bound(policy, batch: int) -> tuple[float, int]:
     return seconds, sum(mm.macs for mm in matmuls)
 
 
-def filled_model(algo: str, n: int, obs: str, batch: int, seed: int = 0, device: str = "cpu"):
+def filled_model(algo: str, n: int, obs: str, batch: int, seed: int = 0, device: str = "cpu", compile: bool = False):
     """A model on simple_spread with ``n`` agents whose replay buffer holds ``batch`` random transitions."""
     from stable_baselines3.common.logger import configure
 
@@ -172,7 +174,9 @@ def filled_model(algo: str, n: int, obs: str, batch: int, seed: int = 0, device:
     from wrappers import make_mpe_env
 
     env = make_mpe_env("simple_spread_v4", N=n, seed=seed, **OBS_KWARGS[obs])
-    model = MADDPGK("MlpPolicy", env, k=ALGOS[algo], buffer_size=batch, batch_size=batch, seed=seed, device=device)
+    model = MADDPGK(
+        "MlpPolicy", env, k=ALGOS[algo], buffer_size=batch, batch_size=batch, seed=seed, device=device, compile=compile
+    )
     model.set_logger(configure(None, []))
     rng = np.random.default_rng(seed)
     groups = model.agent_groups
@@ -204,35 +208,47 @@ def timed_update(model, batch: int) -> float:
 
 
 def measure(
-    obs: str, sizes: list[int], repeats: int, batch: int, algos: list[str], device: str = "cpu"
+    obs: str,
+    sizes: list[int],
+    repeats: int,
+    batch: int,
+    algos: list[str],
+    device: str = "cpu",
+    compile_modes: tuple[bool, ...] = (False,),
 ) -> Iterator[dict]:
-    """One row per (n, algo): update seconds (median, min, max), the FLOP bound and the multiply-adds.
+    """One row per (n, algo, compiled): update seconds (median, min, max), the FLOP bound, the multiply-adds, and
+    the seconds the first update took (for a compiled model, its compilation).
 
     Each round times every model's update and then its bound, so that measured / bound is taken within a
     round, under the same load.
     """
     for n in sizes:
-        models = {}
+        models, first = {}, {}
         for algo in algos:
             if algo == "maddpg" and obs == "full" and n > MADDPG_FULL_MAX:
                 continue
-            models[algo] = filled_model(algo, n, obs, batch, device=device)
-            timed_update(models[algo], batch)  # warm-up
+            for compiled in compile_modes:
+                key = (algo, compiled)
+                models[key] = filled_model(algo, n, obs, batch, device=device, compile=compiled)
+                first[key] = timed_update(models[key], batch)  # warm-up: compiles
         candidates = {}
-        for algo, model in models.items():
-            candidates[algo] = lambda model=model: timed_update(model, batch)
-            candidates[f"{algo} bound"] = lambda model=model: flop_bound(model.policy, batch)[0]
+        for key, model in models.items():
+            candidates[key] = lambda model=model: timed_update(model, batch)
+            candidates[(*key, "bound")] = lambda model=model: flop_bound(model.policy, batch)[0]
         results = interleaved(candidates, repeats)
-        for algo, model in models.items():
+        for (algo, compiled), model in models.items():
+            key = (algo, compiled)
             macs = sum(mm.macs for mm in update_matmuls(model.policy, batch))
-            median, low, high = summary(results[algo])
-            bound = statistics.median(results[f"{algo} bound"])
-            ratio = statistics.median(t / b for t, b in zip(results[algo], results[f"{algo} bound"], strict=True))
+            median, low, high = summary(results[key])
+            bound = statistics.median(results[(*key, "bound")])
+            ratio = statistics.median(t / b for t, b in zip(results[key], results[(*key, "bound")], strict=True))
             row = {
                 "device": str(model.device),
                 "obs": obs,
                 "n_agents": n,
                 "algo": algo,
+                "compiled": compiled,
+                "first_update_seconds": first[key],
                 "critic_input": model.policy.critic_input_dims[model.agent_groups.names[0]],
                 "seconds": median,
                 "min": low,
@@ -242,9 +258,9 @@ def measure(
                 "gmacs": macs / 1e9,
             }
             print(
-                f"{obs:7s} n={n:3d} {algo:8s} input {row['critic_input']:6d}  {median * 1e3:9.1f} ms "
-                f"(min {low * 1e3:.1f}, max {high * 1e3:.1f})  bound {bound * 1e3:9.1f} ms  "
-                f"measured/bound {ratio:5.2f}  {macs / 1e9:7.2f} GMAC",
+                f"{obs:7s} n={n:3d} {algo:8s} {'compiled' if compiled else 'eager':8s} input {row['critic_input']:6d} "
+                f"{median * 1e3:9.1f} ms (min {low * 1e3:.1f}, max {high * 1e3:.1f})  bound {bound * 1e3:9.1f} ms  "
+                f"measured/bound {ratio:5.2f}  {macs / 1e9:7.2f} GMAC  first update {first[key]:.1f} s",
                 flush=True,
             )
             yield row
@@ -256,37 +272,51 @@ def _verdict(passed: bool) -> str:
 
 
 def comparisons(rows: list[dict]) -> list[str]:
-    """The ratios and slopes the goals are judged on, as printable lines."""
+    """The ratios and slopes the goals are judged on, as printable lines (eager and compiled updates apart)."""
     lines = []
-    for obs in dict.fromkeys(row["obs"] for row in rows):
-        mine = [row for row in rows if row["obs"] == obs]
-        by = {(row["n_agents"], row["algo"]): row for row in mine}
-        for algo in ALGOS:
-            curve = sorted((row["n_agents"], row["seconds"]) for row in mine if row["algo"] == algo)
-            if len(curve) >= 2:
-                slope = loglog_slope(*zip(*curve))
-                line = f"{obs}: {LABELS[algo]} log-log slope {slope:.2f} over n={curve[0][0]}..{curve[-1][0]}"
-                if obs == "bounded" and algo == "maddpgk":
-                    line += f" goal <= {GOALS['bounded_slope']}: {_verdict(slope <= GOALS['bounded_slope'])}"
-                lines.append(line)
-        for n in sorted({row["n_agents"] for row in mine}):
-            k, full = by.get((n, "maddpgk")), by.get((n, "maddpg"))
-            if k is None or full is None:
-                continue
-            speedup, flops = full["seconds"] / k["seconds"], full["gmacs"] / k["gmacs"]
-            line = (
-                f"{obs}: n={n:3d} MADDPG / MADDPG-K time {speedup:5.2f}x, multiply-adds {flops:5.2f}x "
-                f"(speed ratio / FLOP ratio {speedup / flops:.2f})"
-            )
-            if obs == "full" and n == 48:
-                over = k["measured_over_bound"]
-                line += f"; goal >= {GOALS['full_speedup_n48']}x: {_verdict(speedup >= GOALS['full_speedup_n48'])}"
-                line += f"; MADDPG-K measured/bound {over:.2f}, goal <= {GOALS['full_bound_n48']}: "
-                line += _verdict(over <= GOALS["full_bound_n48"])
-            if obs == "bounded":
-                within = max(speedup / flops, flops / speedup) <= GOALS["bounded_vs_flops"]
-                line += f"; goal within {GOALS['bounded_vs_flops']}x of the FLOP ratio: {_verdict(within)}"
+    for compiled in dict.fromkeys(bool(row.get("compiled", False)) for row in rows):
+        kind = "compiled" if compiled else "eager"
+        for obs in dict.fromkeys(row["obs"] for row in rows):
+            mine = [row for row in rows if row["obs"] == obs and bool(row.get("compiled", False)) == compiled]
+            lines += [f"{kind} {line}" for line in _comparisons(obs, mine)]
+    return lines
+
+
+def _comparisons(obs: str, mine: list[dict]) -> list[str]:
+    lines = []
+    by = {(row["n_agents"], row["algo"]): row for row in mine}
+    for algo in ALGOS:
+        curve = sorted((row["n_agents"], row["seconds"]) for row in mine if row["algo"] == algo)
+        if len(curve) >= 2:
+            slope = loglog_slope(*zip(*curve))
+            line = f"{obs}: {LABELS[algo]} log-log slope {slope:.2f} over n={curve[0][0]}..{curve[-1][0]}"
+            if obs == "bounded" and algo == "maddpgk":
+                line += f" goal <= {GOALS['bounded_slope']}: {_verdict(slope <= GOALS['bounded_slope'])}"
             lines.append(line)
+    for n in sorted({row["n_agents"] for row in mine}):
+        k, full = by.get((n, "maddpgk")), by.get((n, "maddpg"))
+        if k is not None and obs == "full" and n == 3:
+            over = k["measured_over_bound"]
+            lines.append(
+                f"{obs}: n=  3 MADDPG-K measured/bound {over:.2f}, goal <= {GOALS['full_bound_n3']}: "
+                + _verdict(over <= GOALS["full_bound_n3"])
+            )
+        if k is None or full is None:
+            continue
+        speedup, flops = full["seconds"] / k["seconds"], full["gmacs"] / k["gmacs"]
+        line = (
+            f"{obs}: n={n:3d} MADDPG / MADDPG-K time {speedup:5.2f}x, multiply-adds {flops:5.2f}x "
+            f"(speed ratio / FLOP ratio {speedup / flops:.2f})"
+        )
+        if obs == "full" and n == 48:
+            over = k["measured_over_bound"]
+            line += f"; goal >= {GOALS['full_speedup_n48']}x: {_verdict(speedup >= GOALS['full_speedup_n48'])}"
+            line += f"; MADDPG-K measured/bound {over:.2f}, goal <= {GOALS['full_bound_n48']}: "
+            line += _verdict(over <= GOALS["full_bound_n48"])
+        if obs == "bounded":
+            within = max(speedup / flops, flops / speedup) <= GOALS["bounded_vs_flops"]
+            line += f"; goal within {GOALS['bounded_vs_flops']}x of the FLOP ratio: {_verdict(within)}"
+        lines.append(line)
     return lines
 
 
@@ -296,15 +326,28 @@ def plot(rows: list[dict], path: str, machine: str) -> None:
     axes = np.atleast_1d(axes)
     for ax, obs in zip(axes, observations, strict=True):
         for i, algo in enumerate(ALGOS):
-            mine = [row for row in rows if row["obs"] == obs and row["algo"] == algo]
-            mine.sort(key=lambda row: row["n_agents"])
-            if not mine:
-                continue
-            n = [row["n_agents"] for row in mine]
             color, label = f"C{i}", LABELS[algo]
-            ax.plot(n, [row["seconds"] for row in mine], marker="o", color=color, label=f"{label}: measured")
-            ax.fill_between(n, [r["min"] for r in mine], [r["max"] for r in mine], color=color, alpha=0.2, lw=0)
-            ax.plot(n, [row["bound_seconds"] for row in mine], ls="--", color=color, label=f"{label}: FLOP bound")
+            bound_rows: list[dict] = []
+            for compiled in (False, True):
+                mine = [
+                    row
+                    for row in rows
+                    if row["obs"] == obs and row["algo"] == algo and bool(row.get("compiled", False)) == compiled
+                ]
+                mine.sort(key=lambda row: row["n_agents"])
+                if not mine:
+                    continue
+                bound_rows = mine
+                n = [row["n_agents"] for row in mine]
+                kind = "compiled" if compiled else "eager"
+                style = {"marker": "o", "color": color, "ls": "-" if compiled else ":"}
+                ax.plot(n, [row["seconds"] for row in mine], **style, label=f"{label}, {kind}")
+                ax.fill_between(n, [r["min"] for r in mine], [r["max"] for r in mine], color=color, alpha=0.15, lw=0)
+            if bound_rows:
+                n = [row["n_agents"] for row in bound_rows]
+                ax.plot(
+                    n, [row["bound_seconds"] for row in bound_rows], ls="--", color=color, label=f"{label}: FLOP bound"
+                )
         log_log(ax, [row["n_agents"] for row in rows if row["obs"] == obs])
         ax.set_xlabel("number of agents n")
         ax.set_ylabel("seconds per update of all agents (batch 1024)")
@@ -321,6 +364,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--batch-size", type=int, default=1024)
     parser.add_argument("--device", default="cpu", help='torch device of the networks and the buffer ("cuda")')
+    parser.add_argument(
+        "--compile",
+        choices=["off", "on", "both"],
+        default="both",
+        help="time the eager update, the compiled one (compile=True), or both side by side",
+    )
     parser.add_argument("--out", default=f"{BENCHMARK_DIR}/update", help="writes OUT.csv and OUT.png")
     args = parser.parse_args(argv)
     check_device(parser, args.device)
@@ -335,7 +384,9 @@ def main(argv: list[str] | None = None) -> None:
     rows = [
         row
         for obs in args.obs
-        for row in measure(obs, args.agents, args.repeats, args.batch_size, args.algos, args.device)
+        for row in measure(
+            obs, args.agents, args.repeats, args.batch_size, args.algos, args.device, COMPILE_MODES[args.compile]
+        )
     ]
     for line in comparisons(rows):
         print(line)
