@@ -59,15 +59,17 @@ BREAKAGES = (
     ),
     Breakage(
         "target input from the current observations",
-        "next_observations,\n                next_actions,\n                next_neighbors,",
-        "observations,\n                next_actions,\n                next_neighbors,",
+        "data.next_observations,\n                next_actions,",
+        "data.observations,\n                next_actions,",
     ),
     Breakage(
         "critic input with the next actions",
-        "observations, actions, neighbors, group, self.agent_groups, layout, workspace=",
-        "observations, next_actions, neighbors, group, self.agent_groups, layout, workspace=",
+        "data.actions,\n                neighbors,",
+        "next_actions,\n                neighbors,",
     ),
-    Breakage("critic loss a mean over agents", ".mean(dim=1).sum(), critic_input", ".mean(dim=1).mean(), critic_input"),
+    Breakage(
+        "critic loss a mean over agents", 'reduction="none").mean(dim=1).sum()', 'reduction="none").mean(dim=1).mean()'
+    ),
     Breakage("actor ascends the wrong way", "(-q_pi.mean(dim=1)", "(q_pi.mean(dim=1)"),
     Breakage(
         "no actor regularisation",

@@ -21,7 +21,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import check_for_correct_spaces, safe_mean
 
 from sb3_maddpgk.common.agent_groups import AgentGroups, sample_actions
-from sb3_maddpgk.common.buffers import NeighborReplayBuffer
+from sb3_maddpgk.common.buffers import NeighborReplayBuffer, NeighborReplayBufferSamples
 from sb3_maddpgk.common.checks import (
     check_flag,
     check_fraction,
@@ -647,17 +647,8 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
                 name = group.name
                 neighbors = self._group_neighbors(data.neighbors, group, batch_size)
                 next_neighbors = self._group_neighbors(data.next_neighbors, group, batch_size)
-                loss, critic_input = functions[("critic_loss", name)](
-                    name,
-                    data.observations,
-                    data.actions,
-                    data.next_observations,
-                    next_actions,
-                    data.rewards,
-                    data.dones,
-                    neighbors,
-                    next_neighbors,
-                )
+                next_input, critic_input = self._critic_inputs(name, data, next_actions, neighbors, next_neighbors)
+                loss = functions[("critic_loss", name)](name, next_input, critic_input, data.rewards, data.dones)
                 critic_losses[name].append(self._finite_loss(loss, "critic", name, data.rewards) / group.size)
                 self._clipped_step(policy.critics[name], loss, functions[("clip_critic", name)])
 
@@ -680,47 +671,52 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         """Every agent's next action from the target actors, as critics consume them."""
         return self.policy.critic_actions(next_observations, target=True, explore=True)
 
-    def _workspace(self, when: str, name: str) -> dict | None:
-        # A compiled graph plans its own memory: the workspace is for eager updates.
-        return None if th.compiler.is_compiling() else self._gather_workspace[(when, name)]
-
-    def _critic_loss(
-        self,
-        name: str,
-        observations: th.Tensor,
-        actions: th.Tensor,
-        next_observations: th.Tensor,
-        next_actions: th.Tensor,
-        rewards: th.Tensor,
-        dones: th.Tensor,
-        neighbors: th.Tensor | None,
-        next_neighbors: th.Tensor | None,
+    def _critic_inputs(
+        self, name: str, data: NeighborReplayBufferSamples, next_actions: th.Tensor, neighbors, next_neighbors
     ) -> tuple[th.Tensor, th.Tensor]:
-        """The group's critic loss towards ``r + gamma (1 - done) Q'(x', a')``, the target critics' input gathered
-        through the next neighbour sets.
-
-        :return: the loss (summed over the group's agents) and the critic input, which the actor loss reuses
-        """
-        policy, group, layout = self.policy, self.agent_groups[name], self.critic_layouts[name]
-        rows = policy.group_indices(name)
+        """The group's target critics' input, through the next neighbour sets and the next actions, and its critics'
+        input, both gathered into the workspace (eagerly, also where the losses are compiled: a compiled graph would
+        allocate the two largest tensors of an update anew at every call, and paging them in costs as much as the
+        gather itself)."""
+        group, layout = self.agent_groups[name], self.critic_layouts[name]
         with th.no_grad():
             next_input = gather_critic_input(
-                next_observations,
+                data.next_observations,
                 next_actions,
                 next_neighbors,
                 group,
                 self.agent_groups,
                 layout,
-                workspace=self._workspace("next", name),
+                workspace=self._gather_workspace[("next", name)],
             )
+            critic_input = gather_critic_input(
+                data.observations,
+                data.actions,
+                neighbors,
+                group,
+                self.agent_groups,
+                layout,
+                workspace=self._gather_workspace[("now", name)],
+            )
+        return next_input, critic_input
+
+    def _critic_loss(
+        self, name: str, next_input: th.Tensor, critic_input: th.Tensor, rewards: th.Tensor, dones: th.Tensor
+    ) -> th.Tensor:
+        """The group's critic loss towards ``r + gamma (1 - done) Q'(x', a')``.
+
+        :param next_input: the target critics' input (:meth:`_critic_inputs`)
+        :param critic_input: the critics' input
+        :return: the loss, summed over the group's agents
+        """
+        policy = self.policy
+        rows = policy.group_indices(name)
+        with th.no_grad():
             next_q = policy.critic_targets[name](next_input)  # [m, B]
             target_q = rewards.index_select(1, rows).T + self.gamma * (1.0 - dones.index_select(1, rows).T) * next_q
-        critic_input = gather_critic_input(
-            observations, actions, neighbors, group, self.agent_groups, layout, workspace=self._workspace("now", name)
-        )
         q = policy.critics[name](critic_input)
         # Each agent's loss is its own mean; summing keeps per-agent gradients (and their clipping) separate.
-        return F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum(), critic_input
+        return F.mse_loss(q, target_q, reduction="none").mean(dim=1).sum()
 
     def _actor_loss(
         self,
