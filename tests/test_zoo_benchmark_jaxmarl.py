@@ -105,3 +105,16 @@ def test_the_figure_has_the_panels_of_the_parts_run(tmp_path, monkeypatch):
     for i, rows in enumerate((learn, collection, collection + learn)):
         assert _png(bench.plot(rows, str(tmp_path / f"{i}.png"), "machine: test"))
     assert panels == [1, 2, 3]
+
+
+def test_paper_part_times_learn_at_the_update_ratio_and_shares_its_time_among_the_parts(tmp_path):
+    out = tmp_path / "jaxmarl"
+    bench.main(["--parts", "paper", "--settings", "3x2", "--repeats", "2", "--compile", "off", "--out", str(out)])
+    (row,) = _rows(f"{out}_paper.csv")
+    assert (row["part"], row["mode"], row["n_agents"], row["n_envs"]) == ("paper", "learn", "3", "2")
+    # 2 copies: 50 vec-env steps, 100 transitions, one gradient step of every agent per 100 transitions
+    assert (row["train_freq"], row["gradient_steps"], row["timed_steps"]) == ("50", "1", "100")
+    shares = [float(row[f"share_{name}"]) for name in bench.PAPER_PARTS]
+    assert all(share >= 0 for share in shares[:-1]) and sum(shares) == pytest.approx(1.0, abs=1e-3)
+    assert float(row["share_train"]) > 0 and float(row["ms_per_gradient_step"]) > 0
+    assert 0 < float(row["ratio"]) < 1  # learn() collects and trains: slower than the backend stepping alone

@@ -224,15 +224,16 @@ def learn_steps(backend: str, n_agents: int, n_envs: int) -> int:
     return periods * period
 
 
-def learn_model(backend: str, n_agents: int, n_envs: int, seed: int = 0):
+def learn_model(backend: str, n_agents: int, n_envs: int, seed: int = 0, compile: bool = False, bounded_from: int = 12):
     """MADDPG-K (k=2) with the zoo's hyperparameters and the paper's update ratio at ``n_envs`` copies on
-    ``backend``, warmed up over ``learning_starts`` (one update period) and one period with updates."""
+    ``backend``, warmed up over ``learning_starts`` (one update period) and one period with updates (which
+    compiles the update with ``compile``)."""
     from sb3_maddpgk import update_schedule
     from wrappers import make_jaxmarl_env, make_mpe_env
     from zoo.algos import create_model
     from zoo.config import load_hyperparams
 
-    kwargs = env_kwargs(n_agents, bounded_from=12)
+    kwargs = env_kwargs(n_agents, bounded_from=bounded_from)
     schedule = update_schedule(n_envs)
     period = schedule["train_freq"] * n_envs
     hyperparams = load_hyperparams("maddpgk", ENV_ID, kwargs, {**schedule, "learning_starts": period, "n_envs": n_envs})
@@ -240,8 +241,104 @@ def learn_model(backend: str, n_agents: int, n_envs: int, seed: int = 0):
     make = make_jaxmarl_env if backend == "jaxmarl" else make_mpe_env
     env = make(ENV_ID, n_envs=n_envs, seed=seed, **hyperparams["env_kwargs"])
     model = create_model("maddpgk", env, hyperparams, seed=seed)
+    model.compile = compile
     model.learn(2 * period, log_interval=n_envs)
     return model
+
+
+# learn() at the paper's update ratio against the backend alone ------------------------------------------------
+
+PAPER_PARTS = ("env", "actions", "store", "train", "loop")
+"""Where a ``learn()`` round's time goes (:func:`zoo.benchmark.breakdown.timed`): the vec env's step (on this
+backend it also runs the previous step's buffer write, neighbour search included, while JAX computes), choosing
+the actions, what ``_store_transition`` does before it leaves the write to the next step, the gradient steps, and
+the rest of SB3's loop."""
+
+
+def paper_ratio(
+    settings: Sequence[tuple[int, int]], repeats: int, compile_modes: Sequence[bool] = (False,), verbose: bool = True
+) -> list[dict[str, Any]]:
+    """Per setting ``(N, copies)``: ``learn()`` at the paper's update ratio (one gradient step of every agent per 100
+    transitions, one update period per round) against the backend stepping alone, interleaved, with the share of
+    each part of :data:`PAPER_PARTS` in the ``learn()`` rounds; eager and, with ``compile_modes``, compiled."""
+    return [row for setting in settings for row in _paper_setting(*setting, repeats, compile_modes, verbose)]
+
+
+def _paper_setting(
+    n_agents: int, n_envs: int, repeats: int, compile_modes: Sequence[bool], verbose: bool
+) -> list[dict[str, Any]]:
+    from collections import defaultdict
+
+    from wrappers import make_jaxmarl_env
+    from zoo.benchmark.breakdown import timed
+
+    bare = make_jaxmarl_env(ENV_ID, n_envs=n_envs, seed=0, **env_kwargs(n_agents))
+    bare.reset()
+    rng = np.random.default_rng(0)
+    jax_steps_per_second(bare, MAX_CYCLES, rng)  # warm-up, not recorded
+    models, totals = {}, {}
+    for compiled in compile_modes:
+        start = time.perf_counter()
+        models[compiled] = learn_model("jaxmarl", n_agents, n_envs, compile=compiled, bounded_from=4)
+        warm_up = time.perf_counter() - start
+        totals[compiled] = defaultdict(float)
+        timed(models[compiled], totals[compiled])
+        totals[compiled]["warm_up"] = warm_up
+    period = models[compile_modes[0]].train_freq.frequency
+    times: dict[bool, list[float]] = {compiled: [] for compiled in compile_modes}
+
+    def run(compiled: bool) -> float:
+        start = time.perf_counter()
+        rate = collect_steps_per_second(models[compiled], period)
+        times[compiled].append(time.perf_counter() - start)
+        return rate
+
+    candidates = {"jax_step": lambda: jax_steps_per_second(bare, period, rng)}
+    candidates.update({compiled: (lambda compiled=compiled: run(compiled)) for compiled in compile_modes})
+    results = interleaved(candidates, repeats)
+    rows = []
+    for compiled in compile_modes:
+        model, seen = models[compiled], totals[compiled]
+        median, low, high = summary(results[compiled])
+        ratio, ratio_low, ratio_high = summary([a / b for a, b in zip(results[compiled], results["jax_step"])])
+        total = sum(times[compiled])
+        parts = {name: seen[name] for name in ("env", "actions", "store", "train")}
+        parts["loop"] = total - sum(parts.values())
+        row = {
+            "part": "paper",
+            "n_agents": n_agents,
+            "n_envs": n_envs,
+            "mode": "learn_compiled" if compiled else "learn",
+            "steps_per_s": round(median, 1),
+            "min": round(low, 1),
+            "max": round(high, 1),
+            "ratio": round(ratio, 4),
+            "ratio_min": round(ratio_low, 4),
+            "ratio_max": round(ratio_high, 4),
+            "repeats": repeats,
+            "timed_steps": period * n_envs,
+            "train_freq": period,
+            "gradient_steps": model.gradient_steps,
+            "env_kwargs": " ".join(f"{key}:{value}" for key, value in env_kwargs(n_agents).items()),
+            "warm_up_seconds": round(seen["warm_up"], 1),
+            "jax_step_steps_per_s": round(summary(results["jax_step"])[0], 1),
+            **{f"share_{name}": round(value / total, 4) for name, value in parts.items()},
+            "ms_per_gradient_step": round(1e3 * parts["train"] / (repeats * model.gradient_steps), 2),
+        }
+        rows.append(row)
+        if verbose:
+            shares = ", ".join(f"{name} {100 * value / total:.1f}%" for name, value in parts.items())
+            print(
+                f"N={n_agents:3d} x {n_envs:5d} learn{' compiled' if compiled else ''} (train_freq {period}, "
+                f"gradient_steps {model.gradient_steps}): {median:9.1f} env-steps/s / jax_step {ratio:.4f} "
+                f"(min {ratio_low:.4f}, max {ratio_high:.4f}); {shares}; "
+                f"{row['ms_per_gradient_step']:.1f} ms a gradient step",
+                flush=True,
+            )
+    for model in models.values():
+        model.env.close()
+    bare.close()
+    return rows
 
 
 def learn_versus_mpe2(
@@ -549,8 +646,13 @@ def plot_runtime(rows: Sequence[Mapping[str, Any]], path: str, machine: str) -> 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
-        "--parts", nargs="+", choices=("collection", "learn", "runtime"), default=["collection", "learn", "runtime"]
+        "--parts",
+        nargs="+",
+        choices=("collection", "learn", "runtime", "paper"),
+        default=["collection", "learn", "runtime"],
+        help="paper: learn() at the paper's update ratio against the backend alone, at --settings (writes OUT_paper)",
     )
+    parser.add_argument("--compile", choices=["off", "on", "both"], default="both", help="of the paper part's update")
     parser.add_argument("--repeats", type=int, default=5, help="rounds of the collection part")
     parser.add_argument("--settings", type=parse_setting, nargs="+", default=SETTINGS, help="N x copies, e.g. 3x1024")
     parser.add_argument("--steps", type=int, default=None, help="vec-env steps per collection round")
@@ -588,6 +690,11 @@ def main(argv: list[str] | None = None) -> None:
         write_csv(f"{out}.csv", rows)
         plot(rows, f"{out}.png", machine)
         print(f"wrote {out}.csv and {out}.png")
+    if "paper" in args.parts:
+        modes = {"off": (False,), "on": (True,), "both": (False, True)}[args.compile]
+        paper_rows = paper_ratio(args.settings, args.repeats, modes)
+        write_csv(f"{out}_paper.csv", paper_rows)
+        print(f"wrote {out}_paper.csv")
     if "runtime" in args.parts:
         runtime_rows = runtime(
             args.runtime_agents, args.runtime_repeats, max_seconds=args.max_seconds, episodes=args.runtime_episodes
