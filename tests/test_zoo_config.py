@@ -551,11 +551,12 @@ def test_messages_of_other_libraries_stay_on_one_line(override, message):
     assert len(str(error.value).splitlines()) == 1
 
 
-def test_check_finite_is_a_hyperparameter(tmp_path):
+@pytest.mark.parametrize("flag", ["check_finite", "compile"])
+def test_boolean_flags_are_hyperparameters(tmp_path, flag):
     from zoo import train
 
     argv = ["--algo", "maddpgk", "--env", "simple_spread_v4", "-n", "100", "-f", str(tmp_path)]
-    _, hyperparams = train.prepare([*argv, "--hyperparams", "check_finite:true"])
-    assert hyperparams["check_finite"] is True
-    with pytest.raises(ValueError, match="check_finite"):
-        train.prepare([*argv, "--hyperparams", "check_finite:3"])
+    _, hyperparams = train.prepare([*argv, "--hyperparams", f"{flag}:true"])
+    assert hyperparams[flag] is True
+    with pytest.raises(ValueError, match=flag):
+        train.prepare([*argv, "--hyperparams", f"{flag}:3"])

@@ -102,6 +102,7 @@ _SHARED_ALGO_KEYS = (
     "actor_regularization",
     "stats_window_size",
     "check_finite",
+    "compile",
 )
 ALGO_KEYS: dict[str, tuple[str, ...]] = {
     "maddpgk": (*_SHARED_ALGO_KEYS, "k", "neighbor_search", "metric", "lookahead_horizon"),
@@ -475,6 +476,7 @@ VALIDATORS: dict[str, Validator] = {
     "actor_regularization": _float(0.0),
     "stats_window_size": _int(1),
     "check_finite": _bool,
+    "compile": _bool,
 }
 """Every key a hyperparameter file may hold, with its check."""
 
