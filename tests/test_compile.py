@@ -91,7 +91,10 @@ def test_a_loaded_model_compiles_its_own_update(tmp_path):
     loaded = MADDPGK.load(tmp_path / "model.zip", env=make_mpe_env("simple_spread_v4", N=3, n_envs=2, seed=1))
     assert loaded.compile == COMPILED
     loaded.learn(40, reset_num_timesteps=False)
-    assert loaded._compiled_for is loaded.policy and loaded._n_updates > model._n_updates
+    assert loaded._compiled_for == (loaded.policy, COMPILED) and loaded._n_updates > model._n_updates
+    eager = MADDPGK.load(tmp_path / "model.zip", env=make_mpe_env("simple_spread_v4", N=3, n_envs=2), compile=False)
+    eager.learn(40, reset_num_timesteps=False)
+    assert eager._update_fns[("critic_loss", "agent")] == eager._critic_loss  # the plain method, not compiled
 
 
 def test_fused_adam_unless_the_kwargs_choose():

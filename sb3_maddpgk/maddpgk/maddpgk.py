@@ -150,9 +150,10 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         the step, the env copy and the agent at the first one (a few ``np.isfinite`` calls a step). The losses
         are always checked.
     :param compile: compile the update's tensor work with ``torch.compile`` into whole graphs (inductor's fused
-        kernels; made at the first update, tens of seconds on a CPU): True, False, or a dict of ``torch.compile``'s
-        ``backend``, ``mode`` (``"reduce-overhead"``: CUDA graphs) and ``options``. The same computation either way;
-        random draws differ (inductor has its own generator unless ``options={"fallback_random": True}``)
+        kernels; made at the first update, seconds to tens of seconds on a CPU): True, False, or a dict of
+        ``torch.compile``'s ``backend``, ``mode`` (``"reduce-overhead"``: CUDA graphs) and ``options``. The same
+        computation either way; random draws differ (inductor has its own generator unless
+        ``options={"fallback_random": True}``)
     :param _init_setup_model: whether or not to build the networks at the creation of the instance
     """
 
@@ -257,7 +258,7 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         self.numpy_actors = bool(numpy_actors)
         self.check_finite = bool(check_finite)
         self.compile = dict(compile) if isinstance(compile, Mapping) else bool(compile)
-        self._compiled_for: MADDPGKPolicy | None = None
+        self._compiled_for: tuple | None = None
         self._update_fns: dict[Any, Any] | None = None
         self._target_pairs: tuple[list, list] | None = None
         self._actor_copy: NumpyActors | None = None
@@ -611,7 +612,11 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
         torch.compile keeps its graphs per code object, at most ``torch._dynamo.config.recompile_limit`` of them
         (8), and a graph of one model or group does not serve another: so each compiled function runs a copy of
         its code of its own, one graph each, however many models a process makes."""
-        if self._compiled_for is not self.policy:
+        made_for = (
+            self.policy,
+            self.compile,
+        )  # a loaded model, or compile changed (``MADDPGK.load(..., compile=True)``)
+        if self._compiled_for != made_for:
             plain: dict[Any, Any] = {"next_actions": self._next_actions}
             for name in self.agent_groups.names:
                 plain[("critic_loss", name)] = self._critic_loss
@@ -622,7 +627,7 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
                 settings = {"fullgraph": True, "dynamic": False, **compile_settings(self.compile)}
                 functions = {key: th.compile(own_code(function), **settings) for key, function in plain.items()}
             functions["eager_actor_loss"] = self._actor_loss
-            self._update_fns, self._compiled_for = functions, self.policy
+            self._update_fns, self._compiled_for = functions, made_for
             self._target_pairs = (
                 [*self.policy.critic_targets.parameters(), *self.policy.actor_targets.parameters()],
                 [*self.policy.critics.parameters(), *self.policy.actors.parameters()],
