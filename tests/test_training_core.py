@@ -33,6 +33,15 @@ def test_one_train_step_equals_the_step_by_hand(k, compile):
     check_one_train_step(model, ONE_TEAM, k)
 
 
+@EAGER_AND_COMPILED
+def test_each_of_two_train_steps_equals_the_step_by_hand(compile):
+    # the second step starts from the first one's weights with fresh gradients, not the first one's added to them
+    model = collect(ONE_TEAM, 2, compile=compile)
+    perturb_targets(model)
+    check_one_train_step(model, ONE_TEAM, 2)
+    check_one_train_step(model, ONE_TEAM, 2)
+
+
 def _parameters(module):
     return [p.detach().clone() for p in module.parameters()]
 
@@ -95,7 +104,8 @@ def test_learn_runs_gradient_steps_per_update():
         assert steps == {9.0}, "every Adam must have taken one step per gradient step"
 
 
-def test_learning_rate_schedule_sets_every_optimizer_from_the_progress(monkeypatch):
+@EAGER_AND_COMPILED
+def test_learning_rate_schedule_sets_every_optimizer_from_the_progress(monkeypatch, compile):
     def schedule(progress_remaining):
         return 1e-3 * (1.0 + progress_remaining)
 
@@ -110,6 +120,7 @@ def test_learning_rate_schedule_sets_every_optimizer_from_the_progress(monkeypat
         batch_size=8,
         buffer_size=100,
         policy_kwargs=dict(net_arch=[8]),
+        compile=compile,
     )
     optimizers = model.policy.optimizers
     assert len(optimizers) == 4
