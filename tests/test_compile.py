@@ -11,7 +11,7 @@ import pytest
 import torch as th
 from torch._dynamo.utils import counters
 
-from sb3_maddpgk import MADDPG, MADDPGK
+from sb3_maddpgk import IDDPG, MADDPG, MADDPGK
 from sb3_maddpgk.common.torch_layers import BatchedLinear
 from tests.by_hand import COMPILED
 from wrappers import make_mpe_env
@@ -126,3 +126,36 @@ def test_more_models_than_dynamos_recompile_limit_each_compile_their_own_update(
         model.learn(80)
         assert model._n_updates == 1
     assert len({id(model._update_fns[("critic_loss", "agent")]) for model in models}) == limit + 1
+
+
+@pytest.mark.parametrize(
+    "algo, env_id, env_kwargs, kwargs",
+    [
+        (MADDPGK, "simple_tag_v4", {}, dict(k={"adversary": 1, "agent": 0})),
+        (MADDPGK, "simple_tag_v4", {}, dict(k=2, max_grad_norm=None)),  # padded slots with group one-hots
+        (MADDPGK, "simple_world_comm_v3", {}, dict(k={"leadadversary": 1, "adversary": 2, "agent": 1})),
+        (MADDPGK, "simple_spread_v4", {"N": 3}, dict(policy_kwargs=dict(share_parameters=True, agent_id=True))),
+        (
+            MADDPGK,
+            "simple_spread_v4",
+            {"N": 3, "continuous_actions": True},
+            dict(policy_kwargs={"action_mode": "softmax"}),
+        ),
+        (MADDPGK, "simple_spread_v4", {"N": 3}, dict(policy_kwargs=dict(gumbel_hard=False))),
+        (MADDPG, "simple_tag_v4", {}, {}),
+        (IDDPG, "simple_spread_v4", {"N": 3}, {}),
+    ],
+    ids=["tag-k-dict", "tag-padded", "world-comm", "shared-agent-id", "softmax", "soft-gumbel", "maddpg", "iddpg"],
+)
+def test_every_kind_of_model_compiles_whole_graphs_once(algo, env_id, env_kwargs, kwargs):
+    # dynamo alone (backend "eager"): graph breaks and recompiles are its decisions, whatever the backend
+    kwargs["policy_kwargs"] = {"net_arch": [16], **kwargs.get("policy_kwargs", {})}
+    env = make_mpe_env(env_id, n_envs=2, seed=0, max_cycles=10, **env_kwargs)
+    settings = dict(seed=0, learning_starts=20, train_freq=10, batch_size=16, buffer_size=500)
+    model = algo("MlpPolicy", env, compile={"backend": "eager"}, **settings, **kwargs)
+    model.learn(60)
+    made = counters["stats"]["unique_graphs"]
+    counters["graph_break"].clear()
+    model.learn(60, reset_num_timesteps=False)
+    assert model._n_updates == 5
+    assert counters["stats"]["unique_graphs"] == made and dict(counters["graph_break"]) == {}
