@@ -667,9 +667,8 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
             with th.no_grad():
                 th._foreach_lerp_(targets, sources, self.tau)  # polyak_update of every target network at once
         if gradient_steps > 0:
-            self._actor_copy = (
-                None  # a fused optimiser's step leaves the version counters the copy compares as they were
-            )
+            # new weights for collection: a fused optimiser's step leaves the version counters the copy compares
+            self._actor_copy = None
         self._record_losses(critic_losses, actor_losses)
 
     def _next_actions(self, next_observations: th.Tensor) -> th.Tensor:
