@@ -13,6 +13,7 @@ status is the number missed.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import subprocess
 import sys
@@ -133,8 +134,6 @@ def caught(breakage: Breakage | None, path: str) -> bool:
 
 
 def _env(folder: str) -> dict[str, str]:
-    import os
-
     return {**os.environ, "PYTHONPATH": folder}
 
 
