@@ -14,20 +14,13 @@ from torch._dynamo.utils import counters
 from sb3_maddpgk import IDDPG, MADDPG, MADDPGK
 from sb3_maddpgk.common.torch_layers import BatchedLinear
 from tests.by_hand import COMPILED
+from tests.conftest import spread, tiny
 from wrappers import make_mpe_env
 
 
 def _spread(**kwargs):
-    settings = dict(
-        seed=0,
-        learning_starts=40,
-        train_freq=20,
-        batch_size=32,
-        buffer_size=1000,
-        policy_kwargs=dict(net_arch=[16, 16]),
-    )
-    settings.update(kwargs)
-    return MADDPGK("MlpPolicy", make_mpe_env("simple_spread_v4", N=3, n_envs=2, seed=0), **settings)
+    settings = tiny(learning_starts=40, train_freq=20, policy_kwargs=dict(net_arch=[16, 16]))
+    return MADDPGK("MlpPolicy", spread(n_envs=2), **{"seed": 0, **settings, **kwargs})
 
 
 def test_compile_is_checked_before_any_work():

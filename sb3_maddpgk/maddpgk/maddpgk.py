@@ -626,7 +626,6 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
             if self.compile:
                 settings = {"fullgraph": True, "dynamic": False, **compile_settings(self.compile)}
                 functions = {key: th.compile(own_code(function), **settings) for key, function in plain.items()}
-            functions["eager_actor_loss"] = self._actor_loss
             self._update_fns, self._compiled_for = functions, made_for
             self._target_pairs = (
                 [*self.policy.critic_targets.parameters(), *self.policy.actor_targets.parameters()],
@@ -660,7 +659,7 @@ class MADDPGK(PersistenceMixin, OffPolicyAlgorithm):
                 columns = own_action_columns(neighbors, group, self.agent_groups, self.critic_layouts[name])
                 # Rows that do not put each agent first make the own-action columns differ between samples:
                 # that rare case gathers the input again, eagerly.
-                actor_loss = functions[("actor_loss", name) if columns is not None else "eager_actor_loss"]
+                actor_loss = functions[("actor_loss", name)] if columns is not None else self._actor_loss
                 loss = actor_loss(name, data.observations, data.actions, critic_input, neighbors, columns)
                 actor_losses[name].append(self._finite_loss(loss, "actor", name, data.rewards) / group.size)
                 self._clipped_step(policy.actors[name], loss, functions[("clip_actor", name)])
